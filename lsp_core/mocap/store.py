@@ -1,0 +1,171 @@
+"""The clip store: one file per clip plus an index (paper App. A demonstration corpus).
+
+Layout of a store directory::
+
+    index.json          {"version", "dt_s", "clips": [{id, source, provenance, tag, frames, seconds,
+                         split, duplicate_of}]}
+    clips/<id>.npz      qpos float64 [T, 63] (33.3 Hz) and features float32 [T, F]
+    feature_stats.npz   mean, std float32 [F] over the default training clips
+    latents/<id>.npz    mu, std float32 [T, 32], written by ``lsp encode``
+
+Every file is written to a temp file and renamed, so an interrupted import never leaves a
+half-written clip or index. The train/valid split is a deterministic function of the clip id
+(about 15% held out). By default ``ids()`` returns CMU clips only: DeepMimic clips
+(``provenance="deepmimic"``) and exp-map files that repeat an AMC recording
+(``duplicate_of``) are importable but left out unless asked for.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from lsp_core import features as feats
+from lsp_core.runio import atomic_path, read_json, write_json
+
+STORE_VERSION = 1
+VALID_PERCENT = 15
+
+
+class MissingLatentsError(FileNotFoundError):
+    """The store has no encoded latents for a clip (run ``lsp encode``)."""
+
+
+class StoreError(ValueError):
+    """A store directory that is missing or malformed."""
+
+
+def split_of(clip_id: str, valid_percent: int = VALID_PERCENT) -> str:
+    """Deterministic split by clip id: sha1(id) mod 100 < valid_percent -> "valid"."""
+    bucket = int(hashlib.sha1(clip_id.encode()).hexdigest(), 16) % 100
+    return "valid" if bucket < valid_percent else "train"
+
+
+class ClipStore:
+    """Read access to a clip store directory (see module docstring for the layout)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        index_path = self.path / "index.json"
+        if not index_path.exists():
+            raise StoreError(f"{self.path} is not a clip store (no index.json); create one with `lsp data import SRC --out DIR`")
+        index = read_json(index_path)
+        if index.get("version") != STORE_VERSION:
+            raise StoreError(f"{index_path}: store version {index.get('version')!r}, expected {STORE_VERSION}")
+        self.dt_s = float(index["dt_s"])
+        self.clips: list[dict] = index["clips"]
+        self._by_id = {c["id"]: c for c in self.clips}
+        self._stats = None
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    @property
+    def latents_dir(self) -> Path:
+        return self.path / "latents"
+
+    def ids(self, split: str | None = None, include_non_cmu: bool = False, include_duplicates: bool = False) -> list[str]:
+        """Clip ids, optionally of one split ("train" / "valid"), CMU-only by default."""
+        out = []
+        for c in self.clips:
+            if split is not None and c["split"] != split:
+                continue
+            if not include_non_cmu and c["provenance"] != "cmu":
+                continue
+            if not include_duplicates and c.get("duplicate_of"):
+                continue
+            out.append(c["id"])
+        return out
+
+    def info(self, clip_id: str) -> dict:
+        try:
+            return self._by_id[clip_id]
+        except KeyError:
+            raise KeyError(f"clip {clip_id!r} is not in the store {self.path}") from None
+
+    def _load(self, clip_id: str) -> np.lib.npyio.NpzFile:
+        self.info(clip_id)
+        return np.load(self.path / "clips" / f"{clip_id}.npz")
+
+    def qpos(self, clip_id: str) -> np.ndarray:
+        """qpos [T, 63] float64 at 33.3 Hz."""
+        with self._load(clip_id) as f:
+            return f["qpos"]
+
+    def features(self, clip_id: str) -> np.ndarray:
+        """Un-normalised features [T, F] float32 (``lsp_core.features`` layout)."""
+        with self._load(clip_id) as f:
+            return f["features"]
+
+    @property
+    def feature_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, std) float32 [F] over the default training clips."""
+        if self._stats is None:
+            with np.load(self.path / "feature_stats.npz") as f:
+                self._stats = (f["mean"], f["std"])
+        return self._stats
+
+    def has_latents(self, clip_id: str | None = None) -> bool:
+        ids = [clip_id] if clip_id else self.ids()
+        return all((self.latents_dir / f"{i}.npz").exists() for i in ids)
+
+    def latents(self, clip_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """(mu, std) float32 [T, 32] of a clip, as written by ``lsp encode``."""
+        path = self.latents_dir / f"{clip_id}.npz"
+        if not path.exists():
+            raise MissingLatentsError(
+                f"clip store {self.path} has no latents for clip {clip_id!r}; "
+                f"make them with `lsp encode --run VAE_RUN --data {self.path}`")
+        with np.load(path) as f:
+            return f["mu"], f["std"]
+
+    def write_latents(self, clip_id: str, mu: np.ndarray, std: np.ndarray) -> None:
+        self.info(clip_id)
+        with atomic_path(self.latents_dir / f"{clip_id}.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, mu=np.asarray(mu, np.float32), std=np.asarray(std, np.float32))
+
+    def stats(self) -> dict:
+        """Summary for ``lsp data stats`` (default training set: CMU, no duplicates)."""
+        ids = self.ids()
+        rows = [self.info(i) for i in ids]
+        by_tag: dict[str, int] = {}
+        for r in rows:
+            by_tag[r["tag"]] = by_tag.get(r["tag"], 0) + 1
+        return {
+            "clips": len(rows),
+            "minutes": round(sum(r["seconds"] for r in rows) / 60.0, 3),
+            "train_clips": sum(r["split"] == "train" for r in rows),
+            "valid_clips": sum(r["split"] == "valid" for r in rows),
+            "by_tag": by_tag,
+            "all_clips": len(self.clips),
+            "non_default_clips": len(self.clips) - len(rows),
+        }
+
+
+def write_clip(store_dir: Path, clip_id: str, qpos: np.ndarray) -> np.ndarray:
+    """Write one clip file atomically; returns its features."""
+    features = feats.qpos_to_features(qpos).astype(np.float32)
+    with atomic_path(Path(store_dir) / "clips" / f"{clip_id}.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, qpos=qpos.astype(np.float64), features=features)
+    return features
+
+
+def write_index(store_dir: Path, clips: list[dict], dt_s: float) -> None:
+    clips = sorted(clips, key=lambda c: c["id"])
+    write_json(Path(store_dir) / "index.json", {"version": STORE_VERSION, "dt_s": dt_s, "clips": clips})
+
+
+def write_feature_stats(store_dir: Path, min_std: float = 1e-2) -> None:
+    """Mean/std of the features over the default training clips (std floored at ``min_std``)."""
+    store = ClipStore(store_dir)
+    ids = store.ids(split="train") or store.ids()
+    if not ids:
+        ids = [c["id"] for c in store.clips]
+    data = np.concatenate([store.features(i).astype(np.float64) for i in ids])
+    mean, std = data.mean(0), np.maximum(data.std(0), min_std)
+    with atomic_path(Path(store_dir) / "feature_stats.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, mean=mean.astype(np.float32), std=std.astype(np.float32))
