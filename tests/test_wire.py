@@ -1,0 +1,98 @@
+"""Wire schema: round trips, and every kind of bad input raises WireError naming the field."""
+import msgpack
+import numpy as np
+import pytest
+
+from lsp_core import wire
+from lsp_core.wire import WireError, decode, encode
+
+
+def _unroll_fields(steps=4, batch=3, dp=5, dv=7, act=2, terms=2):
+    rng = np.random.default_rng(0)
+    return dict(actor_id=1, policy_version=9, seq=2,
+                obs_policy=rng.standard_normal((steps + 1, batch, dp), dtype=np.float32),
+                obs_value=rng.standard_normal((steps + 1, batch, dv), dtype=np.float32),
+                actions=rng.standard_normal((steps, batch, act), dtype=np.float32),
+                rewards=rng.random((steps, batch, terms), dtype=np.float32),
+                terminated=np.zeros((steps, batch), bool), truncated=np.eye(steps, batch, dtype=bool),
+                reward_names=["a", "b"][:terms], episode_lengths=[3], episode_returns=[1.5])
+
+
+def _raw(data: bytes) -> dict:
+    return msgpack.unpackb(data, raw=False)
+
+
+def test_unroll_round_trip_is_exact():
+    fields = _unroll_fields()
+    out = decode(encode("unroll", **fields), expect="unroll")
+    for name, value in fields.items():
+        if isinstance(value, np.ndarray):
+            assert out[name].dtype == value.dtype and np.array_equal(out[name], value)
+        else:
+            assert out[name] == value
+
+
+def test_weights_round_trip_without_pickle():
+    params = {"layer.weight": np.arange(6, dtype=np.float32).reshape(2, 3), "layer.bias": np.ones(2, np.float32)}
+    data = encode("weights", policy="lowlevel", version=3, arch={"net": "x", "hidden": 4, "init_std": 0.3}, params=params)
+    assert b"pickle" not in data and b"\x80\x04" not in data[:2]
+    out = decode(data, expect="weights")
+    assert out["version"] == 3 and out["arch"]["hidden"] == 4
+    assert np.array_equal(out["params"]["layer.weight"], params["layer.weight"])
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda m: m.update(schema=2), "schema"),
+    (lambda m: m.pop("actions"), "actions"),
+    (lambda m: m.update(extra=1), "extra"),
+    (lambda m: m.update(actor_id="one"), "actor_id"),
+    (lambda m: m.update(actor_id=True), "actor_id"),
+    (lambda m: m["actions"].update(dtype="float64"), "actions"),
+    (lambda m: m["actions"].update(dtype="object"), "actions"),
+    (lambda m: m["actions"].update(shape=[4, 3]), "actions"),
+    (lambda m: m["actions"].update(data=b"123"), "actions"),
+    (lambda m: m["rewards"].update(shape=[4, 2, 2], data=b"\0" * 64), "rewards"),
+    (lambda m: m.update(reward_names=["a"]), "reward_names"),
+    (lambda m: m.update(episode_returns=[]), "episode_returns"),
+    (lambda m: m.update(kind="weights"), "kind"),
+])
+def test_decode_names_the_bad_field(mutate, field):
+    msg = _raw(encode("unroll", **_unroll_fields()))
+    mutate(msg)
+    with pytest.raises(WireError) as err:
+        decode(msgpack.packb(msg, use_bin_type=True), expect="unroll")
+    assert err.value.field == field
+    assert field in str(err.value)
+
+
+def test_decode_rejects_nan_and_garbage_and_oversize():
+    fields = _unroll_fields()
+    fields["obs_policy"][0, 0, 0] = np.nan
+    with pytest.raises(WireError, match="obs_policy"):
+        decode(encode("unroll", **fields))
+    with pytest.raises(WireError, match="msgpack"):
+        decode(b"\xc1\xff not msgpack")
+    with pytest.raises(WireError, match="msgpack"):
+        decode(msgpack.packb([1, 2, 3]))
+    data = encode("unroll", **_unroll_fields())
+    with pytest.raises(WireError, match="size"):
+        decode(data, max_bytes=len(data) - 1)
+    with pytest.raises(WireError, match="size"):
+        decode(b"\0" * (wire.MAX_BYTES["metrics"] + 1), expect="metrics")
+
+
+def test_encode_rejects_missing_and_unknown_fields():
+    fields = _unroll_fields()
+    fields.pop("seq")
+    with pytest.raises(WireError, match="seq"):
+        encode("unroll", **fields)
+    with pytest.raises(WireError, match="kind"):
+        encode("nonsense", a=1)
+    with pytest.raises(WireError, match="dtype"):
+        encode("weights", policy="p", version=1, arch={}, params={"w": np.array(["x"], dtype=object)})
+
+
+def test_metrics_values_must_be_flat_numbers():
+    assert decode(encode("metrics", role="actor", id="0", values={"sps": 1.5, "n": 3}))["values"]["n"] == 3
+    with pytest.raises(WireError, match="values.nested"):
+        decode(encode("metrics", role="actor", id="0", values={"nested": {"a": 1}}))
