@@ -1,0 +1,42 @@
+"""Shared fixtures: the mocap data location (env LSP_DATA) and a small clip store."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+
+def mocap_root() -> Path | None:
+    value = os.environ.get("LSP_DATA")
+    return Path(value) if value else None
+
+
+@pytest.fixture(scope="session")
+def mocap_dir() -> Path:
+    root = mocap_root()
+    if root is None or not root.exists():
+        pytest.skip("LSP_DATA is not set to the mocap folder (e.g. ../shared/data/mocap)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def amc_dir(mocap_dir) -> Path:
+    path = mocap_dir / "cmu_amc" if (mocap_dir / "cmu_amc").exists() else mocap_dir
+    if not any(path.glob("*.amc")):
+        pytest.skip(f"no .amc files under {path}")
+    return path
+
+
+SMALL_CLIPS = ("02_01", "09_10", "16_17", "16_35", "118_01", "07_01", "08_02", "16_19")
+
+
+@pytest.fixture(scope="session")
+def small_store(tmp_path_factory, amc_dir):
+    """A clip store of a few real AMC clips (walk, run, jump, turn), imported once per session."""
+    from lsp_core.mocap import ClipStore
+    from lsp_core.mocap.importer import import_clips
+
+    out = tmp_path_factory.mktemp("store")
+    import_clips([amc_dir / f"{c}.amc" for c in SMALL_CLIPS], out, log=lambda m: None, progress=False)
+    return ClipStore(out)
