@@ -40,3 +40,14 @@ def small_store(tmp_path_factory, amc_dir):
     out = tmp_path_factory.mktemp("store")
     import_clips([amc_dir / f"{c}.amc" for c in SMALL_CLIPS], out, log=lambda m: None, progress=False)
     return ClipStore(out)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Long learning checks are marked ``slow``; they run only with LSP_SLOW=1 (CI runs the
+    short versions that every slow test has beside it)."""
+    if os.environ.get("LSP_SLOW") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow learning check: set LSP_SLOW=1 to run")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
