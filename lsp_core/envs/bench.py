@@ -1,0 +1,85 @@
+"""Throughput of ``BatchEnv`` against raw MuJoCo stepping of the same model (issue 4, item 7).
+
+raw: for each of n ``MjData`` on the task's model, ``ctrl = a; mj_step(model, data, 6)`` with
+random actions, nothing else. env: ``BatchEnv.step`` with the same actions (observations,
+rewards, auto-resets included). Both run in this process on this core, interleaved in blocks
+of about 0.5 s so that clock drift or a neighbour's load hits both alike. reset_ms is the mean
+time of one environment's reset (``BatchEnv.reset_env`` minus nothing: state, arena, mj_forward).
+"""
+from __future__ import annotations
+
+import copy
+import time
+
+import mujoco
+import numpy as np
+
+from lsp_core.envs import config
+from lsp_core.envs.batch import NUM_ACTIONS, BatchEnv
+
+BLOCK_S = 0.5
+
+
+def _raw_block(models, datas, actions: np.ndarray, start: int, seconds: float) -> tuple[int, int]:
+    steps, k, t_end = 0, start, time.perf_counter() + seconds
+    K = len(actions)
+    while time.perf_counter() < t_end:
+        a = actions[k % K]
+        for i, (m, d) in enumerate(zip(models, datas)):
+            d.ctrl[:] = a[i]
+            mujoco.mj_step(m, d, config.SUBSTEPS)
+        steps += 1
+        k += 1
+    return steps, k
+
+
+def _env_block(env: BatchEnv, actions: np.ndarray, start: int, seconds: float) -> tuple[int, int, int]:
+    steps, episodes, k, t_end = 0, 0, start, time.perf_counter() + seconds
+    K = len(actions)
+    while time.perf_counter() < t_end:
+        _, _, term, trunc, _ = env.step(actions[k % K])
+        episodes += int(np.count_nonzero(term | trunc))
+        steps += 1
+        k += 1
+    return steps, episodes, k
+
+
+def reset_ms(env: BatchEnv, repeats: int = 100) -> float:
+    """Mean wall time (ms) of resetting one environment (no recompilation)."""
+    t0 = time.perf_counter()
+    for r in range(repeats):
+        env._reset_env(r % env.n)
+    return 1e3 * (time.perf_counter() - t0) / repeats
+
+
+def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, progress=None, **task_kwargs) -> dict:
+    """{"task", "n", "env_steps_per_s", "raw_control_steps_per_s", "ratio", "reset_ms", ...}; steps are per env."""
+    env = BatchEnv(task, n, seed=seed, **task_kwargs)
+    env.reset()
+    models = [copy.copy(m) for m in env.models]
+    datas = [copy.copy(d) for d in env.datas]
+    actions = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(512, n, NUM_ACTIONS))
+    raw_steps = env_steps = episodes = 0
+    raw_time = env_time = 0.0
+    k_raw = k_env = 0
+    _env_block(env, actions, 0, 0.2)  # warm-up (reference caches, allocator)
+    while raw_time + env_time < seconds:
+        block = min(BLOCK_S, max(0.05, (seconds - raw_time - env_time) / 2))
+        t0 = time.perf_counter()
+        s, k_raw = _raw_block(models, datas, actions, k_raw, block)
+        raw_time += time.perf_counter() - t0
+        raw_steps += s
+        t0 = time.perf_counter()
+        s, e, k_env = _env_block(env, actions, k_env, block)
+        env_time += time.perf_counter() - t0
+        env_steps += s
+        episodes += e
+        if progress is not None:
+            progress(raw_time + env_time)
+    env_rate = env_steps * n / env_time
+    raw_rate = raw_steps * n / raw_time
+    return {
+        "task": env.name, "n": n, "env_steps_per_s": round(env_rate, 1), "raw_control_steps_per_s": round(raw_rate, 1),
+        "ratio": round(env_rate / raw_rate, 3), "reset_ms": round(reset_ms(env), 4), "episodes": episodes,
+        "seconds": round(raw_time + env_time, 2),
+    }

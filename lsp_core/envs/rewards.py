@@ -1,0 +1,56 @@
+"""The CoMic tracking reward (Hasenclever et al. 2020; paper Sec. 2.3 and App. C), batched.
+
+r = 0.5 * (1 - e / 0.3)
+  + 0.5 * (0.1 exp(-10 |d_com|^2) + 1.0 exp(-0.1 |d_qvel|^2) + 0.15 exp(-40 |d_app|^2) + 0.65 exp(-2 sum bq^2))
+
+with e = 0.5 mean|d_body_positions| + 0.5 mean|d_joints| (the termination error) and bq the
+bounded per-body quaternion distance. A perfect match scores 0.5 + 0.5 * 1.9 = 1.45. The
+returned terms carry the 0.5 factor so that they sum to the reward, as in dm_control's
+``comic`` reward (dm_control/locomotion/tasks/reference_pose/rewards.py), against which
+``tests/test_envs_tracking.py`` checks them.
+
+Shapes: n batch, B bodies (31), J joints (56), A appendages (5).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+REWARD_TERMS = ("appendages", "body_quaternions", "center_of_mass", "joints_velocity", "termination")
+PERFECT_REWARD = 1.45
+
+
+def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Angle-like quaternion distance in [0, pi/2]: 0.5 arccos(2 <q1, q2>^2 - 1). [..., 4] -> [...]."""
+    source = source / np.linalg.norm(source, axis=-1, keepdims=True)
+    target = target / np.linalg.norm(target, axis=-1, keepdims=True)
+    dot = np.einsum("...i,...i", source, target)
+    return 0.5 * np.arccos(np.clip(2.0 * dot * dot - 1.0, -1.0, 1.0))
+
+
+def termination_error(body_pos: np.ndarray, ref_body_pos: np.ndarray, joints: np.ndarray,
+                      ref_joints: np.ndarray) -> np.ndarray:
+    """e = 0.5 mean|d body positions| + 0.5 mean|d joints|. [n,B,3], [n,B,3], [n,J], [n,J] -> [n]."""
+    error_bodies = np.abs(ref_body_pos - body_pos).reshape(len(body_pos), -1).mean(axis=1)
+    error_joints = np.abs(ref_joints - joints).mean(axis=1)
+    return 0.5 * error_bodies + 0.5 * error_joints
+
+
+def comic_terms(walker: dict, reference: dict, error: np.ndarray, threshold: float) -> dict[str, np.ndarray]:
+    """Per-term CoMic reward (each already scaled by 0.5) for a batch; their sum is the reward.
+
+    walker / reference: ``center_of_mass`` [n,3], ``joints_velocity`` [n,J], ``appendages`` [n,A,3],
+    ``body_quaternions`` [n,B,4]; error [n] from :func:`termination_error`.
+    """
+    n = len(error)
+    d_com = np.sum((walker["center_of_mass"] - reference["center_of_mass"]) ** 2, axis=-1)
+    d_qvel = np.sum((walker["joints_velocity"] - reference["joints_velocity"]) ** 2, axis=-1)
+    d_app = np.sum(((walker["appendages"] - reference["appendages"]) ** 2).reshape(n, -1), axis=-1)
+    bq = bounded_quat_dist(walker["body_quaternions"], reference["body_quaternions"])
+    d_quat = np.sum(bq ** 2, axis=-1)
+    return {
+        "appendages": 0.5 * 0.15 * np.exp(-40.0 * d_app),
+        "body_quaternions": 0.5 * 0.65 * np.exp(-2.0 * d_quat),
+        "center_of_mass": 0.5 * 0.1 * np.exp(-10.0 * d_com),
+        "joints_velocity": 0.5 * 1.0 * np.exp(-0.1 * d_qvel),
+        "termination": 0.5 * (1.0 - error / threshold),
+    }

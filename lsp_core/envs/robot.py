@@ -1,0 +1,190 @@
+"""The V2020 humanoid on raw MuJoCo: index arrays, batched proprioception, upright pose.
+
+Proprioception follows dm_control's CMU humanoid observables as used by CoMic (Hasenclever
+et al. 2020) and the paper (Sec. 2.3, App. A): every entry is computed with vectorised numpy
+from the ``mjData`` arrays of n environments gathered into batch buffers, never through
+dm_control's per-step observable graph. ``PROPRIO_LAYOUT`` is the documented order
+(docs/envs.md); ``tests/test_envs_obs.py`` checks each block against dm_control's own
+observables for the same state.
+
+Action order: actuators are sorted by name (``headrx, headry, headrz, lclaviclery, ...``),
+which differs from the joint (qpos) order; ``RobotIndex.actuator_names`` lists it and
+``joints_pos`` / ``joints_vel`` / ``actuator_activation`` use the same actuator order.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from lsp_core import humanoid
+
+PREFIX = humanoid.WALKER_PREFIX
+TOUCH_THRESHOLD = 1e-3  # dm_control legacy_base: touch sensors are thresholded to {0, 1}
+APPENDAGES = ("rradius", "lradius", "rfoot", "lfoot", "head")  # end effectors + head (dm_control order)
+UPRIGHT_POS = (0.0, 0.0, 1.143)  # dm_control cmu_humanoid _UPRIGHT_POS_V2020
+UPRIGHT_QUAT = np.array([0.859, 1.0, 1.0, 0.859]) / np.linalg.norm([0.859, 1.0, 1.0, 0.859])
+# The walker faces along its root body's local +z axis (nose direction): heading = atan2 of it.
+FORWARD_AXIS = 2
+
+# (name, size) in the order they are concatenated into obs["proprio"].
+PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("joints_pos", 56),
+    ("joints_vel", 56),
+    ("actuator_activation", 56),
+    ("body_height", 1),
+    ("end_effectors_pos", 12),
+    ("appendages_pos", 15),
+    ("world_zaxis", 3),
+    ("sensors_velocimeter", 3),
+    ("sensors_gyro", 3),
+    ("sensors_accelerometer", 3),
+    ("sensors_touch", 10),
+)
+PROPRIO_SIZE = sum(size for _, size in PROPRIO_LAYOUT)
+
+
+def layout_slices(layout) -> dict[str, slice]:
+    """{name: slice} for a ((name, size), ...) layout."""
+    out, start = {}, 0
+    for name, size in layout:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+def upright_qpos(x: float = 0.0, y: float = 0.0, heading: float = 0.0) -> np.ndarray:
+    """Standing pose (zero hinges) at (x, y) facing ``heading`` rad from +X. [63] float64."""
+    qpos = np.zeros(humanoid.NQ)
+    qpos[:3] = (x, y, UPRIGHT_POS[2])
+    yaw = np.array([np.cos(heading / 2), 0.0, 0.0, np.sin(heading / 2)])
+    mujoco.mju_mulQuat(qpos[3:7], yaw, UPRIGHT_QUAT)
+    return qpos
+
+
+def _sensor_slice(model, name: str) -> slice:
+    s = model.sensor(PREFIX + name)
+    return slice(int(s.adr[0]), int(s.adr[0] + s.dim[0]))
+
+
+@dataclasses.dataclass
+class RobotIndex:
+    """Index arrays into a compiled model holding the walker (any arena)."""
+
+    model: mujoco.MjModel
+
+    def __post_init__(self) -> None:
+        m = self.model
+        body = lambda name: m.body(PREFIX + name).id  # noqa: E731
+        self.root = body("root")
+        self.head = body("head")
+        self.appendages = np.array([body(n) for n in APPENDAGES])
+        self.tracking_bodies = np.array([body(n) for n in humanoid.walker_body_names()[1:]])  # dm_control: all but root
+        self.hinges = np.array([m.joint(PREFIX + n).id for n in humanoid.hinge_names()])
+        self.hinge_qpos = m.jnt_qposadr[self.hinges]
+        self.hinge_dof = m.jnt_dofadr[self.hinges]
+        act_joints = m.actuator_trnid[:, 0]
+        self.actuator_names = tuple(m.actuator(a).name.removeprefix(PREFIX) for a in range(m.nu))
+        self.act_qpos = m.jnt_qposadr[act_joints]
+        self.act_dof = m.jnt_dofadr[act_joints]
+        rng = m.jnt_range[act_joints]
+        self.act_offset, self.act_scale = rng[:, 1] + rng[:, 0], rng[:, 1] - rng[:, 0]
+        self.hinge_range = m.jnt_range[self.hinges]
+        free = int(np.flatnonzero(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE)[0])  # on the attachment frame body
+        self.root_qpos, self.root_dof = int(m.jnt_qposadr[free]), int(m.jnt_dofadr[free])
+        self.velocimeter = _sensor_slice(m, "sensor_root_veloc")
+        self.gyro = _sensor_slice(m, "sensor_root_gyro")
+        self.accelerometer = _sensor_slice(m, "sensor_root_accel")
+        touch = [s for s in range(m.nsensor) if m.sensor_type[s] == mujoco.mjtSensor.mjSENS_TOUCH
+                 and m.sensor(s).name.startswith(PREFIX)]
+        self.touch = np.array([int(m.sensor_adr[s]) for s in touch])
+        ee = [m.sensor(PREFIX + f"{n}_end_effector") for n in APPENDAGES[:4]]
+        self.end_effectors = np.concatenate([np.arange(s.adr[0], s.adr[0] + 3) for s in ee])
+        self.walker_geoms = np.array([g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith(PREFIX)])
+        assert self.touch.size == 10 and self.end_effectors.size == 12
+
+    def walker_qpos_slice(self) -> slice:
+        return slice(self.root_qpos, self.root_qpos + humanoid.NQ)
+
+    def walker_qvel_slice(self) -> slice:
+        return slice(self.root_dof, self.root_dof + humanoid.NQ - 1)
+
+    def pose_to_activation(self, walker_qpos: np.ndarray) -> np.ndarray:
+        """Actuator activations (ctrl units, [-1, 1]) whose targets are the pose. [..., 63] -> [..., 56]."""
+        q = walker_qpos[..., 7:][..., self.act_qpos - self.root_qpos - 7]
+        return np.clip((2 * q - self.act_offset) / self.act_scale, -1.0, 1.0)
+
+
+class StateBuffers:
+    """Per-batch copies of the mjData arrays the observations need. Shapes [n, ...] float64."""
+
+    def __init__(self, model: mujoco.MjModel, n: int, extra_geoms: np.ndarray | None = None) -> None:
+        self.qpos = np.zeros((n, model.nq))
+        self.qvel = np.zeros((n, model.nv))
+        self.act = np.zeros((n, model.na))
+        self.sensordata = np.zeros((n, model.nsensordata))
+        self.xpos = np.zeros((n, model.nbody, 3))
+        self.xmat = np.zeros((n, model.nbody, 9))
+        self.xquat = np.zeros((n, model.nbody, 4))
+        self.subtree_com = np.zeros((n, model.nbody, 3))
+        self.extra_geoms = np.zeros(0, int) if extra_geoms is None else np.asarray(extra_geoms, int)
+        self.geom_xpos = np.zeros((n, self.extra_geoms.size, 3))
+
+    def gather(self, i: int, data: mujoco.MjData, kinematics: bool) -> None:
+        """Copy env i's arrays; ``kinematics`` adds xquat and subtree_com (tracking reward)."""
+        self.qpos[i] = data.qpos
+        self.qvel[i] = data.qvel
+        self.act[i] = data.act
+        self.sensordata[i] = data.sensordata
+        self.xpos[i] = data.xpos
+        self.xmat[i] = data.xmat
+        if kinematics:
+            self.xquat[i] = data.xquat
+            self.subtree_com[i] = data.subtree_com
+        if self.extra_geoms.size:
+            self.geom_xpos[i] = data.geom_xpos[self.extra_geoms]
+
+
+def root_frame(buf: StateBuffers, idx: RobotIndex, rows=slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Root position [n,3] and rotation matrix [n,3,3] (columns: body axes in world)."""
+    return buf.xpos[rows, idx.root], buf.xmat[rows, idx.root].reshape(-1, 3, 3)
+
+
+def heading(xmat_root: np.ndarray) -> np.ndarray:
+    """Yaw (rad from +X) of the walker's forward axis. xmat_root [n,3,3] -> [n]."""
+    return np.arctan2(xmat_root[:, 1, FORWARD_AXIS], xmat_root[:, 0, FORWARD_AXIS])
+
+
+def to_heading_frame(vec_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Rotate world X/Y vectors into the heading frame (x forward, y left). [n,...,2], [n] -> same."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    shape = (-1,) + (1,) * (vec_xy.ndim - 2)
+    c, s = c.reshape(shape), s.reshape(shape)
+    x, y = vec_xy[..., 0], vec_xy[..., 1]
+    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+
+
+def appendages_egocentric(xpos: np.ndarray, xmat_root: np.ndarray, idx: RobotIndex) -> np.ndarray:
+    """Appendage positions relative to the root in the root frame (dm_control appendages_pos). [n,5,3]."""
+    rel = xpos[:, idx.appendages] - xpos[:, idx.root][:, None]
+    return np.einsum("nkj,nji->nki", rel, xmat_root)
+
+
+def proprioception(buf: StateBuffers, idx: RobotIndex, out: np.ndarray, rows=slice(None)) -> np.ndarray:
+    """Fill ``out`` [n, PROPRIO_SIZE] (float32) in ``PROPRIO_LAYOUT`` order from the buffers."""
+    qpos, qvel, sd = buf.qpos[rows], buf.qvel[rows], buf.sensordata[rows]
+    xpos = buf.xpos[rows]
+    xmat_root = buf.xmat[rows, idx.root].reshape(-1, 3, 3)
+    out[:, 0:56] = qpos[:, idx.act_qpos]
+    out[:, 56:112] = qvel[:, idx.act_dof]
+    out[:, 112:168] = buf.act[rows]
+    out[:, 168] = xpos[:, idx.root, 2]
+    out[:, 169:181] = sd[:, idx.end_effectors]
+    out[:, 181:196] = appendages_egocentric(xpos, xmat_root, idx).reshape(-1, 15)
+    out[:, 196:199] = xmat_root.reshape(-1, 9)[:, 6:9]
+    out[:, 199:202] = sd[:, idx.velocimeter]
+    out[:, 202:205] = sd[:, idx.gyro]
+    out[:, 205:208] = sd[:, idx.accelerometer]
+    out[:, 208:218] = sd[:, idx.touch] > TOUCH_THRESHOLD
+    return out
