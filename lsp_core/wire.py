@@ -8,10 +8,11 @@ shapes, and raises :class:`WireError` naming the offending field.
 
 Kinds:
 - ``unroll``: one actor's unroll of T steps for B envs (V-MPO, paper App. C.3), carrying the
-  policy version that produced it. Arrays: ``obs_policy`` [T+1, B, Dp], ``obs_value``
-  [T+1, B, Dv], ``actions`` [T, B, A], ``rewards`` [T, B, K] (one column per reward term),
-  ``terminated`` / ``truncated`` [T, B] bool; ``reward_names`` (K strings); ``episodes``
-  (finished-episode stats: lengths and returns).
+  policy version that produced it. Arrays: ``obs_policy`` [T+1, B, Dp], ``obs_value_extra``
+  [T+1, B, De] (inputs only the value sees; its input is [obs_policy, obs_value_extra]),
+  ``actions`` [T, B, A], ``rewards`` [T, B, K] (one column per reward term),
+  ``terminated`` / ``truncated`` [T, B] bool; ``reward_names`` (K strings);
+  ``episode_lengths`` / ``episode_returns`` (episodes that finished during the unroll).
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
   of ints/floats/strings that rebuilds the network).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
@@ -86,7 +87,7 @@ _F32 = Array(("float32",), 3)
 _BOOL2 = Array(("bool",), 2)
 FIELDS: dict[str, dict[str, Any]] = {
     "unroll": {"actor_id": _scalar(int), "policy_version": _scalar(int), "seq": _scalar(int),
-               "obs_policy": _F32, "obs_value": _F32, "actions": _F32, "rewards": _F32,
+               "obs_policy": _F32, "obs_value_extra": _F32, "actions": _F32, "rewards": _F32,
                "terminated": _BOOL2, "truncated": _BOOL2, "reward_names": _str_list,
                "episode_lengths": _int_list, "episode_returns": _float_list},
     "weights": {"policy": _scalar(str), "version": _scalar(int), "arch": _flat_map, "params": dict},
@@ -198,7 +199,7 @@ def _check_unroll_shapes(msg: dict) -> None:
     steps = steps_plus_one - 1
     if steps < 1 or batch < 1:
         raise WireError("obs_policy", f"shape {msg['obs_policy'].shape} holds no steps or no envs")
-    expect = {"obs_value": (steps + 1, batch), "actions": (steps, batch), "rewards": (steps, batch),
+    expect = {"obs_value_extra": (steps + 1, batch), "actions": (steps, batch), "rewards": (steps, batch),
               "terminated": (steps, batch), "truncated": (steps, batch)}
     for name, lead in expect.items():
         if msg[name].shape[:2] != lead:
@@ -207,6 +208,6 @@ def _check_unroll_shapes(msg: dict) -> None:
         raise WireError("reward_names", f"{len(msg['reward_names'])} names for {msg['rewards'].shape[2]} reward columns")
     if len(msg["episode_lengths"]) != len(msg["episode_returns"]):
         raise WireError("episode_returns", "not as many entries as episode_lengths")
-    for name in ("obs_policy", "obs_value", "actions", "rewards"):
+    for name in ("obs_policy", "obs_value_extra", "actions", "rewards"):
         if not np.isfinite(msg[name]).all():
             raise WireError(name, "holds NaN or inf")

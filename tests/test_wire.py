@@ -11,7 +11,7 @@ def _unroll_fields(steps=4, batch=3, dp=5, dv=7, act=2, terms=2):
     rng = np.random.default_rng(0)
     return dict(actor_id=1, policy_version=9, seq=2,
                 obs_policy=rng.standard_normal((steps + 1, batch, dp), dtype=np.float32),
-                obs_value=rng.standard_normal((steps + 1, batch, dv), dtype=np.float32),
+                obs_value_extra=rng.standard_normal((steps + 1, batch, dv), dtype=np.float32),
                 actions=rng.standard_normal((steps, batch, act), dtype=np.float32),
                 rewards=rng.random((steps, batch, terms), dtype=np.float32),
                 terminated=np.zeros((steps, batch), bool), truncated=np.eye(steps, batch, dtype=bool),

@@ -81,10 +81,13 @@ class Unroll:
 
     @classmethod
     def from_arrays(cls, parts: list[dict], device: str | torch.device = "cpu") -> "Unroll":
-        """Concatenate decoded ``unroll`` messages (numpy arrays) along B."""
-        names = ("obs_policy", "obs_value", "actions", "rewards", "terminated", "truncated")
-        tensors = {n: torch.from_numpy(np.concatenate([p[n] for p in parts], axis=1)).to(device) for n in names}
-        return cls(**tensors)
+        """Concatenate decoded ``unroll`` messages (numpy arrays) along B; the value input is
+        [obs_policy, obs_value_extra] along D."""
+        def cat(name: str) -> torch.Tensor:
+            return torch.from_numpy(np.concatenate([p[name] for p in parts], axis=1)).to(device)
+        obs_policy = cat("obs_policy")
+        return cls(obs_policy=obs_policy, obs_value=torch.cat([obs_policy, cat("obs_value_extra")], dim=-1),
+                   actions=cat("actions"), rewards=cat("rewards"), terminated=cat("terminated"), truncated=cat("truncated"))
 
     @property
     def batch_size(self) -> int:

@@ -1,0 +1,330 @@
+"""Bus plumbing shared by every service (DESIGN.md "services", key space table).
+
+- :class:`BusConfig` / :func:`add_bus_flags`: a Zenoh session from ``--mode --connect --listen
+  --run``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
+  multicast scouting is off unless ``--scouting`` is given.
+- :class:`Bus`: opens the session (retrying while the router is not up yet), declares the
+  service's liveliness token ``alive/<role>/<id>``, publishes ``metrics/<role>/<id>``, and
+  undeclares and closes on exit. Zenoh clients reconnect by themselves when the router restarts.
+- :class:`StopOnSignal`: SIGTERM/SIGINT only set an Event that the service loop checks.
+- Zenoh adapters of the actor/learner interfaces: :class:`ZenohWeightsSource`,
+  :class:`ZenohTrajectorySink`, :class:`WeightsServer`, :class:`TrajectoryInbox`.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+from lsp_core import wire
+
+log = logging.getLogger("lsp.bus")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class BusConfig:
+    mode: str = "client"                       # actors are clients behind a router (DESIGN.md)
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    listen: list[str] = field(default_factory=list)
+    run: str = "default"                       # Zenoh namespace
+    scouting: bool = False                     # multicast scouting
+    config_file: str | None = None             # a Zenoh json5 file applied first (TLS, auth)
+    open_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ValueError(f"BusConfig.mode must be client, peer or router, got {self.mode!r}")
+        if not self.run or any(c in self.run for c in "/*$?# "):
+            raise ValueError(f"BusConfig.run {self.run!r} must be a non-empty name without / * $ ? # or spaces")
+
+
+def add_bus_flags(parser, mode: str = "client") -> None:
+    group = parser.add_argument_group("bus")
+    group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help=f"Zenoh mode (default {mode})")
+    group.add_argument("--connect", action="append", default=None, help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})")
+    group.add_argument("--listen", action="append", default=None, help="endpoint to listen on (repeatable)")
+    group.add_argument("--run", default="default", help="run name, used as the Zenoh namespace")
+    group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
+    group.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file applied before the flags")
+
+
+def bus_config_from_args(args) -> BusConfig:
+    connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ENDPOINT])
+    return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.run,
+                     scouting=args.scouting, config_file=args.zenoh_config)
+
+
+def bus_flags_to_argv(cfg: BusConfig) -> list[str]:
+    """The command-line flags that reproduce ``cfg`` (the launcher passes them to children)."""
+    argv = ["--mode", cfg.mode, "--run", cfg.run]
+    for ep in cfg.connect:
+        argv += ["--connect", ep]
+    for ep in cfg.listen:
+        argv += ["--listen", ep]
+    if cfg.scouting:
+        argv.append("--scouting")
+    if cfg.config_file:
+        argv += ["--zenoh-config", cfg.config_file]
+    return argv
+
+
+def make_zenoh_config(cfg: BusConfig, namespace: bool = True):
+    import zenoh
+
+    zc = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    zc.insert_json5("mode", json.dumps(cfg.mode))
+    zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.scouting))
+    if cfg.connect:
+        zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if namespace and cfg.mode != "router":
+        zc.insert_json5("namespace", json.dumps(cfg.run))
+    return zc
+
+
+class StopOnSignal:
+    """``with StopOnSignal() as stop:`` -- SIGINT/SIGTERM set ``stop`` (an Event); handlers restored on exit."""
+
+    def __init__(self, *signals: int) -> None:
+        self.signals = signals or (signal.SIGINT, signal.SIGTERM)
+        self.event = threading.Event()
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> threading.Event:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.signals:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self.event
+
+    def _handle(self, signum, frame) -> None:
+        log.info("received %s: finishing the current step", signal.Signals(signum).name)
+        self.event.set()
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+class Bus:
+    """One Zenoh session for one service: liveliness, metrics, clean close. Use as a context manager."""
+
+    def __init__(self, cfg: BusConfig, role: str, ident: str, stop: threading.Event | None = None) -> None:
+        self.cfg, self.role, self.ident = cfg, role, str(ident)
+        self.stop = stop or threading.Event()
+        self.session = None
+        self._declared: list = []
+        self._metrics_pub = None
+
+    def __enter__(self) -> "Bus":
+        self.session = self._open()
+        if self.session is None:
+            raise ConnectionError(f"could not open a Zenoh session to {self.cfg.connect} within {self.cfg.open_timeout_s}s")
+        token = self.session.liveliness().declare_token(f"alive/{self.role}/{self.ident}")
+        self._declared.append(token)
+        self._metrics_pub = self.declare(self.session.declare_publisher(f"metrics/{self.role}/{self.ident}"))
+        return self
+
+    def _open(self):
+        import zenoh
+
+        deadline = time.monotonic() + self.cfg.open_timeout_s
+        delay = 0.1
+        while not self.stop.is_set():
+            try:
+                return zenoh.open(make_zenoh_config(self.cfg))
+            except zenoh.ZError as exc:
+                if time.monotonic() > deadline:
+                    return None
+                log.warning("%s %s: no router at %s yet (%s); retrying in %.1fs", self.role, self.ident,
+                            self.cfg.connect, str(exc).split(" at ")[0], delay)
+                self.stop.wait(delay)
+                delay = min(2.0, delay * 2)
+        return None
+
+    def declare(self, entity):
+        """Remember a publisher/subscriber/queryable so that :meth:`close` undeclares it; returns it."""
+        self._declared.append(entity)
+        return entity
+
+    def publish_metrics(self, values: dict) -> None:
+        flat = {k: v for k, v in values.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
+        self._metrics_pub.put(wire.encode("metrics", role=self.role, id=self.ident, values=flat))
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # undeclaring on a half-closed session must not stop the rest
+                log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class _RateLimitedLog:
+    """Logs at most one line per key every ``every_s`` seconds (bad peers can be chatty)."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self.every_s, self._last = every_s, {}
+
+    def warning(self, key: str, msg: str, *args) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) >= self.every_s:
+            self._last[key] = now
+            log.warning(msg, *args)
+
+
+class AliveSet:
+    """The set of live liveliness tokens under ``pattern`` (e.g. ``alive/learner/*``), kept current."""
+
+    def __init__(self, bus: Bus, pattern: str) -> None:
+        import zenoh
+
+        self.alive: set[str] = set()
+        self._kind_put = zenoh.SampleKind.PUT
+
+        def on_change(sample) -> None:
+            key = str(sample.key_expr)
+            if sample.kind == self._kind_put:
+                self.alive.add(key)
+            else:
+                self.alive.discard(key)
+        bus.declare(bus.session.liveliness().declare_subscriber(pattern, on_change, history=True))
+
+
+class ZenohWeightsSource:
+    """WeightsSource on the bus: a subscriber on ``weights/<policy>`` plus a query to the learner's
+    queryable for late joiners. ``latest()`` never blocks; ``fetch(timeout_s)`` asks the queryable."""
+
+    def __init__(self, bus: Bus, policy: str = "lowlevel") -> None:
+        self.bus, self.key = bus, f"weights/{policy}"
+        self._lock = threading.Lock()
+        self._latest: dict | None = None
+        self.refused = 0
+        self._log = _RateLimitedLog()
+        bus.declare(bus.session.declare_subscriber(self.key, lambda sample: self._offer(sample.payload.to_bytes(), "put")))
+
+    def _offer(self, data: bytes, origin: str) -> None:
+        try:
+            msg = wire.decode(data, expect="weights")
+        except wire.WireError as exc:
+            self.refused += 1
+            self._log.warning(origin, "refused weights from %s (%s): %s", self.key, origin, exc)
+            return
+        with self._lock:
+            if self._latest is None or msg["version"] > self._latest["version"]:
+                self._latest = msg
+
+    def fetch(self, timeout_s: float = 2.0) -> bool:
+        """Query the learner for its current weights; True when a valid reply arrived."""
+        got = False
+        for reply in self.bus.session.get(self.key, timeout=timeout_s):
+            if reply.ok is not None:
+                self._offer(reply.ok.payload.to_bytes(), "query")
+                got = True
+        return got
+
+    def latest(self) -> dict | None:
+        with self._lock:
+            return self._latest
+
+
+class ZenohTrajectorySink:
+    """TrajectorySink on the bus: ``put(fields)`` encodes an unroll and publishes it on ``traj/<actor>``."""
+
+    def __init__(self, bus: Bus, actor_id: int) -> None:
+        import zenoh
+
+        block = zenoh.CongestionControl.BLOCK            # back-pressure instead of silently dropping unrolls
+        self.pub = bus.declare(bus.session.declare_publisher(f"traj/{actor_id}", congestion_control=block))
+        self.bytes_sent = 0
+        self.messages_sent = 0
+        self.learners = AliveSet(bus, "alive/learner/*")
+
+    def ready(self) -> bool:
+        """True while a learner's liveliness token is visible (actors wait while the learner is down)."""
+        return bool(self.learners.alive)
+
+    def put(self, unroll: dict) -> None:
+        data = wire.encode("unroll", **unroll)
+        self.pub.put(data)
+        self.bytes_sent += len(data)
+        self.messages_sent += 1
+
+
+class WeightsServer:
+    """Learner side of ``weights/<policy>``: publishes new versions and answers queries with the latest."""
+
+    def __init__(self, bus: Bus, policy: str = "lowlevel") -> None:
+        self.key = f"weights/{policy}"
+        self._latest: bytes | None = None
+        self.version = -1
+        self.pub = bus.declare(bus.session.declare_publisher(self.key))
+        bus.declare(bus.session.declare_queryable(self.key, self._answer))
+
+    def _answer(self, query) -> None:
+        data = self._latest
+        if data is not None:
+            query.reply(self.key, data)
+
+    def publish(self, version: int, arch: dict, params: dict) -> int:
+        """Encode and broadcast; returns the message size in bytes."""
+        data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params)
+        self._latest, self.version = data, int(version)
+        self.pub.put(data)
+        return len(data)
+
+
+class TrajectoryInbox:
+    """Learner side of ``traj/*``: validates every message in the Zenoh callback and queues good ones.
+
+    Malformed, oversized or wrong-schema messages are dropped, counted and logged (rate-limited);
+    when the queue is full the oldest unroll is dropped and counted.
+    """
+
+    def __init__(self, bus: Bus, capacity: int = 1024) -> None:
+        self.queue: collections.deque = collections.deque(maxlen=capacity)
+        self.cond = threading.Condition()
+        self.counts = collections.Counter()
+        self._log = _RateLimitedLog()
+        bus.declare(bus.session.declare_subscriber("traj/*", self._on_sample))
+
+    def _on_sample(self, sample) -> None:
+        data = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        try:
+            msg = wire.decode(data, expect="unroll")
+        except wire.WireError as exc:
+            self.counts["dropped_bad"] += 1
+            if exc.field == "schema":
+                self.counts["refused_schema"] += 1
+                self._log.warning(key, "refused unroll on %s: peer speaks another schema (%s)", key, exc)
+            else:
+                self._log.warning(key, "dropped malformed unroll on %s: %s", key, exc)
+            return
+        with self.cond:
+            if len(self.queue) == self.queue.maxlen:
+                self.counts["dropped_overflow"] += 1
+            self.queue.append(msg)
+            self.counts["received"] += 1
+            self.counts["bytes"] += len(data)
+            self.cond.notify_all()
+
+    def pop_all(self, timeout_s: float) -> list[dict]:
+        """Every queued unroll (waiting up to ``timeout_s`` for the first)."""
+        with self.cond:
+            if not self.queue:
+                self.cond.wait(timeout_s)
+            items = list(self.queue)
+            self.queue.clear()
+        return items
