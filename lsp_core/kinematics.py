@@ -136,7 +136,8 @@ class HumanoidKinematics(torch.nn.Module):
             if i in hinged_slot:
                 rot = frame_rot @ local_rots[..., hinged_slot[i], :, :]
                 # rotate about the joint anchor: x = anchor_world - R * anchor_local
-                pos = frame_pos + (frame_rot @ anchor[i].unsqueeze(-1)).squeeze(-1) - (rot @ anchor[i].unsqueeze(-1)).squeeze(-1)
+                local_anchor = anchor[i].unsqueeze(-1)
+                pos = frame_pos + (frame_rot @ local_anchor).squeeze(-1) - (rot @ local_anchor).squeeze(-1)
             else:
                 rot, pos = frame_rot, frame_pos
             positions.append(pos)

@@ -49,7 +49,8 @@ class ClipStore:
         self.path = Path(path)
         index_path = self.path / "index.json"
         if not index_path.exists():
-            raise StoreError(f"{self.path} is not a clip store (no index.json); create one with `lsp data import SRC --out DIR`")
+            raise StoreError(f"{self.path} is not a clip store (no index.json); "
+                             "create one with `lsp data import SRC --out DIR`")
         index = read_json(index_path)
         if index.get("version") != STORE_VERSION:
             raise StoreError(f"{index_path}: store version {index.get('version')!r}, expected {STORE_VERSION}")
