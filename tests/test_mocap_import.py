@@ -138,3 +138,18 @@ def test_data_stats_over_the_shared_mocap(amc_dir, tmp_path, capsys):
     assert lsp(["data", "show", "16_19", "--data", str(store), "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000
     shutil.rmtree(store)
+
+
+def test_discover_classifies_every_shared_format(mocap_dir):
+    from lsp_core.mocap.importer import discover
+
+    clips, problems = discover([mocap_dir])
+    kinds = {}
+    for clip in clips:
+        kinds[clip.kind] = kinds.get(clip.kind, 0) + 1
+    assert not problems
+    assert kinds == {"amc": 201, "expmap": 76, "deepmimic": 9}
+    deepmimic = next(c for c in clips if c.kind == "deepmimic")
+    assert deepmimic.entry()["provenance"] == "deepmimic"
+    dup = next(c for c in clips if c.kind == "expmap" and "train/walking/walking_1" in str(c.path))
+    assert dup.entry()["duplicate_of"] == "02_01"

@@ -103,7 +103,7 @@ def discover(sources: Iterable[str | Path]) -> tuple[list[RawClip], list[tuple[s
             if kind:
                 found.append(RawClip(f, kind))
             elif src == f:
-                problems.append((str(f), "unknown clip format (expected .amc, exp-map .txt or DeepMimic .json)"))
+                problems.append((str(f), "unknown clip format (expected .amc, exp-map .txt or DeepMimic JSON)"))
     return found, problems
 
 
@@ -113,10 +113,10 @@ def _kind_of(path: Path) -> str | None:
     suffix = path.suffix.lower()
     if suffix == ".amc":
         return "amc"
+    if suffix in (".json", ".txt") and ("deepmimic" in str(path).lower() or path.stem.startswith("humanoid3d")):
+        return "deepmimic"  # DeepMimic motion files are JSON, often named .txt
     if suffix == ".txt" and ("expmap" in str(path).lower() or _looks_like_expmap(path)):
         return "expmap"
-    if suffix == ".json" and ("deepmimic" in str(path).lower() or path.stem.startswith("humanoid3d")):
-        return "deepmimic"
     return None
 
 
