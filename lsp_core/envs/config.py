@@ -35,7 +35,7 @@ class TrackingConfig(TaskConfig):
 
     store: str = ""  # clip store directory (lsp data import)
     split: str = "train"  # "train", "valid" or "all"
-    latent_offset: int = 4  # k: the policy sees z_{t+k}, k the VAE window's half width (Sec. 2.3)
+    latent_offset: int = 6  # k: the policy sees z_{t+k}, k = VAE window half width (Sec. 2.3; VAEConfig.encoder_half_width)
     use_latents: bool = True  # False: "latent" is all zeros (no `lsp encode` output needed)
     termination_error_threshold: float = 0.3  # CoMic early termination
     min_steps: int = 10  # latest start frame is T - 1 - min_steps (dm_control default)

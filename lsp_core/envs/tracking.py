@@ -8,8 +8,9 @@ and the walker is scored against the reference frame at the new index with the C
 and is truncated at the clip's last frame.
 
 Observation keys besides ``proprio``:
-- ``latent`` [32]: the VAE latent mean z_{t+k} of the reference (k = ``latent_offset``, clamped
-  to the clip's last frame); zeros when ``use_latents`` is False;
+- ``latent`` [32]: the reference's latent z_{t+k} = tanh(mu_{t+k}) (the store keeps the pre-tanh
+  posterior mean, App. C.2; k = ``latent_offset``, clamped to the clip's last frame); zeros when
+  ``use_latents`` is False;
 - ``ref_offset_xy`` [2]: world X/Y of the current reference root minus the walker's root;
 - ``future_root`` [3 S]: world X/Y/Z of the reference root at t + s minus the walker's root, for
   each s in ``future_root_steps`` (clamped to the last frame); for the value function (App. C).
@@ -64,7 +65,7 @@ class Tracking(Task):
     def clip(self, clip_id: str) -> reference.ClipReference:
         """The reference of a clip (built once, cached)."""
         if clip_id not in self._cache:
-            mu = self.store.latents(clip_id)[0] if self.cfg.use_latents else None
+            mu = np.tanh(self.store.latents(clip_id)[0]) if self.cfg.use_latents else None
             self._cache[clip_id] = reference.build_reference(self.model, self.idx, clip_id, self.store.qpos(clip_id),
                                                              self.dt_s, mu)
         return self._cache[clip_id]
