@@ -1,0 +1,132 @@
+"""BatchEnv mechanics (issue 4): bad input, auto-reset, no recompilation, Gymnasium wrapper, CLI, rendering."""
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import lsp_core.envs  # noqa: F401  (registers the lsp/... ids)
+from lsp_core.envs import GYM_IDS, BatchEnv, make_config
+
+
+def test_wrong_action_shape_names_the_task_and_leaves_envs_usable():
+    env = BatchEnv("gototargets", 3, seed=0)
+    env.reset()
+    before = env.qpos
+    with pytest.raises(ValueError, match=r"gototargets: actions must have shape \(3, 56\)"):
+        env.step(np.zeros((3, 55)))
+    with pytest.raises(ValueError, match="gototargets"):
+        env.step(np.zeros(56))
+    np.testing.assert_array_equal(env.qpos, before)
+    env.step(np.zeros((3, 56)))
+    assert not np.array_equal(env.qpos, before)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_actions_name_the_env_index(bad):
+    env = BatchEnv("gaps", 3, seed=0)
+    env.reset()
+    actions = np.zeros((3, 56))
+    actions[2, 7] = bad
+    before = env.qpos
+    with pytest.raises(ValueError, match=r"gaps: env 2 action 7 \(lfemurrz\)"):
+        env.step(actions)
+    np.testing.assert_array_equal(env.qpos, before)
+    actions[2, 7] = 0.0
+    obs, *_ = env.step(actions)
+    assert all(np.isfinite(v).all() for v in obs.values())
+
+
+def test_bad_configs_are_rejected_with_the_field_name():
+    with pytest.raises(ValueError, match="unknown task 'walk'"):
+        BatchEnv("walk", 1)
+    with pytest.raises(ValueError, match="no field"):
+        BatchEnv("gaps", 1, gap_size=3)
+    with pytest.raises(ValueError, match="StairsConfig.num_stairs"):
+        make_config("stairs", num_stairs=3)
+    with pytest.raises(ValueError, match="TrackingConfig.store"):
+        make_config("tracking")
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        BatchEnv("gaps", 0)
+
+
+def test_time_limit_truncates_and_auto_resets_without_recompiling():
+    env = BatchEnv("gototargets", 2, seed=0, max_steps=3)
+    env.reset()
+    models = list(env.models)
+    actions = np.zeros((2, 56))
+    for _ in range(2):
+        _, _, terminated, truncated, info = env.step(actions)
+        assert not truncated.any() and "final_obs" not in info
+    obs, _, terminated, truncated, info = env.step(actions)
+    assert truncated.all() and not terminated.any()
+    assert info["episode_step"].tolist() == [3.0, 3.0] and env.episode_step.tolist() == [0, 0]
+    assert not np.allclose(info["final_obs"]["proprio"], obs["proprio"])  # the returned obs is the new episode's
+    np.testing.assert_allclose(env.root_pos[:, :2], 0.0, atol=1e-9)  # back at the start
+    assert all(a is b for a, b in zip(models, env.models))  # same compiled models, only arrays rewritten
+
+
+def test_physics_state_accessors_are_copies():
+    env = BatchEnv("stairs", 2, seed=0)
+    env.reset()
+    assert env.qpos.shape == (2, 63) and env.qvel.shape == (2, 62) and env.root_pos.shape == (2, 3)
+    np.testing.assert_allclose(env.heading, 0.0, atol=1e-9)
+    env.qpos[:] = 5.0
+    assert not np.allclose(env.qpos, 5.0)
+    with pytest.raises(ValueError, match=r"set_state\(1\) needs qpos \[63\]"):
+        env.set_state(1, np.zeros(10))
+
+
+def test_gym_ids_registered_and_env_passes_the_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    assert set(GYM_IDS) <= set(gym.registry)
+    env = gym.make("lsp/Gaps-v0", max_steps=5)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    first = obs["gaps"].copy()
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert isinstance(reward, float) and "platforms_reached" in info
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs["gaps"], first)
+
+
+def test_gym_episode_end_returns_the_last_observation():
+    env = gym.make("lsp/GoToSphere-v0", max_steps=2)
+    env.reset(seed=0)
+    env.step(np.zeros(56, np.float32))
+    obs, _, terminated, truncated, _ = env.step(np.zeros(56, np.float32))
+    assert truncated and not terminated
+    batch = env.unwrapped.batch_env
+    assert batch.episode_step[0] == 0  # the batch env has already started the next episode...
+    assert not np.allclose(obs["proprio"], batch.observe()["proprio"][0])  # ...but the caller sees the last one
+
+
+def test_bench_env_cli_prints_one_json_object(capsys):
+    from services.cli import main
+
+    assert main(["bench", "env", "--task", "gototargets", "--n", "2", "--seconds", "0.4", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(result) >= {"task", "n", "env_steps_per_s", "raw_control_steps_per_s", "ratio", "reset_ms"}
+    assert result["task"] == "gototargets" and result["n"] == 2
+    assert result["env_steps_per_s"] > 0 and result["raw_control_steps_per_s"] > 0 and result["reset_ms"] > 0
+
+
+def test_render_writes_a_png_strip_or_skips_without_gl(tmp_path, capsys):
+    from lsp_core.envs.render import gl_available
+    from services.cli import main
+
+    out = tmp_path / "strip.png"
+    assert main(["render", "--task", "butterflies", "--out", str(out), "--steps", "6", "--every", "2"]) == 0
+    ok, message = gl_available()
+    if not ok:
+        assert "skipped" in capsys.readouterr().out
+        pytest.skip(message)
+    import matplotlib.image
+
+    image = matplotlib.image.imread(out)
+    assert image.shape[0] == 240 and image.shape[1] == 320 * 4  # 4 frames: the start and steps 0, 2, 4
+    assert image[..., :3].std() > 0.01  # not a blank image
