@@ -34,6 +34,15 @@ class ChildSpec:
     env: dict = field(default_factory=dict)
 
 
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (tests and benchmarks on loopback)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def lsp_argv(*args: str) -> list[str]:
     """argv that runs ``lsp <args>`` with this interpreter."""
     return [sys.executable, "-m", "services.cli", *args]

@@ -151,6 +151,7 @@ class LearnerConfig:
 
 
 _CKPT = re.compile(r"^learner_(\d+)\.pt$")
+BASELINE_NAME = "learner_000000000.pt"
 
 
 class Checkpoints:
@@ -168,8 +169,8 @@ class Checkpoints:
 
         path = self.directory / f"learner_{version:09d}.pt"
         save_torch(path, state)
-        for old in self.paths()[self.keep:]:
-            old.unlink(missing_ok=True)
+        for old in [p for p in self.paths() if p.name != BASELINE_NAME][self.keep:]:
+            old.unlink(missing_ok=True)          # version 0 stays: the untrained baseline of learning checks
         return path
 
     def load_latest(self) -> tuple[dict, Path] | None:

@@ -244,7 +244,7 @@ class VMPOLearner:
     def state_dict(self) -> dict:
         """Everything needed to resume: networks, target, optimisers, duals, version, config."""
         config = {f.name: getattr(self.cfg, f.name) for f in fields(self.cfg)}
-        return {"algo": self.name, "version": self.version, "config": config,
+        return {"algo": self.name, "version": self.version, "config": config, "policy_arch": self.policy.arch(),
                 "policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
                 "target_policy": self.target_policy.state_dict(), "log_duals": self.log_duals.detach().clone(),
                 "optimizer": self.optimizer.state_dict(), "dual_optimizer": self.dual_optimizer.state_dict()}
