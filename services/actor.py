@@ -171,14 +171,18 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
     gen = torch.Generator().manual_seed(cfg.env_seed)
     obs = envs.reset()
     episodes = _Episodes(cfg.envs_per_actor)
-    policy, version, sent, env_steps, start = None, -1, 0, 0, time.monotonic()
+    policy, version, sent, env_steps, start, waiting = None, -1, 0, 0, time.monotonic(), False
     while not stop.is_set() and (cfg.max_unrolls is None or sent < cfg.max_unrolls):
         newest = weights.latest()
         if newest is not None and newest["version"] > version:
             policy, version = load_policy(newest), int(newest["version"])
         if policy is None or not sink.ready():
+            if policy is not None and not waiting:
+                log.info("actor %d: no learner alive; waiting (unrolls paused)", cfg.actor_id)
+            waiting = policy is not None
             stop.wait(0.05)
             continue
+        waiting = False
         unroll, obs = collect_unroll(cfg, envs, policy, obs, gen, episodes)
         sink.put({**unroll, "actor_id": cfg.actor_id, "policy_version": version, "seq": sent})
         sent += 1

@@ -308,9 +308,9 @@ class TrajectoryInbox:
             self.counts["dropped_bad"] += 1
             if exc.field == "schema":
                 self.counts["refused_schema"] += 1
-                self._log.warning(key, "refused unroll on %s: peer speaks another schema (%s)", key, exc)
+                self._log.warning(f"{key}:schema", "refused unroll on %s: peer speaks another schema (%s)", key, exc)
             else:
-                self._log.warning(key, "dropped malformed unroll on %s: %s", key, exc)
+                self._log.warning(f"{key}:{exc.field}", "dropped malformed unroll on %s: %s", key, exc)
             return
         with self.cond:
             if len(self.queue) == self.queue.maxlen:

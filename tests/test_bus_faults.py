@@ -1,0 +1,112 @@
+"""Faults with real processes on loopback: ``lsp up`` runs router, V-MPO learner and 2 actors;
+kill -9 an actor, feed bad messages, kill -9 the learner; everything recovers (issue 5, Faults)."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import psutil
+import pytest
+import torch
+import zenoh
+
+from lsp_core import wire
+from services.bus import Bus, BusConfig
+from services.launcher import StatusMonitor, free_port
+
+
+def _until(predicate, timeout_s):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    return None
+
+
+def _child(up: subprocess.Popen, pattern: str):
+    for proc in psutil.Process(up.pid).children():
+        try:
+            if re.search(pattern, " ".join(proc.cmdline())):
+                return proc
+        except psutil.NoSuchProcess:
+            continue
+    return None
+
+
+def _service(snap, role, ident="0"):
+    return next((s for s in snap["services"] if s["role"] == role and s["id"] == ident), {})
+
+
+@pytest.fixture
+def up(small_store, tmp_path):
+    port, run = free_port(), f"faults{os.getpid()}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    argv = [sys.executable, "-m", "services.cli", "up", "--run", run, "--listen", endpoint, "--actors", "2",
+            "--envs-per-actor", "2", "--preset", "tiny", "--data", str(small_store.path), "--latents", "no",
+            "--run-dir", str(tmp_path / "run"), "--learner-arg=--checkpoint-every-s", "--learner-arg=1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with Bus(BusConfig(connect=[endpoint], run=run, open_timeout_s=60), "status", "test") as bus:
+            yield proc, bus, StatusMonitor(bus), tmp_path / "run"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        for child in psutil.Process().children(recursive=True):   # nothing may outlive the test
+            child.kill()
+
+
+def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
+    proc, bus, monitor, run_dir = up
+    updates = lambda: _service(monitor.snapshot(), "learner").get("learner/updates", 0)  # noqa: E731
+    assert _until(lambda: updates() >= 3 and monitor.snapshot()["num_actors_alive"] == 2, 120), "pool never trained"
+
+    # kill -9 an actor: the learner keeps updating, the launcher restarts it with current weights
+    victim = _child(proc, r"actor --id 0\b")
+    version_at_kill = _service(monitor.snapshot(), "learner")["policy_version"]
+    victim.kill()
+    before = updates()
+    assert _until(lambda: updates() >= before + 2, 30), "learner stopped updating when an actor died"
+    assert _until(lambda: (c := _child(proc, r"actor --id 0\b")) is not None and c.pid != victim.pid, 30)
+    assert _until(lambda: _service(monitor.snapshot(), "actor").get("policy_version", -1) >= version_at_kill
+                  and _service(monitor.snapshot(), "actor").get("unrolls", 1 << 30) < 50, 60), "restarted actor not current"
+
+    # malformed, oversized and wrong-schema messages on traj/*: dropped, counted, learner stays up
+    good = msgpack.unpackb(wire.encode("metrics", role="x", id="y", values={}), raw=False)
+    block = zenoh.CongestionControl.BLOCK
+    for key, payload in (("traj/66", b"\xc1 not msgpack"), ("traj/66", b"\0" * (wire.MAX_BYTES["unroll"] + 10)),
+                         ("traj/67", msgpack.packb({**good, "schema": 99}, use_bin_type=True))):
+        bus.session.put(key, payload, congestion_control=block)
+    assert _until(lambda: _service(monitor.snapshot(), "learner").get("learner/dropped_bad", 0) >= 3, 20)
+    assert _service(monitor.snapshot(), "learner").get("learner/refused_schema", 0) >= 1
+    before = updates()
+    assert _until(lambda: updates() > before, 20)
+    assert "peer speaks another schema" in (run_dir / "logs" / "learner.log").read_text()
+
+    # kill -9 the learner: actors wait; it restarts from its checkpoint and training continues
+    learner = _child(proc, r"services.cli learner")
+    learner.kill()
+    assert _until(lambda: not any(s["alive"] for s in monitor.snapshot()["services"] if s["role"] == "learner"), 10)
+    actor_log = run_dir / "logs" / "actor-1.log"
+    assert _until(lambda: "no learner alive; waiting" in actor_log.read_text(), 10), "actors kept unrolling"
+    log_text = lambda: (run_dir / "logs" / "learner.log").read_text()  # noqa: E731
+    resumed = _until(lambda: re.search(r"resumed vmpo at version (\d+)", log_text()), 60)
+    assert resumed, "learner did not resume from its checkpoint"
+    resumed_version = int(resumed.group(1))
+    assert resumed_version > 0
+    assert _until(lambda: _service(monitor.snapshot(), "learner").get("policy_version", 0) > resumed_version + 1, 60)
+    for path in (run_dir / "checkpoints").glob("learner_*.pt"):
+        state = torch.load(path, weights_only=True)
+        assert state["algo"] == "vmpo" and int(path.stem.split("_")[1]) == state["version"]
+
+    os.killpg(proc.pid, signal.SIGINT)     # Ctrl-C: the launcher stops every child cleanly
+    assert proc.wait(40) == 0
