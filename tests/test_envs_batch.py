@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -115,18 +116,46 @@ def test_bench_env_cli_prints_one_json_object(capsys):
     assert result["env_steps_per_s"] > 0 and result["raw_control_steps_per_s"] > 0 and result["reset_ms"] > 0
 
 
-def test_render_writes_a_png_strip_or_skips_without_gl(tmp_path, capsys):
-    from lsp_core.envs.render import gl_available
-    from services.cli import main
+def test_render_writes_a_png_strip_or_skips_without_gl(tmp_path):
+    """In a fresh process (MuJoCo picks its GL backend at import, so this test's process may not render)."""
+    import subprocess
+    import sys
 
     out = tmp_path / "strip.png"
-    assert main(["render", "--task", "butterflies", "--out", str(out), "--steps", "6", "--every", "2"]) == 0
-    ok, message = gl_available()
-    if not ok:
-        assert "skipped" in capsys.readouterr().out
-        pytest.skip(message)
+    cmd = [sys.executable, "-m", "services.cli", "render", "--task", "butterflies", "--out", str(out), "--steps", "6",
+           "--every", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    if "skipped" in proc.stdout:
+        assert not out.exists()
+        pytest.skip(proc.stdout.strip())
     import matplotlib.image
 
     image = matplotlib.image.imread(out)
     assert image.shape[0] == 240 and image.shape[1] == 320 * 4  # 4 frames: the start and steps 0, 2, 4
     assert image[..., :3].std() > 0.01  # not a blank image
+
+
+def test_render_policy_checkpoint_drives_the_env(tmp_path):
+    """A low-level policy checkpoint ({"arch", "params"}) is fed proprio + latent (zeros here) + offset."""
+    import torch
+
+    from lsp_core.models.d2rl import GaussianPolicy
+    from lsp_core.runio import save_torch
+    from services.commands.sim import _load_policy
+
+    torch.manual_seed(0)
+    policy = GaussianPolicy(218 + 32 + 2, 56, hidden=16, layers=2)
+    path = tmp_path / "policy.pt"
+    save_torch(path, {"policy": {"arch": policy.arch(), "params": policy.state_dict()}})
+    act = _load_policy(str(path))
+    env = BatchEnv("gototargets", 2, seed=0)
+    obs = env.reset()
+    actions = act(obs)
+    x = torch.from_numpy(np.concatenate([obs["proprio"], np.zeros((2, 32), np.float32), obs["ref_offset_xy"]], axis=1))
+    with torch.no_grad():
+        expected = policy(x)[0].clamp(-1, 1).numpy()
+    np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
+    env.step(actions)
+    with pytest.raises(SystemExit, match="no such checkpoint"):
+        _load_policy(str(tmp_path / "missing.pt"))

@@ -7,6 +7,7 @@ resets only write arrays and never recompile.
 from __future__ import annotations
 
 import copy
+import time
 
 import mujoco
 import numpy as np
@@ -84,6 +85,7 @@ class BatchEnv:
         self.episode_step = np.zeros(n, int)
         self._all = np.arange(n)
         self._kin = self.task.kinematics
+        self.physics_s = 0.0  # cumulative wall time inside the MuJoCo calls of step() (for benchmarks)
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -120,7 +122,10 @@ class BatchEnv:
     # -- episodes -----------------------------------------------------------------------------
     def _reset_env(self, i: int) -> None:
         m, d = self.models[i], self.datas[i]
-        mujoco.mj_resetData(m, d)
+        # The task writes qpos, qvel, act and ctrl; nothing else carries state between episodes here
+        # (no applied forces, mocap bodies or plugins), so a full mj_resetData is not needed.
+        d.time = 0.0
+        d.qacc_warmstart[:] = 0.0
         self.task.reset(i, self.rngs[i], m, d)
         mujoco.mj_forward(m, d)
         self.buf.gather(i, d, self._kin)
@@ -162,13 +167,17 @@ class BatchEnv:
         return a
 
     def _physics(self, actions: np.ndarray) -> None:
-        kin, gather = self._kin, self.buf.gather
+        kin, gather, clock = self._kin, self.buf.gather, time.perf_counter
+        spent = 0.0
         for i, (m, d) in enumerate(zip(self.models, self.datas)):
             d.ctrl[:] = actions[i]
+            t0 = clock()
             mujoco.mj_step2(m, d)
             mujoco.mj_step(m, d, config.SUBSTEPS - 1)
             mujoco.mj_step1(m, d)
+            spent += clock() - t0
             gather(i, d, kin)
+        self.physics_s += spent
 
     def step(self, actions):
         """One control step (0.03 s) of every env; see the class docstring for what comes back."""

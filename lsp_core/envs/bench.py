@@ -4,7 +4,10 @@ raw: for each of n ``MjData`` on the task's model, ``ctrl = a; mj_step(model, da
 random actions, nothing else. env: ``BatchEnv.step`` with the same actions (observations,
 rewards, auto-resets included). Both run in this process on this core, interleaved in blocks
 of about 0.5 s so that clock drift or a neighbour's load hits both alike. reset_ms is the mean
-time of one environment's reset (``BatchEnv.reset_env`` minus nothing: state, arena, mj_forward).
+time of one environment's reset (state, arena geometry, mj_forward). Also reported: the
+time per env step spent outside MuJoCo's stepping (observations, rewards, resets, copies) and
+inside it, since raw and env states differ (the raw humanoid lies where it fell; env episodes
+restart), which moves MuJoCo's own cost per step.
 """
 from __future__ import annotations
 
@@ -63,6 +66,7 @@ def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, prog
     raw_time = env_time = 0.0
     k_raw = k_env = 0
     _env_block(env, actions, 0, 0.2)  # warm-up (reference caches, allocator)
+    env.physics_s = 0.0
     while raw_time + env_time < seconds:
         block = min(BLOCK_S, max(0.05, (seconds - raw_time - env_time) / 2))
         t0 = time.perf_counter()
@@ -78,8 +82,13 @@ def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, prog
             progress(raw_time + env_time)
     env_rate = env_steps * n / env_time
     raw_rate = raw_steps * n / raw_time
+    overhead_us = 1e6 * (env_time - env.physics_s) / (env_steps * n)
     return {
         "task": env.name, "n": n, "env_steps_per_s": round(env_rate, 1), "raw_control_steps_per_s": round(raw_rate, 1),
         "ratio": round(env_rate / raw_rate, 3), "reset_ms": round(reset_ms(env), 4), "episodes": episodes,
         "seconds": round(raw_time + env_time, 2),
+        # wall time per env step outside MuJoCo's stepping (ctrl copy, gather, obs, reward, resets)
+        "overhead_us_per_env_step": round(overhead_us, 1),
+        "physics_us_per_env_step_in_env": round(1e6 * env.physics_s / (env_steps * n), 1),
+        "raw_us_per_env_step": round(1e6 / raw_rate, 1),
     }

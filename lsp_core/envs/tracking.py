@@ -25,6 +25,10 @@ from lsp_core.envs.tasks import Task
 LATENT_DIM = 32
 
 
+_FLAT_FIELDS = {"qpos": (63,), "qvel": (62,), "body_positions": (31, 3), "body_quaternions": (31, 4),
+                "center_of_mass": (3,), "appendages": (5, 3), "activation": (56,), "mu": (LATENT_DIM,)}
+
+
 class MissingLatentsForTracking(FileNotFoundError):
     """The clip store lacks the latents the tracking task feeds the policy."""
 
@@ -54,6 +58,9 @@ class Tracking(Task):
         if not keep.any():
             raise ValueError(f"clip store {cfg.store}: every clip is shorter than min_steps + 2 = {cfg.min_steps + 2}")
         self.clip_ids = [c for c, k in zip(ids, keep) if k]
+        self.frames = frames[keep]
+        self.offsets = np.concatenate([[0], np.cumsum(self.frames)[:-1]])
+        self._flat = {k: np.zeros((int(self.frames.sum()),) + shape) for k, shape in _FLAT_FIELDS.items()}
         self.num_starts = frames[keep] - 1 - cfg.min_steps
         self.cum_starts = np.cumsum(self.num_starts)
         self.dt_s = config.CONTROL_DT_S
@@ -63,17 +70,27 @@ class Tracking(Task):
         self.future = np.asarray(cfg.future_root_steps)
 
     def clip(self, clip_id: str) -> reference.ClipReference:
-        """The reference of a clip (built once, cached)."""
+        """The reference of a clip (built once, cached, and copied into the flat per-frame arrays)."""
         if clip_id not in self._cache:
             mu = np.tanh(self.store.latents(clip_id)[0]) if self.cfg.use_latents else None
-            self._cache[clip_id] = reference.build_reference(self.model, self.idx, clip_id, self.store.qpos(clip_id),
-                                                             self.dt_s, mu)
+            ref = reference.build_reference(self.model, self.idx, clip_id, self.store.qpos(clip_id), self.dt_s, mu)
+            c = self.clip_ids.index(clip_id)
+            if ref.frames != self.frames[c]:
+                raise ValueError(f"clip store {self.cfg.store}: clip {clip_id!r} has {ref.frames} frames, "
+                                 f"its index row says {self.frames[c]}")
+            rows = slice(self.offsets[c], self.offsets[c] + ref.frames)
+            for key in _FLAT_FIELDS:
+                value = getattr(ref, key)
+                if value is not None:
+                    self._flat[key][rows] = value
+            self._cache[clip_id] = ref
         return self._cache[clip_id]
 
     def bind(self, n, rngs, models):
         super().bind(n, rngs, models)
         self.refs: list[reference.ClipReference | None] = [None] * n
         self.t = np.zeros(n, int)
+        self.clip_index = np.zeros(n, int)
 
     def reset(self, i, rng, model, data):
         k = int(rng.integers(self.cum_starts[-1]))
@@ -87,21 +104,22 @@ class Tracking(Task):
         if not 0 <= frame < ref.frames - 1:
             raise ValueError(f"tracking: frame {frame} outside clip {clip_id!r} (0..{ref.frames - 2})")
         self.refs[i], self.t[i] = ref, frame
+        self.clip_index[i] = self.clip_ids.index(clip_id)
         data.qpos[:] = ref.qpos[frame]
         data.qvel[:] = ref.qvel[frame]
         data.act[:] = ref.activation[frame]
         data.ctrl[:] = ref.activation[frame]
 
+    def _frame_rows(self, rows, offset=0) -> np.ndarray:
+        """Flat-array rows of frame t + offset (clamped to the clip's last frame) for envs ``rows``."""
+        c = self.clip_index[rows]
+        return self.offsets[c] + np.minimum(self.t[rows] + offset, self.frames[c] - 1)
+
     def _reference_at(self, rows, offset=0) -> dict:
-        refs = [self.refs[i] for i in rows]
-        ts = [min(self.t[i] + offset, r.frames - 1) for i, r in zip(rows, refs)]
+        g, f = self._frame_rows(rows, offset), self._flat
         return {
-            "center_of_mass": np.stack([r.center_of_mass[t] for r, t in zip(refs, ts)]),
-            "joints_velocity": np.stack([r.qvel[t, 6:] for r, t in zip(refs, ts)]),
-            "appendages": np.stack([r.appendages[t] for r, t in zip(refs, ts)]),
-            "body_quaternions": np.stack([r.body_quaternions[t] for r, t in zip(refs, ts)]),
-            "body_positions": np.stack([r.body_positions[t] for r, t in zip(refs, ts)]),
-            "joints": np.stack([r.qpos[t, 7:] for r, t in zip(refs, ts)]),
+            "center_of_mass": f["center_of_mass"][g], "joints_velocity": f["qvel"][g, 6:], "appendages": f["appendages"][g],
+            "body_quaternions": f["body_quaternions"][g], "body_positions": f["body_positions"][g], "joints": f["qpos"][g, 7:],
         }
 
     def walker_features(self, buf: robot.StateBuffers, rows=slice(None)) -> dict:
@@ -119,7 +137,7 @@ class Tracking(Task):
 
     def score(self, buf: robot.StateBuffers) -> tuple[dict, np.ndarray]:
         """CoMic terms against the reference at the current time index, and the termination error."""
-        walker, ref = self.walker_features(buf), self._reference_at(range(self.n))
+        walker, ref = self.walker_features(buf), self._reference_at(np.arange(self.n))
         error = rewards.termination_error(walker["body_positions"], ref["body_positions"], walker["joints"], ref["joints"])
         return rewards.comic_terms(walker, ref, error, self.cfg.termination_error_threshold), error
 
@@ -128,21 +146,17 @@ class Tracking(Task):
         terms, error = self.score(buf)
         reward = sum(terms.values())
         terminated = error > self.cfg.termination_error_threshold
-        clip_end = np.array([t >= r.frames - 1 for t, r in zip(self.t, self.refs)])
+        clip_end = self.t >= self.frames[self.clip_index] - 1
         info = {**terms, "termination_error": error, "clip_end": clip_end.astype(np.float64)}
         return reward, terminated, clip_end & ~terminated, info
 
     def observe(self, buf, rows, out):
         rows = np.asarray(rows)
-        root = buf.xpos[rows, self.idx.root]
-        refs = [self.refs[i] for i in rows]
-        last = np.array([r.frames - 1 for r in refs])
-        t = self.t[rows]
+        root, f = buf.xpos[rows, self.idx.root], self._flat
         if self.cfg.use_latents:
-            out["latent"][rows] = np.stack([r.mu[min(tt + self.cfg.latent_offset, e)] for r, tt, e in zip(refs, t, last)])
+            out["latent"][rows] = f["mu"][self._frame_rows(rows, self.cfg.latent_offset)]
         else:
             out["latent"][rows] = 0.0
-        out["ref_offset_xy"][rows] = np.stack([r.qpos[tt, :2] for r, tt in zip(refs, t)]) - root[:, :2]
-        fut = np.minimum(t[:, None] + self.future, last[:, None])
-        future_root = np.stack([r.qpos[f, :3] for r, f in zip(refs, fut)]) - root[:, None]
-        out["future_root"][rows] = future_root.reshape(len(rows), -1)
+        out["ref_offset_xy"][rows] = f["qpos"][self._frame_rows(rows), :2] - root[:, :2]
+        future = np.stack([f["qpos"][self._frame_rows(rows, s), :3] for s in self.future], axis=1) - root[:, None]
+        out["future_root"][rows] = future.reshape(len(rows), -1)
