@@ -63,7 +63,8 @@ def test_squashed_density_integrates_to_one():
 
 def test_entropy_estimate_matches_monte_carlo():
     gen = torch.Generator().manual_seed(0)
-    logits, means, log_stds = torch.tensor([0.3, -0.2]), torch.tensor([[0.2, -0.3], [0.8, 0.1]]), torch.tensor([[-0.5, 0.0], [-1.0, -0.2]])
+    logits, means = torch.tensor([0.3, -0.2]), torch.tensor([[0.2, -0.3], [0.8, 0.1]])
+    log_stds = torch.tensor([[-0.5, 0.0], [-1.0, -0.2]])
     n = 20000
     mix = gmm.Mixture(logits.expand(n, 2), means.expand(n, 2, 2), log_stds.expand(n, 2, 2))
     estimate = gmm.entropy_estimate(mix, generator=gen).mean()

@@ -119,7 +119,8 @@ def sample_unsquashed(mix: Mixture, temperature: float = 1.0, mixture_temperatur
     mixture_temperature 0: the most likely component, its noise still scaled by temperature.
     """
     if temperature < 0 or mixture_temperature < 0:
-        raise ValueError(f"temperatures must be >= 0, got temperature={temperature}, mixture_temperature={mixture_temperature}")
+        raise ValueError(f"temperatures must be >= 0, got temperature={temperature}, "
+                         f"mixture_temperature={mixture_temperature}")
     if temperature == 0 or mixture_temperature == 0:
         comp = mix.logits.argmax(-1)
     else:

@@ -1,0 +1,102 @@
+"""Windowed mini-batches over clip-store sequences (paper App. C.1: windows of 256, App. C.2: 64).
+
+Windows are drawn with a fixed ``torch.Generator``: a clip with probability proportional to its
+length, then a uniform start. Clips shorter than the window are padded by repeating their last
+frame, and a mask marks the real frames (losses are averaged over masked frames only; causal and
+cumulative computations never see the padding before a real frame).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class WindowBatch:
+    """One mini-batch: ``data`` [B, W, ...] per named array, ``mask`` [B, W], and where it came from."""
+
+    data: dict[str, torch.Tensor]
+    mask: torch.Tensor
+    clip_ids: list[str]
+    starts: list[int]
+
+    def describe(self) -> str:
+        """Names the batch (for error messages): clip ids and start frames."""
+        return ", ".join(f"{c}@{s}" for c, s in zip(self.clip_ids, self.starts))
+
+
+class WindowSampler:
+    """Random windows of ``window`` frames over clips given as {clip_id: {name: array [T, ...]}}."""
+
+    def __init__(self, clips: dict[str, dict[str, np.ndarray]], window: int, batch_size: int, seed: int = 0) -> None:
+        if not clips:
+            raise ValueError("no clips to sample windows from (empty split?)")
+        if window < 1 or batch_size < 1:
+            raise ValueError(f"window ({window}) and batch_size ({batch_size}) must be >= 1")
+        self.ids = sorted(clips)
+        self.arrays = {cid: {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in clips[cid].items()}
+                       for cid in self.ids}
+        self.lengths = torch.tensor([len(next(iter(self.arrays[c].values()))) for c in self.ids], dtype=torch.float64)
+        self.window, self.batch_size = window, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+    def window_at(self, clip_id: str, start: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One window (padded by repeating the last frame) and its mask."""
+        arrays = self.arrays[clip_id]
+        length = len(next(iter(arrays.values())))
+        stop = min(start + self.window, length)
+        mask = torch.zeros(self.window, dtype=torch.bool)
+        mask[: stop - start] = True
+        out = {}
+        for name, arr in arrays.items():
+            piece = arr[start:stop]
+            if len(piece) < self.window:
+                piece = torch.cat([piece, piece[-1:].expand(self.window - len(piece), *piece.shape[1:])])
+            out[name] = piece
+        return out, mask
+
+    def sample(self) -> WindowBatch:
+        picks = torch.multinomial(self.lengths, self.batch_size, replacement=True, generator=self.generator)
+        ids, starts, parts, masks = [], [], [], []
+        for p in picks.tolist():
+            length = int(self.lengths[p])
+            start = int(torch.randint(0, max(1, length - self.window + 1), (1,), generator=self.generator))
+            window, mask = self.window_at(self.ids[p], start)
+            ids.append(self.ids[p])
+            starts.append(start)
+            parts.append(window)
+            masks.append(mask)
+        data = {name: torch.stack([w[name] for w in parts]) for name in parts[0]}
+        return WindowBatch(data, torch.stack(masks), ids, starts)
+
+    def fixed_windows(self) -> list[WindowBatch]:
+        """Deterministic non-overlapping windows covering every clip (for held-out evaluation)."""
+        batches, current = [], []
+        for cid in self.ids:
+            for start in range(0, max(1, int(self.lengths[self.ids.index(cid)]) - self.window // 4), self.window):
+                current.append((cid, start))
+        for i in range(0, len(current), self.batch_size):
+            chunk = current[i:i + self.batch_size]
+            parts = [self.window_at(c, s) for c, s in chunk]
+            data = {name: torch.stack([w[name] for w, _ in parts]) for name in parts[0][0]}
+            batches.append(WindowBatch(data, torch.stack([m for _, m in parts]), [c for c, _ in chunk], [s for _, s in chunk]))
+        return batches
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of values [B, W] over the True entries of mask [B, W]."""
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def linear_warmup(step: int, warmup_steps: int) -> float:
+    """Learning-rate factor with a linear warm-up over ``warmup_steps`` updates (App. C.1)."""
+    return min(1.0, (step + 1) / max(1, warmup_steps))

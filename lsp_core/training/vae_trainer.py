@@ -1,0 +1,183 @@
+"""Training the convolutional VAE (paper Section 2.2, App. C.1).
+
+Loss per window: the App. C.1 kinematic reconstruction loss (:mod:`lsp_core.training.vae_loss`) plus
+``kl_weight`` x KL(q(u|x) || N(0, 1)) averaged over latent dimensions and frames. Adam 3e-4 with a
+100-update linear warm-up, windows of 256 frames, batches of 128, 100k updates (paper values; the
+``tiny`` preset shrinks window, batch and updates only). :class:`VAELearner` is handed batches and
+returns metrics; :func:`train_vae` owns the run directory (config, atomic checkpoints, metrics,
+resume, progress).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from lsp_core.models.vae import VAE, VAEConfig, check_vae_checkpoint, kl_to_standard_normal, vae_checkpoint
+from lsp_core.runio import MetricsWriter, load_torch, save_torch
+from lsp_core.training import vae_loss
+from lsp_core.training.data import WindowBatch, WindowSampler, linear_warmup, masked_mean
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite loss; the message names the step and the batch, the last good checkpoint is kept."""
+
+
+@dataclass(frozen=True)
+class VAETrainConfig:
+    """VAE optimisation (App. C.1)."""
+
+    kl_weight: float = 0.2  # App. C.1: "The KL term is weighted with a factor of 0.2"
+    window: int = 256  # App. C.1: "window length of 256"
+    batch_size: int = 128  # App. C.1: "mini-batches of 128 trajectories"
+    lr: float = 3e-4  # App. C.1: Adam, learning rate 0.0003
+    warmup_steps: int = 100  # App. C.1: "linear warmup over 100 updates"
+    steps: int = 100_000  # App. C.1: "100000 gradient steps"
+    seed: int = 0
+    log_every: int = 50  # metrics line every N updates
+    checkpoint_every: int = 500  # atomic checkpoint every N updates (and at the end)
+
+    def __post_init__(self) -> None:
+        for name in ("window", "batch_size", "steps", "log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"VAETrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.kl_weight < 0 or self.warmup_steps < 0:
+            raise ValueError(f"VAETrainConfig: lr must be > 0 and kl_weight, warmup_steps >= 0 (got {self.lr}, "
+                             f"{self.kl_weight}, {self.warmup_steps})")
+
+
+def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: torch.Generator | None = None):
+    """Loss and metrics of one batch (``batch.data['x']`` features [B,W,F], mask [B,W])."""
+    x, mask = batch.data["x"], batch.mask
+    recon, mu, std = model(x, generator)
+    pos, rot = vae_loss.pose_from_features(recon)
+    with torch.no_grad():
+        ref_pos, ref_rot = vae_loss.pose_from_features(x)
+    terms = vae_loss.reconstruction_terms(pos, rot, ref_pos, ref_rot)
+    recons = masked_mean(terms["loss"], mask)
+    kl = masked_mean(kl_to_standard_normal(mu, std).mean(-1), mask)
+    loss = recons + kl_weight * kl
+    metrics = {"vae/loss": loss.item(), "vae/recons": recons.item(), "vae/kl": kl.item(),
+               "vae/joint_error_cm": 100 * masked_mean(vae_loss.joint_position_error(pos, ref_pos), mask).item()}
+    for key in ("d_jpos", "r_bq", "r_app"):
+        metrics[f"vae/{key}"] = masked_mean(terms[key], mask).item()
+    return loss, metrics
+
+
+class VAELearner:
+    """Adam updates of a VAE; ``step(batch) -> metrics``. Never logs, never touches files."""
+
+    def __init__(self, model: VAE, cfg: VAETrainConfig) -> None:
+        self.model, self.cfg = model, cfg
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.num_steps = 0
+        self.generator = torch.Generator().manual_seed(cfg.seed + 1)
+
+    def step(self, batch: WindowBatch) -> dict[str, float]:
+        self.model.train()
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.cfg.lr * linear_warmup(self.num_steps, self.cfg.warmup_steps)
+        loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator)
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(f"VAE loss is {loss.item()} at step {self.num_steps} on batch [{batch.describe()}]")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.num_steps += 1
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {**vae_checkpoint(self.model), "optimizer": self.optimizer.state_dict(), "num_steps": self.num_steps,
+                "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.num_steps = int(state["num_steps"])
+        self.generator.set_state(state["generator"])
+
+
+@torch.no_grad()
+def evaluate_vae_windows(model: VAE, batches: list[WindowBatch], kl_weight: float) -> dict[str, float]:
+    """Mean loss and joint error over fixed held-out windows (posterior means, no sampling noise)."""
+    model.eval()
+    totals: dict[str, float] = {}
+    count = 0.0
+    for batch in batches:
+        mu, std = model.encode(batch.data["x"])
+        pos, rot = vae_loss.pose_from_features(model.decode(torch.tanh(mu)))
+        ref_pos, ref_rot = vae_loss.pose_from_features(batch.data["x"])
+        frames = batch.mask.sum().item()
+        recons = masked_mean(vae_loss.reconstruction_terms(pos, rot, ref_pos, ref_rot)["loss"], batch.mask).item()
+        err = masked_mean(vae_loss.joint_position_error(pos, ref_pos), batch.mask).item()
+        kl = masked_mean(kl_to_standard_normal(mu, std).mean(-1), batch.mask).item()
+        for key, value in (("recons", recons), ("joint_error_cm", 100 * err), ("loss", recons + kl_weight * kl)):
+            totals[key] = totals.get(key, 0.0) + value * frames
+        count += frames
+    return {f"vae_valid/{k}": v / max(count, 1.0) for k, v in totals.items()}
+
+
+def feature_clips(store, split: str) -> dict[str, dict]:
+    return {cid: {"x": store.features(cid)} for cid in store.ids(split=split)}
+
+
+def train_vae(run_dir: str | Path, store, model_cfg: VAEConfig, cfg: VAETrainConfig, progress: bool = True,
+              log=print) -> dict:
+    """Train (or resume) the VAE of ``run_dir`` on ``store``'s train split; returns a summary dict."""
+    run_dir = Path(run_dir)
+    torch.manual_seed(cfg.seed)
+    mean, std = store.feature_stats
+    if len(mean) != model_cfg.num_features:
+        raise ValueError(f"the store's features have {len(mean)} columns, but the VAE config expects {model_cfg.num_features}")
+    learner = VAELearner(VAE(model_cfg, mean, std), cfg)
+    sampler = WindowSampler(feature_clips(store, "train"), cfg.window, cfg.batch_size, cfg.seed)
+    valid = store.ids(split="valid")
+    valid_batches = WindowSampler(feature_clips(store, "valid"), cfg.window, cfg.batch_size).fixed_windows() if valid else []
+    ckpt_path = run_dir / "vae.pt"
+    if ckpt_path.exists():
+        state = load_torch(ckpt_path)
+        check_vae_checkpoint(state, str(ckpt_path), model_cfg.latent_dim, model_cfg.num_features)
+        if state["config"] != asdict(model_cfg):
+            raise ValueError(f"VAE checkpoint {ckpt_path} has config {state['config']}, "
+                             f"but this run asks for {asdict(model_cfg)}")
+        learner.load_state_dict(state)
+        sampler.load_state_dict(state["sampler"])
+        log(f"resuming VAE from {ckpt_path} at step {learner.num_steps}")
+    return _vae_loop(run_dir, learner, sampler, valid_batches, cfg, progress, log)
+
+
+def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_batches, cfg: VAETrainConfig,
+              progress: bool, log) -> dict:
+    writer = MetricsWriter(run_dir / "metrics.jsonl")
+    bar = _progress(cfg.steps, learner.num_steps, "train vae", progress)
+    start, last = time.time(), {}
+
+    def checkpoint():
+        save_torch(run_dir / "vae.pt", {**learner.state_dict(), "sampler": sampler.state_dict()})
+
+    try:
+        while learner.num_steps < cfg.steps:
+            metrics = learner.step(sampler.sample())
+            bar.update(1)
+            step = learner.num_steps
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                if valid_batches and (step % (cfg.log_every * 4) == 0 or step == cfg.steps):
+                    metrics.update(evaluate_vae_windows(learner.model, valid_batches, cfg.kl_weight))
+                metrics.update({"step": step, "time/elapsed_s": time.time() - start})
+                writer.write(metrics)
+                bar.set_postfix(loss=f"{metrics['vae/loss']:.3f}", err_cm=f"{metrics['vae/joint_error_cm']:.1f}")
+                last = metrics
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                checkpoint()
+    finally:
+        bar.close()
+        writer.close()
+    return {"steps": learner.num_steps, "train_seconds": round(time.time() - start, 1), **last}
+
+
+def _progress(total: int, initial: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", disable=not enabled, mininterval=2.0)
