@@ -32,7 +32,8 @@ def gl_available() -> tuple[bool, str]:
             renderer.render()
     except Exception as exc:  # any GL failure means "no rendering here"
         return False, (f"no OpenGL for offscreen rendering (MUJOCO_GL={backend}): {type(exc).__name__}: {exc}; "
-                       f"install EGL (apt-get install -y libegl1) or OSMesa (apt-get install -y libosmesa6) "
+                       f"install EGL (apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri) "
+                       f"or OSMesa (apt-get install -y libosmesa6) "
                        f"and set MUJOCO_GL=egl or osmesa before mujoco is imported")
     return True, f"offscreen rendering with MUJOCO_GL={backend}"
 
@@ -40,12 +41,12 @@ def gl_available() -> tuple[bool, str]:
 class Renderer:
     """Renders env i of a ``BatchEnv`` from a camera that follows the walker's root."""
 
-    def __init__(self, env, width: int = 320, height: int = 240, distance_m: float = 4.0,
-                 azimuth_deg: float = 135.0, elevation_deg: float = -20.0) -> None:
+    def __init__(self, env, width: int = 320, height: int = 240, distance_m: float = 6.0,
+                 azimuth_deg: float = 60.0, elevation_deg: float = -20.0, ahead_m: float = 1.0) -> None:
         ok, message = gl_available()
         if not ok:
             raise RenderUnavailable(message)
-        self.env, self.width, self.height = env, width, height
+        self.env, self.width, self.height, self.ahead_m = env, width, height, ahead_m
         self.camera = mujoco.MjvCamera()
         self.camera.distance, self.camera.azimuth, self.camera.elevation = distance_m, azimuth_deg, elevation_deg
         self._renderers: dict[int, mujoco.Renderer] = {}
@@ -56,6 +57,7 @@ class Renderer:
             self._renderers[i] = mujoco.Renderer(self.env.models[i], self.height, self.width)
         renderer, data = self._renderers[i], self.env.datas[i]
         self.camera.lookat[:] = data.xpos[self.env.idx.root]
+        self.camera.lookat[0] += self.ahead_m  # tasks lead towards +X (gaps, stairs)
         self.camera.lookat[2] = max(self.camera.lookat[2], 0.8)
         renderer.update_scene(data, camera=self.camera)
         return renderer.render().copy()
