@@ -244,10 +244,10 @@ LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {
 EVAL_SEED = 12345
 
 
-def evaluate_policy(weights: dict, store, task_kwargs: dict, task: str = "tracking", num_envs: int = 8,
-                    max_steps: int = 200, seed: int = EVAL_SEED) -> dict:
-    """Deterministic (mean-action) rollouts on fixed seeds: each env runs its first episode until early
-    termination, its end, or ``max_steps``. Returns mean per-step reward and mean episode length."""
+def rollout_rewards(weights: dict, store, task_kwargs: dict, task: str = "tracking", num_envs: int = 16,
+                    max_steps: int = 200, seed: int = EVAL_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic (mean-action) rollouts on fixed seeds, each env's first episode only (until early
+    termination, its end, or ``max_steps``). Returns rewards [T, n] and alive [T, n] (step t was taken)."""
     import torch
 
     from services.actor import POLICY_KEYS, flatten_obs, load_policy, make_envs
@@ -257,18 +257,36 @@ def evaluate_policy(weights: dict, store, task_kwargs: dict, task: str = "tracki
     envs = make_envs(task, num_envs, seed, store, **task_kwargs)
     obs = envs.reset()
     running = np.ones(num_envs, bool)
-    lengths, reward_sum = np.zeros(num_envs, int), np.zeros(num_envs)
-    for _ in range(max_steps):
+    rewards, alive = np.zeros((max_steps, num_envs)), np.zeros((max_steps, num_envs), bool)
+    for t in range(max_steps):
         with torch.no_grad():
             mean, _ = policy(torch.from_numpy(flatten_obs(obs, POLICY_KEYS)))
         obs, reward, terminated, truncated, _ = envs.step(np.clip(mean.numpy(), -1, 1))
-        lengths += running
-        reward_sum += np.where(running, reward, 0.0)
-        running &= ~(terminated | truncated)
+        rewards[t], alive[t] = reward, running
+        running = running & ~(terminated | truncated)
         if not running.any():
             break
-    return {"reward_per_step": float(reward_sum.sum() / lengths.sum()), "episode_length": float(lengths.mean()),
-            "episodes": num_envs, "max_steps": max_steps}
+    return rewards, alive
+
+
+def compare_policies(before: dict, after: dict, store, task_kwargs: dict, task: str = "tracking", max_steps: int = 200,
+                     num_envs: int = 16) -> dict:
+    """The learning check on fixed evaluation seeds (same clips and start frames for both policies):
+    mean episode length before early termination, mean per-step reward over each policy's own
+    episodes, and the per-step reward on the steps both policies were alive (a paired comparison:
+    later steps of an episode are harder to track, so longer episodes lower the unpaired mean)."""
+    r0, a0 = rollout_rewards(before, store, task_kwargs, task, num_envs, max_steps)
+    r1, a1 = rollout_rewards(after, store, task_kwargs, task, num_envs, max_steps)
+    both = a0 & a1
+    out = {"before": {"episode_length": float(a0.sum(0).mean()), "reward_per_step": float((r0 * a0).sum() / a0.sum()),
+                      "reward_per_step_paired": float((r0 * both).sum() / both.sum()), "version": before["version"]},
+           "after": {"episode_length": float(a1.sum(0).mean()), "reward_per_step": float((r1 * a1).sum() / a1.sum()),
+                     "reward_per_step_paired": float((r1 * both).sum() / both.sum()), "version": after["version"]},
+           "eval": {"seed": EVAL_SEED, "episodes": num_envs, "max_steps": max_steps}}
+    b, a = out["before"], out["after"]
+    out["improved"] = bool(a["episode_length"] >= 1.3 * b["episode_length"]
+                           and a["reward_per_step_paired"] >= b["reward_per_step_paired"] + 0.03)
+    return out
 
 
 def weights_from_checkpoint(path: Path) -> dict:
@@ -338,12 +356,9 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     result = {"run_dir": str(run_dir), "preset": args.preset, "actors": args.actors, "envs_per_actor": envs_per_actor,
               "wall_s": round(wall_s, 1), "final_version": final["version"], "final_checkpoint": str(paths[0]),
               "env_steps_per_s": snap.get("env_steps_per_s"), "learner_updates": snap.get("learner_updates")}
-    result["after"] = evaluate_policy(final, store, task_kwargs, args.task, max_steps=evaluate_steps)
-    if baseline is not None:
-        result["before"] = evaluate_policy(baseline, store, task_kwargs, args.task, max_steps=evaluate_steps)
-        before, after = result["before"], result["after"]
-        result["improved"] = bool(after["reward_per_step"] > before["reward_per_step"]
-                                  and after["episode_length"] > before["episode_length"])
+    if baseline is None:
+        raise RuntimeError(f"no version-0 checkpoint in {run_dir / 'checkpoints'} (the run resumed from an older one?)")
+    result.update(compare_policies(baseline, final, store, task_kwargs, args.task, max_steps=evaluate_steps))
     png = plot_learning_curve(run_dir / "metrics.jsonl", run_dir / "plots" / "lowlevel_learning_curve.png")
     result["learning_curve_png"] = str(png) if png else None
     return result
