@@ -159,3 +159,27 @@ def test_render_policy_checkpoint_drives_the_env(tmp_path):
     env.step(actions)
     with pytest.raises(SystemExit, match="no such checkpoint"):
         _load_policy(str(tmp_path / "missing.pt"))
+
+
+def test_unstable_simulation_truncates_that_env_only():
+    env = BatchEnv("gototargets", 2, seed=0)
+    env.reset()
+    env.datas[1].qvel[:] = 1e12  # MuJoCo will flag and reset this one
+    _, reward, terminated, truncated, info = env.step(np.zeros((2, 56)))
+    assert info["physics_unstable"].tolist() == [0.0, 1.0]
+    assert truncated.tolist() == [False, True] and not terminated.any() and reward[1] == 0.0
+    np.testing.assert_allclose(env.root_pos[1], env.task.start_qpos[:3], atol=1e-9)  # a proper task reset
+
+
+def test_demo_step_runs_every_transfer_task(tmp_path):
+    import argparse
+
+    from services.commands.sim import DEMO_STEPS, TASKS
+
+    (_, _, demo), = DEMO_STEPS
+    summary = demo(argparse.Namespace(store=None, env_demo_steps=3), tmp_path)
+    assert summary["tracking"] == "skipped: no clip store"
+    for task in TASKS[1:]:
+        assert summary[task]["steps"] == 3
+        png = summary.get(f"{task}_png")
+        assert png is None or Path(png).exists()

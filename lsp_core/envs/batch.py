@@ -15,6 +15,8 @@ import numpy as np
 from lsp_core.envs import arenas, config, robot, tasks, tracking
 
 NUM_ACTIONS = 56
+_BADQPOS, _BADQVEL, _BADQACC = (int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                 mujoco.mjtWarning.mjWARN_BADQACC))
 
 
 def make_task(cfg: config.TaskConfig, store=None) -> tasks.Task:
@@ -53,7 +55,9 @@ class BatchEnv:
       the returned obs is the new episode's first; ``info["final_obs"]`` holds the finished
       episode's last obs for those rows (all rows present, only done rows meaningful).
     - ``info``: the task's reward terms / event counters as float64 [n] (``env.info_keys``),
-      ``episode_step`` [n] (steps taken in the finished or running episode).
+      ``episode_step`` [n] (steps taken in the finished or running episode), ``physics_unstable``
+      [n] (1 where MuJoCo found NaN/inf/huge values and reset the simulation; that episode is
+      truncated with reward 0).
     - Physics state for callers computing goals (the high level): ``qpos`` [n,63], ``qvel``
       [n,62], ``root_pos`` [n,3], ``heading`` [n] (rad from +X), all copies;
       ``set_state(i, qpos, qvel, act=None)`` places env i (tests, planning); ``observe()`` recomputes obs.
@@ -85,6 +89,7 @@ class BatchEnv:
         self.episode_step = np.zeros(n, int)
         self._all = np.arange(n)
         self._kin = self.task.kinematics
+        self._unstable = np.zeros(n, bool)
         self.physics_s = 0.0  # cumulative wall time inside the MuJoCo calls of step() (for benchmarks)
 
     # -- state -------------------------------------------------------------------------------
@@ -166,27 +171,37 @@ class BatchEnv:
                              f"actions must be finite")
         return a
 
-    def _physics(self, actions: np.ndarray) -> None:
+    def _physics(self, actions: np.ndarray) -> np.ndarray:
+        """Step every env; returns a bool [n] of envs whose simulation blew up (MuJoCo reset them)."""
         kin, gather, clock = self._kin, self.buf.gather, time.perf_counter
-        spent = 0.0
+        spent, unstable = 0.0, self._unstable
         for i, (m, d) in enumerate(zip(self.models, self.datas)):
             d.ctrl[:] = actions[i]
+            warn = d.warning
+            bad = warn[_BADQPOS].number + warn[_BADQVEL].number + warn[_BADQACC].number
             t0 = clock()
             mujoco.mj_step2(m, d)
             mujoco.mj_step(m, d, config.SUBSTEPS - 1)
             mujoco.mj_step1(m, d)
             spent += clock() - t0
+            # On NaN/inf/huge qpos, qvel or qacc MuJoCo counts a warning and calls mj_resetData.
+            unstable[i] = warn[_BADQPOS].number + warn[_BADQVEL].number + warn[_BADQACC].number != bad
             gather(i, d, kin)
         self.physics_s += spent
+        return unstable
 
     def step(self, actions):
         """One control step (0.03 s) of every env; see the class docstring for what comes back."""
         actions = self.check_actions(actions)
-        self._physics(actions)
+        unstable = self._physics(actions)
         reward, terminated, truncated, info = self.task.evaluate(self.buf, self.datas)
         self.episode_step += 1
+        if unstable.any():  # the state is MuJoCo's reset pose, not a task outcome: no reward, cut the episode
+            reward = np.where(unstable, 0.0, reward)
+            terminated = terminated & ~unstable
+            truncated = truncated | unstable
         truncated = (truncated | (self.episode_step >= self.cfg.max_steps)) & ~terminated
-        info = dict(info, episode_step=self.episode_step.astype(np.float64))
+        info = dict(info, episode_step=self.episode_step.astype(np.float64), physics_unstable=unstable.astype(np.float64))
         robot.proprioception(self.buf, self.idx, self._obs["proprio"])
         self.task.observe(self.buf, self._all, self._obs)
         done = np.flatnonzero(terminated | truncated)

@@ -103,6 +103,7 @@ def demo_tasks(args, out_dir: Path) -> dict:
         print(f"rendering skipped: {message}")
     summary: dict = {"gl": message}
     store = getattr(args, "store", None)
+    steps = int(getattr(args, "env_demo_steps", 60))
     for task in TASKS:
         if task == "tracking" and not store:
             summary[task] = "skipped: no clip store"
@@ -110,7 +111,7 @@ def demo_tasks(args, out_dir: Path) -> dict:
         kwargs = _task_kwargs(task, store) if task == "tracking" else {}
         env = BatchEnv(task, 1, seed=0, **kwargs)
         renderer = Renderer(env, width=240, height=180) if ok else None
-        result = record_episode(env, _load_policy("random"), 60, every=6, renderer=renderer)
+        result = record_episode(env, _load_policy("random"), steps, every=max(1, steps // 10), renderer=renderer)
         frames = result.pop("frames")
         if renderer is not None:
             summary[f"{task}_png"] = str(save_frames(frames, out_dir / "envs" / f"{task}_random.png"))
