@@ -5,7 +5,6 @@ exp-map files that are the same recordings as AMC files in ``cmu_amc/`` (mocap R
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import mujoco
@@ -44,14 +43,11 @@ QPOS_PAIRS = ["02_01", "05_01", "07_01", "35_01", "08_02", "10_04", "29_01", "32
 
 
 @pytest.fixture(scope="module")
-def mocap_dir() -> Path:
-    root = os.environ.get("LSP_DATA")
-    if not root:
-        pytest.skip("LSP_DATA is not set (point it at the mocap folder, e.g. ../shared/data/mocap)")
-    path = Path(root)
-    if not (path / "cmu_expmap").is_dir() or not (path / "cmu_amc").is_dir():
-        pytest.skip(f"LSP_DATA={root} has no cmu_expmap/ and cmu_amc/ folders")
-    return path
+def data(mocap_dir) -> Path:
+    """The mocap folder (conftest: env LSP_DATA), with its cmu_expmap/ and cmu_amc/ folders."""
+    if not (mocap_dir / "cmu_expmap").is_dir() or not (mocap_dir / "cmu_amc").is_dir():
+        pytest.skip(f"{mocap_dir} has no cmu_expmap/ and cmu_amc/ folders")
+    return mocap_dir
 
 
 def _aligned_values(mocap_dir: Path, expmap_file: str, clip: str) -> tuple[np.ndarray, np.ndarray]:
@@ -70,9 +66,9 @@ def _angle_diff(a: np.ndarray, b: np.ndarray, period: float) -> np.ndarray:
     return np.abs((a - b + period / 2) % period - period / 2)
 
 
-def test_builtin_skeleton_matches_every_cmu_asf(mocap_dir):
+def test_builtin_skeleton_matches_every_cmu_asf(data):
     builtin = expmap.cmu_skeleton()
-    asf_files = sorted((mocap_dir / "cmu_amc").glob("*.asf"))
+    asf_files = sorted((data / "cmu_amc").glob("*.asf"))
     assert len(asf_files) >= 20
     for path in asf_files:
         skeleton = expmap.read_asf(path)
@@ -109,12 +105,12 @@ def test_rotation_helpers_match_mujoco():
         np.testing.assert_allclose(expmap.expmap_to_matrix(v), mat.reshape(3, 3), atol=1e-12)
 
 
-def test_root_block_is_composed_z_x_y(mocap_dir):
+def test_root_block_is_composed_z_x_y(data):
     """The root block is log((Rz·Rx·Ry)ᵀ) of the AMC root angles; the README's Z-Y-X is off by degrees."""
     from dm_control.suite.utils import parse_amc
 
-    rows = expmap.read_expmap_rows(mocap_dir / "cmu_expmap/train/walking_extra/walking_25.txt")[119:]
-    angles = np.deg2rad(np.stack(parse_amc.parse(str(mocap_dir / "cmu_amc/32_01.amc")))[:, 3:6])
+    rows = expmap.read_expmap_rows(data / "cmu_expmap/train/walking_extra/walking_25.txt")[119:]
+    angles = np.deg2rad(np.stack(parse_amc.parse(str(data / "cmu_amc/32_01.amc")))[:, 3:6])
     stored = expmap.expmap_to_matrix(rows[:len(angles), 3:6])
     zero = np.zeros(len(angles))
     rx, ry, rz = (expmap._euler_matrix(*a) for a in ((angles[:, 0], zero, zero), (zero, angles[:, 1], zero),
@@ -125,7 +121,7 @@ def test_root_block_is_composed_z_x_y(mocap_dir):
     assert zxy_error < 1e-5 < 0.1 < zyx_error
 
 
-def test_all_58_pairs_agree_in_amc_angles(mocap_dir):
+def test_all_58_pairs_agree_in_amc_angles(data):
     """Frame by frame, decoded Euler angles equal the AMC file's to its print precision.
 
     AMC prints 6 significant digits (rounding <= 5e-4 deg = 8.7e-6 rad for |angle| >= 100°); the
@@ -135,7 +131,7 @@ def test_all_58_pairs_agree_in_amc_angles(mocap_dir):
     assert len(PAIRS) == 58
     worst = []
     for expmap_file, clip in PAIRS:
-        from_expmap, from_amc = _aligned_values(mocap_dir, expmap_file, clip)
+        from_expmap, from_amc = _aligned_values(data, expmap_file, clip)
         assert len(from_amc) > 150, clip
         np.testing.assert_allclose(from_expmap[:, :3], from_amc[:, :3], atol=1e-4, err_msg=clip)
         worst.append(np.deg2rad(_angle_diff(from_expmap[:, 3:], from_amc[:, 3:], 360.0)).max())
@@ -143,12 +139,12 @@ def test_all_58_pairs_agree_in_amc_angles(mocap_dir):
     assert max(worst) < 5e-5
 
 
-def test_paired_clips_agree_as_v2020_qpos(mocap_dir):
+def test_paired_clips_agree_as_v2020_qpos(data):
     """Both routes through the full conversion: per-pair median and max hinge difference (rad, mod 2pi)."""
     by_clip = {clip: f for f, clip in PAIRS}
     medians, maxima, root_errors = [], [], []
     for clip in QPOS_PAIRS:
-        from_expmap, from_amc = _aligned_values(mocap_dir, by_clip[clip], clip)
+        from_expmap, from_amc = _aligned_values(data, by_clip[clip], clip)
         q_expmap = amc.amc_values_to_qpos(list(from_expmap), amc.AMC_FPS, name=clip)
         q_amc = amc.amc_values_to_qpos(list(from_amc), amc.AMC_FPS, name=clip)
         assert q_expmap.shape == q_amc.shape, clip
@@ -166,17 +162,17 @@ def test_paired_clips_agree_as_v2020_qpos(mocap_dir):
     assert np.max(root_errors) < 1e-4  # rad for the root rotation, m for the root position
 
 
-def test_load_expmap_whole_file(mocap_dir):
-    qpos = expmap.load_expmap(mocap_dir / "cmu_expmap/train/walking/walking_1.txt",
-                              asf_path=mocap_dir / "cmu_amc/02.asf")
-    reference = amc.load_amc(mocap_dir / "cmu_amc/02_01.amc")
+def test_load_expmap_whole_file(data):
+    qpos = expmap.load_expmap(data / "cmu_expmap/train/walking/walking_1.txt",
+                              asf_path=data / "cmu_amc/02.asf")
+    reference = amc.load_amc(data / "cmu_amc/02_01.amc")
     assert qpos.shape == reference.shape == (96, 63)  # 343 frames at 120 Hz -> 2.85 s at 0.03 s
     np.testing.assert_allclose(np.linalg.norm(qpos[:, 3:7], axis=1), 1.0, atol=1e-9)
     assert np.abs(_angle_diff(qpos[:, 7:], reference[:, 7:], 2 * np.pi)).max() < 5e-5
 
 
-def _copy_lines(mocap_dir: Path, tmp_path: Path, edit) -> Path:
-    lines = (mocap_dir / "cmu_expmap/train/walking/walking_1.txt").read_text().splitlines()
+def _copy_lines(data: Path, tmp_path: Path, edit) -> Path:
+    lines = (data / "cmu_expmap/train/walking/walking_1.txt").read_text().splitlines()
     path = tmp_path / "clip.txt"
     path.write_text("\n".join(edit(lines)) + "\n")
     return path
@@ -191,17 +187,17 @@ def _copy_lines(mocap_dir: Path, tmp_path: Path, edit) -> Path:
     (lambda lines: lines[:40], "too short"),
     (lambda lines: [], "too short"),
 ])
-def test_bad_files_raise_clip_import_error(mocap_dir, tmp_path, edit, reason):
-    path = _copy_lines(mocap_dir, tmp_path, edit)
+def test_bad_files_raise_clip_import_error(data, tmp_path, edit, reason):
+    path = _copy_lines(data, tmp_path, edit)
     with pytest.raises(amc.ClipImportError) as info:
         expmap.load_expmap(path)
     assert str(path) in str(info.value) and reason in info.value.reason
 
 
-def test_missing_file_and_bad_asf_raise_clip_import_error(tmp_path, mocap_dir):
+def test_missing_file_and_bad_asf_raise_clip_import_error(tmp_path, data):
     with pytest.raises(amc.ClipImportError, match="unreadable exp-map file"):
         expmap.load_expmap(tmp_path / "absent.txt")
     bad_asf = tmp_path / "bad.asf"
     bad_asf.write_text(":bonedata\n begin\n name lfemur\n end\n:hierarchy\n begin\n root lfemur\n end\n")
     with pytest.raises(amc.ClipImportError, match="bad.asf.*axis"):
-        expmap.load_expmap(mocap_dir / "cmu_expmap/train/walking/walking_1.txt", asf_path=bad_asf)
+        expmap.load_expmap(data / "cmu_expmap/train/walking/walking_1.txt", asf_path=bad_asf)

@@ -195,7 +195,7 @@ def close_and_tile_loop(parts: dict[str, np.ndarray], min_s: float) -> dict[str,
         out[name] = quat_mul(quat_power(np.broadcast_to(correction, q.shape), fraction), q)
     out["root_pos"] = parts["root_pos"] - np.outer(fraction, [0.0, parts["root_pos"][-1, 1] - parts["root_pos"][0, 1], 0.0])
     shift = (out["root_pos"][-1] - out["root_pos"][0]) * np.array([1.0, 0.0, 1.0])
-    cycles = max(1, math.ceil(min_s / times[-1] - 1e-9))
+    cycles = max(1, math.ceil(min_s / times[-1] - 1e-6))  # tolerance: dt is printed to 6 digits
     tiled = {}
     for name, value in out.items():
         pieces = [value] + [value[1:] + (k * shift if name == "root_pos" else 0) for k in range(1, cycles)]
