@@ -140,3 +140,16 @@ def test_same_seed_same_episode(task):
     for k in oa:
         np.testing.assert_array_equal(oa[k], ob[k])
     np.testing.assert_array_equal(ra, rb)
+
+
+def test_butterflies_a_fast_swing_through_a_sphere_counts():
+    """The net passes a sphere between two control steps: the swept test catches it."""
+    env = BatchEnv("butterflies", 1, seed=8)
+    env.reset()
+    env.task.spheres[0] = [50.0, 50.0, 2.0]
+    env.task.prev_net[0] = [0.0, 0.0, 2.0]
+    env.buf.geom_xpos[0, 0] = [2.0, 0.0, 2.0]  # where the net ended up, 2 m further in one step
+    env.task.spheres[0, 0] = [1.0, 0.1, 2.0]  # 1 m from both ends, 0.1 m off the path
+    env.task.spheres[0, 1] = [1.0, 0.6, 2.0]  # 0.6 m off the path: missed
+    reward, _, _, info = env.task.evaluate(env.buf, env.datas)
+    assert reward[0] == 1.0 and env.task.alive[0].tolist() == [False] + [True] * 9

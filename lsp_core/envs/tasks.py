@@ -256,7 +256,9 @@ class Stairs(Task):
 class Butterflies(Task):
     """Spheres in an area x area square at 1.43-2.73 m; +1 per sphere the net (left hand) touches.
 
-    Observation: untouched spheres projected onto a unit sphere at the head, rasterised into
+    A sphere counts as touched when the net's path during the control step passes within 0.25 m
+    (net + sphere radius) of its centre. Observation: untouched spheres projected onto a unit
+    sphere at the head, rasterised into
     cell_deg x cell_deg latitude/longitude cells (heading frame; rows latitude from -90 deg,
     columns longitude from -180 deg, 0 = straight ahead); each cell holds exp(-distance) of the
     closest sphere projected into it, 0 where none is.
@@ -277,6 +279,7 @@ class Butterflies(Task):
         super().bind(n, rngs, models)
         self.spheres = np.zeros((n, self.cfg.num_spheres, 3))
         self.alive = np.zeros((n, self.cfg.num_spheres), bool)
+        self.prev_net = np.zeros((n, 3))  # net position at the last observation (start of the next step)
 
     def reset(self, i, rng, model, data):
         super().reset(i, rng, model, data)
@@ -307,11 +310,17 @@ class Butterflies(Task):
         super().observe(buf, rows, out)
         _, yaw = self._root(buf, rows)
         head = buf.xpos[rows, self.idx.head]
+        self.prev_net[rows] = buf.geom_xpos[rows, 0]
         out["butterflies"][rows] = self.raster(head, yaw, self.spheres[rows], self.alive[rows])
 
     def evaluate(self, buf, datas):
-        net = buf.geom_xpos[:, 0]
-        touched = self.alive & (np.linalg.norm(self.spheres - net[:, None], axis=-1) < self.touch_dist)
+        # Swept test: the net's path over the control step (a segment) against each sphere, so a fast
+        # swing through a sphere between two control steps still counts.
+        start, end = self.prev_net[:, None], buf.geom_xpos[:, 0][:, None]
+        path = end - start
+        along = np.clip(np.sum((self.spheres - start) * path, axis=-1) / np.maximum(np.sum(path * path, axis=-1), 1e-12), 0, 1)
+        closest = start + along[..., None] * path
+        touched = self.alive & (np.linalg.norm(self.spheres - closest, axis=-1) < self.touch_dist)
         self.alive &= ~touched
         for i in np.flatnonzero(touched.any(axis=1)):
             self.models[i].site_rgba[self.sites[touched[i]], 3] = 0.0
