@@ -153,3 +153,13 @@ def test_butterflies_a_fast_swing_through_a_sphere_counts():
     env.task.spheres[0, 1] = [1.0, 0.6, 2.0]  # 0.6 m off the path: missed
     reward, _, _, info = env.task.evaluate(env.buf, env.datas)
     assert reward[0] == 1.0 and env.task.alive[0].tolist() == [False] + [True] * 9
+
+
+def test_per_episode_geometry_is_per_env():
+    env = BatchEnv("gaps", 2, seed=9)
+    env.reset()
+    box = env.task.boxes[1]
+    assert env.models[0] is not env.models[1]
+    assert not np.allclose(env.models[0].geom_size[box], env.models[1].geom_size[box])
+    lengths = 2 * np.array([m.geom_size[env.task.boxes[1:], 0] for m in env.models])
+    assert lengths.min() >= 1.3 * 1.0 - 1e-9 and lengths.max() <= 1.3 * 2.5 + 1e-9  # App. B: x 1.3
