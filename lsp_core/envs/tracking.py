@@ -59,6 +59,7 @@ class Tracking(Task):
             raise ValueError(f"clip store {cfg.store}: every clip is shorter than min_steps + 2 = {cfg.min_steps + 2}")
         self.clip_ids = [c for c, k in zip(ids, keep) if k]
         self.frames = frames[keep]
+        self._clip_index = {c: k for k, c in enumerate(self.clip_ids)}
         self.offsets = np.concatenate([[0], np.cumsum(self.frames)[:-1]])
         self._flat = {k: np.zeros((int(self.frames.sum()),) + shape) for k, shape in _FLAT_FIELDS.items()}
         self.num_starts = frames[keep] - 1 - cfg.min_steps
@@ -74,7 +75,7 @@ class Tracking(Task):
         if clip_id not in self._cache:
             mu = np.tanh(self.store.latents(clip_id)[0]) if self.cfg.use_latents else None
             ref = reference.build_reference(self.model, self.idx, clip_id, self.store.qpos(clip_id), self.dt_s, mu)
-            c = self.clip_ids.index(clip_id)
+            c = self._clip_index[clip_id]
             if ref.frames != self.frames[c]:
                 raise ValueError(f"clip store {self.cfg.store}: clip {clip_id!r} has {ref.frames} frames, "
                                  f"its index row says {self.frames[c]}")
@@ -100,11 +101,13 @@ class Tracking(Task):
 
     def start_at(self, i: int, data, clip_id: str, frame: int) -> None:
         """Put env i on ``clip_id`` at ``frame`` (state from the reference); BatchEnv runs mj_forward."""
+        if clip_id not in self._clip_index:
+            raise ValueError(f"tracking: clip {clip_id!r} is not among this task's clips")
         ref = self.clip(clip_id)
         if not 0 <= frame < ref.frames - 1:
             raise ValueError(f"tracking: frame {frame} outside clip {clip_id!r} (0..{ref.frames - 2})")
         self.refs[i], self.t[i] = ref, frame
-        self.clip_index[i] = self.clip_ids.index(clip_id)
+        self.clip_index[i] = self._clip_index[clip_id]
         data.qpos[:] = ref.qpos[frame]
         data.qvel[:] = ref.qvel[frame]
         data.act[:] = ref.activation[frame]
