@@ -12,6 +12,7 @@ restart), which moves MuJoCo's own cost per step.
 from __future__ import annotations
 
 import copy
+import os
 import time
 
 import mujoco
@@ -55,8 +56,30 @@ def reset_ms(env: BatchEnv, repeats: int = 100) -> float:
     return 1e3 * (time.perf_counter() - t0) / repeats
 
 
+def _pin_to_one_core() -> tuple[set | None, int | None]:
+    """Pin this process to one allowed core (Linux); returns (previous affinity, core) or (None, None)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None, None
+    allowed = os.sched_getaffinity(0)
+    core = min(allowed)
+    os.sched_setaffinity(0, {core})
+    return allowed, core
+
+
 def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, progress=None, **task_kwargs) -> dict:
-    """{"task", "n", "env_steps_per_s", "raw_control_steps_per_s", "ratio", "reset_ms", ...}; steps are per env."""
+    """{"task", "n", "env_steps_per_s", "raw_control_steps_per_s", "ratio", "reset_ms", ...}; steps are per env.
+
+    The process is pinned to one core for the measurement (both raw and env run there)."""
+    allowed, core = _pin_to_one_core()
+    try:
+        result = _bench(task, n, seconds, seed, progress, **task_kwargs)
+    finally:
+        if allowed is not None:
+            os.sched_setaffinity(0, allowed)
+    return {**result, "core": core}
+
+
+def _bench(task: str, n: int, seconds: float, seed: int, progress, **task_kwargs) -> dict:
     env = BatchEnv(task, n, seed=seed, **task_kwargs)
     env.reset()
     models = [copy.copy(m) for m in env.models]
