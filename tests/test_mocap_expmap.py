@@ -171,6 +171,32 @@ def test_load_expmap_whole_file(data):
     assert np.abs(_angle_diff(qpos[:, 7:], reference[:, 7:], 2 * np.pi)).max() < 5e-5
 
 
+@pytest.mark.parametrize("expmap_file", ["test/walking_extra/walking_6", "train/walking_extra/walking_22",
+                                         "train/walking_extra/walking_48", "train/running/running_3"])
+def test_unpaired_clips_move_the_way_they_face(data, expmap_file):
+    """Clips with no AMC copy: the root's Euler branch (module docstring) must give a heading that
+    matches the direction of travel (a wrong branch mirrors it: walking_22 starts at rx = -167°,
+    walking_48 turns to ry = -83°; both fail with the other branch)."""
+    import mujoco
+
+    from lsp_core import humanoid
+
+    qpos = expmap.load_expmap(data / "cmu_expmap" / f"{expmap_file}.txt")[::3]
+    model = humanoid.floor_model()
+    state = mujoco.MjData(model)
+    left, right = model.body("walker/lfemur").id, model.body("walker/rfemur").id
+    facing = []
+    for q in qpos:
+        state.qpos[:] = q
+        mujoco.mj_kinematics(model, state)
+        hips = state.xpos[left, :2] - state.xpos[right, :2]
+        facing.append([hips[1], -hips[0]])  # right-to-left hip axis turned by -90°: forward
+    facing, travel = np.array(facing)[:-1], np.diff(qpos[:, :2], axis=0)
+    moving = np.linalg.norm(travel, axis=1) > 0.5 * 3 * amc.CONTROL_DT_S  # faster than 0.5 m/s
+    cos = np.sum(facing * travel, 1)[moving] / np.linalg.norm(facing[moving], axis=1) / np.linalg.norm(travel[moving], axis=1)
+    assert moving.mean() > 0.5 and np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))) < 20.0
+
+
 def _copy_lines(data: Path, tmp_path: Path, edit) -> Path:
     lines = (data / "cmu_expmap/train/walking/walking_1.txt").read_text().splitlines()
     path = tmp_path / "clip.txt"
