@@ -50,11 +50,15 @@ class TrajectoryBatcher:
 
     Unrolls whose policy version lags the learner by more than ``max_version_lag`` updates are
     dropped and counted (bounded staleness); lags of used data are kept for min/avg/max metrics.
+    At most ``max_buffered_batches`` batches are held; beyond that the oldest unrolls are dropped
+    and counted (memory stays bounded when actors outpace training).
     """
 
-    def __init__(self, spec: ObsSpec, batch_trajectories: int, max_version_lag: int) -> None:
+    def __init__(self, spec: ObsSpec, batch_trajectories: int, max_version_lag: int, max_buffered_batches: int = 4) -> None:
         self.spec, self.batch_trajectories, self.max_version_lag = spec, batch_trajectories, max_version_lag
+        self.max_buffered = max_buffered_batches * batch_trajectories     # memory bound when training lags behind
         self.buffer: collections.deque = collections.deque()
+        self.buffered = 0
         self.counts = collections.Counter()
         self.lags: list[int] = []
 
@@ -67,15 +71,20 @@ class TrajectoryBatcher:
             log.warning("dropped unroll from actor %s: dims %s, learner expects %s", msg["actor_id"], dims, want)
             return
         self.buffer.append(msg)
+        self.buffered += msg["obs_policy"].shape[1]
+        while self.buffered - self.buffer[0]["obs_policy"].shape[1] >= self.max_buffered:
+            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]      # on-policy: keep the freshest data
+            self.counts["dropped_buffer_full"] += 1
 
     def next_batch(self, version: int):
         from lsp_core.rl.vmpo import Unroll
 
         while self.buffer and version - self.buffer[0]["policy_version"] > self.max_version_lag:
             self.counts["dropped_stale"] += 1
-            self.buffer.popleft()
-        if sum(m["obs_policy"].shape[1] for m in self.buffer) < self.batch_trajectories:
+            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]
+        if self.buffered < self.batch_trajectories:
             return None
+        self.buffered -= self.batch_trajectories
         parts, need = [], self.batch_trajectories
         while need > 0:
             msg = self.buffer.popleft()

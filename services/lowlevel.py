@@ -361,4 +361,7 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     result.update(compare_policies(baseline, final, store, task_kwargs, args.task, max_steps=evaluate_steps))
     png = plot_learning_curve(run_dir / "metrics.jsonl", run_dir / "plots" / "lowlevel_learning_curve.png")
     result["learning_curve_png"] = str(png) if png else None
+    from lsp_core.runio import write_json
+
+    write_json(run_dir / "lowlevel_result.json", result)
     return result

@@ -1,5 +1,6 @@
 """Faults with real processes on loopback: ``lsp up`` runs router, V-MPO learner and 2 actors;
 kill -9 an actor, feed bad messages, kill -9 the learner; everything recovers (issue 5, Faults)."""
+import json
 import os
 import re
 import signal
@@ -52,7 +53,7 @@ def up(small_store, tmp_path):
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         with Bus(BusConfig(connect=[endpoint], run=run, open_timeout_s=60), "status", "test") as bus:
-            yield proc, bus, StatusMonitor(bus), tmp_path / "run"
+            yield proc, bus, StatusMonitor(bus), tmp_path / "run", (run, endpoint)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGTERM)
@@ -66,9 +67,18 @@ def up(small_store, tmp_path):
 
 
 def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
-    proc, bus, monitor, run_dir = up
+    proc, bus, monitor, run_dir, (run, endpoint) = up
     updates = lambda: _service(monitor.snapshot(), "learner").get("learner/updates", 0)  # noqa: E731
     assert _until(lambda: updates() >= 3 and monitor.snapshot()["num_actors_alive"] == 2, 120), "pool never trained"
+
+    # lsp status --json: one object naming every live service with the pool's rates
+    out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--run", run, "--connect", endpoint, "--json",
+                          "--wait-s", "2.5"], capture_output=True, text=True, timeout=60)
+    status = json.loads(out.stdout.strip().splitlines()[-1])
+    assert {("router", "0"), ("learner", "0"), ("actor", "0"), ("actor", "1")} <= {
+        (s["role"], s["id"]) for s in status["services"] if s["alive"]}, status
+    assert status["env_steps_per_s"] > 0 and status["learner_updates"] >= 3 and status["policy_version"] >= 3
+    assert "loss/policy" in status["losses"]
 
     # kill -9 an actor: the learner keeps updating, the launcher restarts it with current weights
     victim = _child(proc, r"actor --id 0\b")

@@ -120,6 +120,14 @@ def test_lowlevel_batcher_splits_columns_and_bounds_staleness(spec):
     assert batcher.counts["dropped_shape"] == 1 and not batcher.buffer
 
 
+def test_lowlevel_batcher_memory_is_bounded_keeping_the_freshest(spec):
+    batcher = TrajectoryBatcher(spec, batch_trajectories=4, max_version_lag=1000, max_buffered_batches=2)
+    for seq in range(10):
+        batcher.add({**_message(spec, version=seq, batch=4, seed=seq), "seq": seq})
+    assert batcher.buffered == 8 and [m["seq"] for m in batcher.buffer] == [8, 9]
+    assert batcher.counts["dropped_buffer_full"] == 8
+
+
 def test_lowlevel_checkpoints_keep_baseline_and_skip_damaged(tmp_path):
     ckpts = Checkpoints(tmp_path, keep=2)
     for version in (0, 10, 20, 30):
