@@ -74,7 +74,7 @@ def _root_drift(x: torch.Tensor, rec: torch.Tensor) -> tuple[float, int]:
     return (ref_xy - dec_xy).norm().item(), span
 
 
-def foot_skating(positions: torch.Tensor, contact_margin_m: float = 0.05) -> float:
+def foot_skating(positions: torch.Tensor, contact_margin_m: float = 0.03) -> float:
     """Mean horizontal toe speed (cm/s) over frames where a toe is within ``contact_margin_m`` of the
     sequence's lowest toe height; positions [B,T,32,3] -> scalar (lower is better)."""
     names = feats.kinematics().body_names

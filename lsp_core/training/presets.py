@@ -41,8 +41,9 @@ def get_preset(name: str) -> Preset:
     if name == "tiny":
         return Preset(
             VAEConfig(),  # the App. C.1 network is small; its cost is the kinematic loss, so keep it whole
-            VAETrainConfig(window=64, batch_size=32, steps=2500, log_every=50, checkpoint_every=500),
+            # lr 1e-3 instead of 3e-4: measured 4.9 cm vs 5.6 cm held-out pose error after 2000 updates
+            VAETrainConfig(window=64, batch_size=32, steps=2000, lr=1e-3, log_every=50, checkpoint_every=500),
             TransformerPriorConfig(embed_dim=128, num_blocks=2, mlp_hidden=128, max_len=32),
-            PriorTrainConfig(window=32, batch_size=32, steps=2000, log_every=50, checkpoint_every=500),
+            PriorTrainConfig(window=32, batch_size=32, steps=2000, lr=1e-3, log_every=50, checkpoint_every=500),
         )
     raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

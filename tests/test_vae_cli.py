@@ -1,0 +1,72 @@
+"""A short run of every model command, in order, on a small real clip store (issue 3 item 9)."""
+import json
+
+import pytest
+import torch
+
+from lsp_core.mocap import ClipStore
+from lsp_core.mocap.importer import import_clips
+from lsp_core.runio import read_json
+from services.cli import main
+
+torch.set_num_threads(1)
+AMC = "/work/shared/data/mocap/cmu_amc"
+CLIPS = [f"07_{i:02d}" for i in range(1, 12)] + [f"08_{i:02d}" for i in range(1, 6)]
+SMALL = ["--steps", "4", "--batch", "4", "--window", "16", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli_store")
+    import_clips([f"{AMC}/{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
+    return root
+
+
+def _last_json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
+    run, data = tmp_path / "run", str(store_dir)
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "early")] + SMALL) == 2
+    err = capsys.readouterr().err
+    assert "no latents for clip" in err and "lsp encode --run" in err
+
+    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run)] + SMALL) == 0
+    assert _last_json(capsys)["steps"] == 4
+    config = read_json(run / "config.json")
+    assert config["preset"] == "tiny" and config["vae_train"]["steps"] == 4 and config["vae"]["latent_dim"] == 32
+
+    assert main(["encode", "--run", str(run), "--data", data, "--no-progress"]) == 0
+    meta = _last_json(capsys)
+    store = ClipStore(store_dir)
+    mu, std = store.latents(store.ids()[0])
+    assert mu.shape == (store.info(store.ids()[0])["frames"], 32) and (std > 0).all()
+    assert meta["squash"] == "tanh" and read_json(store_dir / "latents" / "meta.json")["vae_run"] == str(run.resolve())
+
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run)] + SMALL) == 0
+    assert _last_json(capsys)["steps"] == 4 and (run / "prior.pt").exists()
+
+    assert main(["eval", "vae", "--run", str(run), "--data", data, "--json"]) == 0
+    vae_eval = _last_json(capsys)
+    assert vae_eval["joint_error_cm"] > 0 and vae_eval["root_drift_cm_10s"] >= 0
+
+    assert main(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "2"] + SMALL) == 0
+    prior_eval = _last_json(capsys)
+    for key in ("nll_gmm8", "nll_gaussian", "nll_lstm", "sample_log_prob", "real_log_prob", "sample_foot_skating_cm_s"):
+        assert isinstance(prior_eval[key], float), key
+    assert (run / "prior_gaussian.pt").exists() and (run / "prior_lstm.pt").exists()
+    for name in ("vae_reconstruction", "prior_samples", "loss_curves"):
+        assert (run / "plots" / f"{name}.png").stat().st_size > 1000
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert {"vae/loss", "prior/nll", "prior_lstm/nll", "prior_gaussian/nll"} <= {k for r in rows for k in r}
+
+
+def test_train_vae_with_another_preset_on_an_existing_run_is_refused(store_dir, tmp_path, capsys):
+    run, data = tmp_path / "run", str(store_dir)
+    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run)] + SMALL) == 0
+    cfg = read_json(run / "config.json")
+    cfg["vae"]["latent_dim"] = 16  # an edited config no longer matches the checkpoint
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert main(["train", "vae", "--data", data, "--out", str(run), "--steps", "6", "--no-progress"]) == 2
+    assert "latent size 32, but the config asks for 16" in capsys.readouterr().err
