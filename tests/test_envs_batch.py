@@ -169,6 +169,14 @@ def test_unstable_simulation_truncates_that_env_only():
     assert info["physics_unstable"].tolist() == [0.0, 1.0]
     assert truncated.tolist() == [False, True] and not terminated.any() and reward[1] == 0.0
     np.testing.assert_allclose(env.root_pos[1], env.task.start_qpos[:3], atol=1e-9)  # a proper task reset
+    _, _, _, truncated, info = env.step(np.zeros((2, 56)))
+    assert not truncated.any() and not info["physics_unstable"].any()
+    env.datas[0].qvel[:] = np.nan  # a second blow-up, in the other env, is seen too
+    _, _, _, truncated, info = env.step(np.zeros((2, 56)))
+    assert info["physics_unstable"].tolist() == [1.0, 0.0] and truncated.tolist() == [True, False]
+    env.datas[1].qvel[:] = 1e12  # the same env again
+    _, _, _, truncated, info = env.step(np.zeros((2, 56)))
+    assert info["physics_unstable"].tolist() == [0.0, 1.0]
 
 
 def test_demo_step_runs_every_transfer_task(tmp_path):

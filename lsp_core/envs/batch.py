@@ -90,6 +90,7 @@ class BatchEnv:
         self._all = np.arange(n)
         self._kin = self.task.kinematics
         self._unstable = np.zeros(n, bool)
+        self._warnings = [d.warning for d in self.datas]
         self.physics_s = 0.0  # cumulative wall time inside the MuJoCo calls of step() (for benchmarks)
 
     # -- state -------------------------------------------------------------------------------
@@ -175,17 +176,20 @@ class BatchEnv:
         """Step every env; returns a bool [n] of envs whose simulation blew up (MuJoCo reset them)."""
         kin, gather, clock = self._kin, self.buf.gather, time.perf_counter
         spent, unstable = 0.0, self._unstable
-        for i, (m, d) in enumerate(zip(self.models, self.datas)):
+        for i, (m, d, warnings) in enumerate(zip(self.models, self.datas, self._warnings)):
             d.ctrl[:] = actions[i]
-            warn = d.warning
-            bad = warn[_BADQPOS].number + warn[_BADQVEL].number + warn[_BADQACC].number
             t0 = clock()
             mujoco.mj_step2(m, d)
             mujoco.mj_step(m, d, config.SUBSTEPS - 1)
             mujoco.mj_step1(m, d)
             spent += clock() - t0
-            # On NaN/inf/huge qpos, qvel or qacc MuJoCo counts a warning and calls mj_resetData.
-            unstable[i] = warn[_BADQPOS].number + warn[_BADQVEL].number + warn[_BADQACC].number != bad
+            # On NaN/inf/huge qpos, qvel or qacc MuJoCo calls mj_resetData and counts a warning;
+            # the counts are cleared whenever seen, so any count means "this step".
+            count = warnings.number
+            unstable[i] = bool(count[_BADQPOS] or count[_BADQVEL] or count[_BADQACC])
+            if unstable[i]:
+                for k in (_BADQPOS, _BADQVEL, _BADQACC):
+                    warnings[k].number = 0
             gather(i, d, kin)
         self.physics_s += spent
         return unstable
