@@ -1,0 +1,234 @@
+"""Training and evaluating a high-level SAC policy on a transfer task (Section 3, App. C.4).
+
+One process steps ``num_envs`` task instances in lockstep (the kinematic low level is cheap enough);
+the distributed version runs the same pieces in actors and a learner. Per step: the policy (or uniform
+random latents during warm-up) decides for envs whose option ended, the option controller executes
+(k = 1 for plain SAC), Explore may substitute prior latents, the task steps. Transitions enter the
+replay with the step-conditioned fields of Sec. 3.3 (step index i, reward sum to the option's end,
+discount gamma^(k-i)); every ``samples_per_update`` samples SAC takes ``grad_steps`` steps.
+Evaluation (App. C.4): every ``eval_every`` samples, ``eval_episodes`` instances with fixed
+per-instance seeds, deterministic policy, one episode each; the mean return is the curve point.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from lsp_core.rl import integrations as integ
+from lsp_core.rl.replay import ReplayBuffer
+from lsp_core.rl.sac import SACConfig, SACLearner
+
+METHODS = ("none", "explore", "regularize", "options", "repeat", "explore-lstm", "explore-dataset")
+EVAL_SEED_BASE = 1_000_000  # evaluation instance i uses seed EVAL_SEED_BASE + i, the same for every run
+
+
+@dataclass(frozen=True)
+class HighLevelConfig:
+    """A transfer run (App. C.4); ``preset("tiny")`` shrinks budgets, never code paths."""
+
+    method: str = "none"
+    total_samples: int = 20_000_000  # App. C.4 curves span 20M samples
+    eval_every: int = 100_000  # App. C.4: "every 100k samples"
+    eval_episodes: int = 50  # App. C.4: "50 task instances using fixed, per-instance seeds"
+    num_envs: int = 5  # App. C.4: 5 actors
+    max_context: int = 8  # history kept for prior conditioning (c in {1, 4, 8})
+    sac: SACConfig = field(default_factory=SACConfig)
+    explore: integ.ExploreConfig = field(default_factory=integ.ExploreConfig)
+    regularize: integ.RegularizeConfig = field(default_factory=integ.RegularizeConfig)
+    options: integ.OptionsConfig = field(default_factory=integ.OptionsConfig)
+    repeat: int = 2  # App. "SAC and Action Repeat": every action twice
+    task_overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"HighLevelConfig.method {self.method!r} is not one of {METHODS}")
+        for name in ("total_samples", "eval_every", "eval_episodes", "num_envs", "max_context", "repeat"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"HighLevelConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def option_length(self) -> int:
+        return {"options": self.options.length, "repeat": self.repeat}.get(self.method, 1)
+
+
+def preset(name: str, **overrides) -> HighLevelConfig:
+    """``paper`` (App. C.4 values) or ``tiny`` (CPU minutes: 30k samples, schedules scaled to the budget)."""
+    if name == "paper":
+        return HighLevelConfig(**overrides)
+    if name != "tiny":
+        raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'tiny'")
+    total = overrides.pop("total_samples", 30_000)
+    sac = SACConfig(lr=1e-3, gamma=0.95, batch_size=128, replay_size=200_000, samples_per_update=20, grad_steps=10,
+                    warmup_samples=2_000, hidden=64, init_temperature=0.1)
+    base = dict(total_samples=total, eval_every=max(1, total // 6), eval_episodes=20, num_envs=10, sac=sac,
+                explore=integ.ExploreConfig(eps_anneal_samples=total),
+                regularize=integ.RegularizeConfig(delta_anneal_samples=total),
+                task_overrides={"area_m": 4.0, "max_steps": 300, "radius_m": 2.0})
+    base.update(overrides)
+    return HighLevelConfig(**base)
+
+
+class _Pending:
+    """Per-env steps of the current option, emitted as step-conditioned transitions when it ends."""
+
+    def __init__(self, n: int) -> None:
+        self.rows: list[list[tuple]] = [[] for _ in range(n)]
+
+    def add(self, i: int, obs, action, step_index: int, reward: float, context) -> None:
+        self.rows[i].append((obs, action, step_index, reward, context))
+
+    def flush(self, i: int, next_obs, terminated: bool, gamma: float) -> list[dict]:
+        steps, self.rows[i] = self.rows[i], []
+        out, ret = [], 0.0
+        for back, (obs, action, step_index, reward, context) in enumerate(reversed(steps), 1):
+            ret = reward + gamma * ret
+            out.append({"obs": obs, "action": action, "step_index": step_index, "reward": ret, "next_obs": next_obs,
+                        "done": float(terminated), "discount": gamma ** back, "context": context})
+        return out
+
+
+def make_replay(cfg: HighLevelConfig, obs_dim: int, dim: int) -> ReplayBuffer:
+    return ReplayBuffer(min(cfg.sac.replay_size, cfg.total_samples), {
+        "obs": (obs_dim,), "action": (dim,), "reward": (), "next_obs": (obs_dim,), "done": (), "discount": (),
+        "step_index": (), "context": (cfg.max_context, dim)})
+
+
+def make_controller(cfg: HighLevelConfig, n: int, dim: int, prior_source) -> integ.OptionController:
+    continuation = "prior" if cfg.method == "options" else "repeat"
+    return integ.OptionController(integ.OptionsConfig(cfg.option_length, continuation), n, dim, prior_source)
+
+
+@torch.no_grad()
+def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None) -> dict:
+    """App. C.4 protocol: one episode per fixed-seed instance, deterministic policy -> mean return etc."""
+    n, dim = task.n, task.latent_dim
+    obs = task.reset([EVAL_SEED_BASE + i for i in range(n)])
+    ctrl = make_controller(cfg, n, dim, prior_source)
+    history = np.zeros((n, cfg.max_context, dim), np.float32)
+    returns, alive, successes = np.zeros(n), np.ones(n, bool), np.zeros(n)
+    while alive.any():
+        rows = np.flatnonzero(ctrl.needs_decision)
+        if len(rows):
+            first = policy.act(torch.as_tensor(obs[rows]), deterministic=True).numpy()
+            ctrl.begin(rows, first, history[rows])
+        z, _ = ctrl.next()
+        obs, reward, term, trunc, info = task.step(z)
+        returns += reward * alive
+        successes += info.get("success", np.zeros(n)) * alive
+        history = np.concatenate([history[:, 1:], z[:, None]], axis=1)
+        ended = term | trunc
+        ctrl.end(np.flatnonzero(ended))
+        alive &= ~ended
+    return {"mean_return": float(returns.mean()), "std_return": float(returns.std()), "success_rate": float(successes.mean())}
+
+
+class HighLevelTrainer:
+    """Holds the learner, replay, integrations and counters; ``run(until_samples)`` trains and evaluates."""
+
+    def __init__(self, cfg: HighLevelConfig, make_task, seed: int = 0, prior_source=None, log=print) -> None:
+        self.cfg, self.seed, self.log = cfg, seed, log
+        self.task = make_task(cfg.num_envs)
+        self.eval_task = make_task(cfg.eval_episodes)
+        n, dim = self.task.n, self.task.latent_dim
+        needs_prior = cfg.method not in ("none", "repeat")
+        if needs_prior and prior_source is None:
+            raise ValueError(f"method {cfg.method!r} needs a prior source")
+        self.prior = prior_source
+        sac_cfg = dataclasses.replace(cfg.sac, option_length=cfg.option_length)
+        self.learner = SACLearner(sac_cfg, self.task.obs_dim, dim, seed)
+        self.replay = make_replay(cfg, self.task.obs_dim, dim)
+        self.ctrl = make_controller(cfg, n, dim, prior_source)
+        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, seed) if cfg.method.startswith("explore") else None
+        self.regularize = integ.Regularize(cfg.regularize, prior_source) if cfg.method == "regularize" else None
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.pending = _Pending(n)
+        self.history = np.zeros((n, cfg.max_context, dim), np.float32)
+        self.obs = self.task.reset([seed * 100_003 + i for i in range(n)])
+        self.samples, self.last_update, self.next_eval = 0, 0, 0
+        self.curve: list[dict] = []
+        self.metrics: dict = {}
+
+    def _decide(self) -> None:
+        rows = np.flatnonzero(self.ctrl.needs_decision)
+        if not len(rows):
+            return
+        if self.samples < self.cfg.sac.warmup_samples:
+            first = self.rng.uniform(-1, 1, size=(len(rows), self.task.latent_dim)).astype(np.float32)
+        else:
+            first = self.learner.policy.act(torch.as_tensor(self.obs[rows]), False, self.generator).numpy()
+        self.ctrl.begin(rows, first, self.history[rows])
+
+    def _env_step(self) -> None:
+        self._decide()
+        decision = self.ctrl.plan[:, 0].copy()
+        z, step_index = self.ctrl.next()
+        if self.explore is not None:
+            z, _ = self.explore.select(z, self.history, self.samples)
+        stored = z if self.cfg.option_length == 1 else decision
+        obs2, reward, term, trunc, info = self.task.step(z)
+        ended = term | trunc
+        for i in range(self.task.n):
+            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
+        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
+        finished = ended | (self.ctrl.index >= self.cfg.option_length)
+        rows = []
+        for i in np.flatnonzero(finished):
+            rows += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.cfg.sac.gamma)
+        if rows:
+            self.replay.add(**{k: np.stack([r[k] for r in rows]) for k in rows[0]})
+        ended_rows = np.flatnonzero(ended)
+        self.ctrl.end(ended_rows)
+        self.history[ended_rows] = 0.0
+        if self.explore is not None:
+            self.explore.reset(ended_rows)
+        self.obs = obs2
+        self.samples += self.task.n
+
+    def _update(self) -> None:
+        sac = self.cfg.sac
+        if self.samples < sac.warmup_samples or self.samples - self.last_update < sac.samples_per_update:
+            return
+        self.last_update = self.samples
+        for _ in range(sac.grad_steps):
+            batch = self.replay.sample(sac.batch_size, self.rng)
+            if self.regularize is not None:
+                batch = self.regularize.augment(batch, self.samples)
+            self.metrics = self.learner.step(batch)
+
+    def run(self, until_samples: int | None = None, progress=None) -> list[dict]:
+        """Train up to ``until_samples`` (default: the config's total), evaluating on schedule."""
+        until = self.cfg.total_samples if until_samples is None else until_samples
+        start = time.time()
+        while self.samples < until:
+            if self.samples >= self.next_eval:
+                self._evaluate(start)
+            self._env_step()
+            self._update()
+            if progress is not None:
+                progress(self.samples)
+        if self.samples >= self.next_eval:
+            self._evaluate(start)
+        return self.curve
+
+    def _evaluate(self, start: float) -> None:
+        point = {"samples": self.samples, **evaluate(self.learner.policy, self.eval_task, self.cfg, self.prior),
+                 "time/elapsed_s": round(time.time() - start, 2), **{k: v for k, v in self.metrics.items() if "/" in k}}
+        if self.explore is not None:
+            point.update(self.explore.counts)
+        self.curve.append(point)
+        self.next_eval = self.samples + self.cfg.eval_every
+        self.log(f"[{self.cfg.method} seed {self.seed}] samples {self.samples}: mean return {point['mean_return']:.3f}")
+
+    def state_dict(self) -> dict:
+        return {"learner": self.learner.state_dict(), "samples": self.samples, "last_update": self.last_update,
+                "next_eval": self.next_eval, "curve": self.curve}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.samples, self.last_update = int(state["samples"]), int(state["last_update"])
+        self.next_eval, self.curve = int(state["next_eval"]), list(state["curve"])
