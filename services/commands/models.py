@@ -68,9 +68,13 @@ def _store(args):
 
 
 def _threads():
+    """Torch intra-op threads: $LSP_THREADS, default 1 (the 2-core machines are shared; measured: 2 threads
+    under contention ran the tiny VAE about 50x slower than 1)."""
+    import os
+
     import torch
 
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    torch.set_num_threads(max(1, int(os.environ.get("LSP_THREADS", "1"))))
 
 
 def cmd_train_vae(args) -> int:
@@ -226,7 +230,8 @@ def _refusing(func):
 
 
 def register(cli) -> None:
-    p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)", group_help="training")
+    p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)",
+                    group_help="training")
     add_data_flag(p)
     p.add_argument("--out", required=True, help="run directory")
     _add_train_flags(p)
@@ -241,11 +246,13 @@ def register(cli) -> None:
     p.add_argument("--components", type=int, default=None, help="mixture components (1 = single Gaussian)")
     p.add_argument("--name", default=None, help="checkpoint name (default prior / prior_lstm)")
     _add_train_flags(p)
-    p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots", group_help="evaluation")
+    p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
+                    group_help="evaluation")
     add_data_flag(p)
     p.add_argument("--run", required=True)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
-    p = cli.command("eval", "prior", _refusing(cmd_eval_prior), help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots")
+    p = cli.command("eval", "prior", _refusing(cmd_eval_prior),
+                    help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots")
     add_data_flag(p)
     p.add_argument("--run", required=True)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
