@@ -66,13 +66,18 @@ def _pin_to_one_core() -> tuple[set | None, int | None]:
     return allowed, core
 
 
-def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, progress=None, **task_kwargs) -> dict:
+def bench_env(task: str, n: int = 16, seconds: float = 10.0, seed: int = 0, progress=None, composer: bool = False,
+              **task_kwargs) -> dict:
     """{"task", "n", "env_steps_per_s", "raw_control_steps_per_s", "ratio", "reset_ms", ...}; steps are per env.
 
-    The process is pinned to one core for the measurement (both raw and env run there)."""
+    The process is pinned to one core for the measurement (raw, env and, with ``composer``,
+    dm_control's composer env all run there)."""
     allowed, core = _pin_to_one_core()
     try:
         result = _bench(task, n, seconds, seed, progress, **task_kwargs)
+        if composer:
+            result.update(bench_composer(seconds=min(5.0, seconds), seed=seed))
+            result["env_vs_composer"] = round(result["env_steps_per_s"] / result["composer_steps_per_s"], 2)
     finally:
         if allowed is not None:
             os.sched_setaffinity(0, allowed)
@@ -115,3 +120,30 @@ def _bench(task: str, n: int, seconds: float, seed: int, progress, **task_kwargs
         "physics_us_per_env_step_in_env": round(1e6 * env.physics_s / (env_steps * n), 1),
         "raw_us_per_env_step": round(1e6 / raw_rate, 1),
     }
+
+
+def bench_composer(seconds: float = 5.0, seed: int = 0) -> dict:
+    """dm_control's composer GoToTarget with the same walker at the same rates, for context:
+    {"composer_steps_per_s", "composer_reset_ms"} (one env; per-step Python observables)."""
+    from dm_control import composer
+    from dm_control.locomotion.arenas import floors
+    from dm_control.locomotion.tasks import go_to_target
+
+    from lsp_core import humanoid
+
+    task = go_to_target.GoToTarget(humanoid.make_walker(), floors.Floor(), physics_timestep=config.PHYSICS_DT_S,
+                                   control_timestep=config.CONTROL_DT_S)
+    env = composer.Environment(task, random_state=seed, strip_singleton_obs_buffer_dim=True)
+    rng = np.random.default_rng(seed)
+    spec = env.action_spec()
+    env.reset()
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        if env.step(rng.uniform(spec.minimum, spec.maximum)).last():
+            env.reset()
+        steps += 1
+    rate = steps / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for _ in range(10):
+        env.reset()
+    return {"composer_steps_per_s": round(rate, 1), "composer_reset_ms": round(1e3 * (time.perf_counter() - t0) / 10, 2)}
