@@ -227,3 +227,8 @@ def test_missing_file_and_bad_asf_raise_clip_import_error(tmp_path, data):
     bad_asf.write_text(":bonedata\n begin\n name lfemur\n end\n:hierarchy\n begin\n root lfemur\n end\n")
     with pytest.raises(amc.ClipImportError, match="bad.asf.*axis"):
         expmap.load_expmap(data / "cmu_expmap/train/walking/walking_1.txt", asf_path=bad_asf)
+    small_asf = tmp_path / "small.asf"  # a valid ASF whose skeleton is not the 38-block CMU one
+    small_asf.write_text(":bonedata\n begin\n name lfemur\n axis 0 0 20 XYZ\n dof rx ry rz\n end\n"
+                         ":hierarchy\n begin\n root lfemur\n end\n")
+    with pytest.raises(amc.ClipImportError, match="walking_1.txt.*small.asf does not fit the exp-map layout"):
+        expmap.load_expmap(data / "cmu_expmap/train/walking/walking_1.txt", asf_path=small_asf)

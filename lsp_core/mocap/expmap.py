@@ -134,7 +134,7 @@ def read_asf(path: str | Path) -> AsfSkeleton:
         axis_deg[name] = tuple(float(a) for a in fields["axis"][:3])
         dofs[name] = tuple(d.lower() for d in fields.get("dof", ()))
     children = {}
-    for line in hierarchy.split("end", 1)[0].splitlines():
+    for line in re.split(r"^\s*end\s*$", hierarchy, maxsplit=1, flags=re.M)[0].splitlines():
         tokens = line.split()
         if tokens and tokens[0] != "begin":
             children[tokens[0]] = tuple(tokens[1:])
@@ -300,4 +300,8 @@ def load_expmap(path: str | Path, asf_path: str | Path | None = None) -> np.ndar
     """
     skeleton = read_asf(asf_path) if asf_path is not None else cmu_skeleton()
     rows = read_expmap_rows(path)
-    return amc_values_to_qpos(expmap_frame_values(rows, skeleton), AMC_FPS, name=str(path))
+    try:
+        values = expmap_frame_values(rows, skeleton)
+    except (ValueError, KeyError) as exc:
+        raise ClipImportError(path, f"skeleton {asf_path or 'CMU built-in'} does not fit the exp-map layout: {exc}") from exc
+    return amc_values_to_qpos(values, AMC_FPS, name=str(path))
