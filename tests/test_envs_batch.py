@@ -78,6 +78,8 @@ def test_physics_state_accessors_are_copies():
     assert not np.allclose(env.qpos, 5.0)
     with pytest.raises(ValueError, match=r"set_state\(1\) needs qpos \[63\]"):
         env.set_state(1, np.zeros(10))
+    with pytest.raises(ValueError, match=r"set_state\(0\): qpos and qvel must be finite"):
+        env.set_state(0, np.full(63, np.nan))
 
 
 def test_gym_ids_registered_and_env_passes_the_checker():

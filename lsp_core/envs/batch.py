@@ -117,6 +117,8 @@ class BatchEnv:
         if qpos.shape != (self.models[i].nq,) or qvel.shape != (self.models[i].nv,):
             raise ValueError(f"{self.name}: set_state({i}) needs qpos [{self.models[i].nq}] and qvel "
                              f"[{self.models[i].nv}], got {qpos.shape} and {qvel.shape}")
+        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+            raise ValueError(f"{self.name}: set_state({i}): qpos and qvel must be finite")
         d = self.datas[i]
         d.qpos[:], d.qvel[:] = qpos, qvel
         if act is not None:
