@@ -70,19 +70,26 @@ def test_gaps_each_newly_reached_platform_pays_once():
 
 
 def test_butterflies_net_catches_a_sphere_once():
+    """The robot is placed via qpos (lifted and shifted) so that its net sits on one of the spheres."""
     env = BatchEnv("butterflies", 2, seed=4)
     env.reset()
-    net = env.buf.geom_xpos[:, 0].copy()
-    env.task.spheres[0, 3] = net[0] + [0.05, 0.0, 0.0]  # inside the net (0.25 m)
-    env.task.spheres[1, 3] = net[1] + [1.0, 0.0, 0.0]  # 1 m away
-    hold = _hold(env)
-    env.task.spheres[:, [i for i in range(10) if i != 3]] = [50.0, 50.0, 2.0]  # everything else far away
-    env.datas[0].qvel[:] = 0
-    _, reward, _, _, info = env.step(hold)
-    assert reward.tolist() == [1.0, 0.0] and info["caught"].tolist() == [1.0, 0.0]
+    target = env.task.spheres[0, 3].copy()
+    assert 1.43 <= target[2] <= 2.73 and np.all(np.abs(target[:2]) <= 2.0)
+    net = env.buf.geom_xpos[0, 0]
+    qpos = env.qpos[0]
+    qpos[:3] += target - net - [0.05, 0.0, 0.0]  # the net 5 cm short of the sphere's centre
+    env.set_state(0, qpos, act=env.datas[0].act.copy())
+    assert np.linalg.norm(env.buf.geom_xpos[0, 0] - target) == pytest.approx(0.05, abs=1e-6)
+    others = [k for k in range(10) if k != 3]
+    far = np.linalg.norm(env.task.spheres[0, others] - env.buf.geom_xpos[0, 0], axis=1) > 0.5
+    _, reward, _, _, info = env.step(_hold(env))
+    assert reward[0] >= 1.0 and not env.task.alive[0, 3]
+    assert reward[0] == 10 - int(env.task.alive[0].sum()) and np.all(env.task.alive[0, others][far])
+    assert reward[1] == 0.0 and info["caught"][1] == 0.0  # env 1 stands at the origin, spheres above reach
+    caught = info["caught"][0]
     env.task.spheres[0, 3] = env.buf.geom_xpos[0, 0]  # still at the net: already caught, no second reward
-    _, reward, _, _, _ = env.step(_hold(env))
-    assert reward[0] == 0.0
+    _, reward, _, _, info = env.step(_hold(env))
+    assert reward[0] == info["caught"][0] - caught  # only spheres caught now pay; sphere 3 never again
 
 
 def test_butterflies_raster_by_hand():
