@@ -46,7 +46,7 @@ import numpy as np
 from lsp_core import humanoid
 from lsp_core.mocap.amc import (CONTROL_DT_S, FLOOR_PERCENTILE, MIN_FRAMES, ClipImportError, clean_qpos,
                                 lowest_foot_height, resample_qpos)
-from lsp_core.mocap.expmap import matrix_to_euler_zyx
+from lsp_core.mocap.expmap import choose_euler_branch, matrix_to_euler_zyx
 
 FRAME_LAYOUT = (("dt", 1), ("root_pos", 3), ("root", 4), ("chest", 4), ("neck", 4), ("right_hip", 4), ("right_knee", 1),
                 ("right_ankle", 4), ("right_shoulder", 4), ("right_elbow", 1), ("left_hip", 4), ("left_knee", 1),
@@ -310,13 +310,20 @@ def walker_legs() -> tuple[np.ndarray, float]:
 
 # ---------------------------------------------------------------- retargeting
 def hinge_angles(local: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
-    """Angles [N, len(axes)] of hinges about body axes (applied in order) nearest to rotations [N, 3, 3]."""
-    if len(axes) == 1:  # the rotation's component about the axis
+    """Angles [N, len(axes)] of hinges about body axes (applied in order) nearest to rotations [N, 3, 3].
+
+    Two or three hinges: Z-Y-X angles, on the Euler branch whose missing angle is smaller (two) or
+    that stays continuous once |ry| nears 90° (three); one hinge: the rotation's component about it.
+    """
+    if len(axes) == 1:
         j, k = (axes[0] + 1) % 3, (axes[0] + 2) % 3
         return np.arctan2(local[:, k, j] - local[:, j, k], local[:, j, j] + local[:, k, k])[:, None]
     if axes not in ((2, 1, 0), (2, 0), (2, 1)):
         raise RuntimeError(f"unsupported hinge order {axes}")
-    return matrix_to_euler_zyx(local)[:, list(axes)]  # columns of matrix_to_euler_zyx: rx, ry, rz
+    euler = matrix_to_euler_zyx(local)  # columns rx, ry, rz
+    if len(axes) == 2 or np.abs(euler[:, 1]).max() > 1.2:
+        euler = choose_euler_branch(euler, middle=1, free=tuple(a in axes for a in (0, 1, 2)))
+    return euler[:, list(axes)]
 
 
 def _to_mujoco(q: np.ndarray, fraction: float = 1.0) -> np.ndarray:
