@@ -159,15 +159,21 @@ def test_loops_and_24hz_clips_resample_to_the_right_length(clips, clip):
         assert len(qpos) * amc.CONTROL_DT_S >= config.loop_min_s - 0.03
 
 
-def test_tiled_loop_has_no_seam_jump(clips):
-    path = clips / "humanoid3d_walk.txt"
-    one = deepmimic.load_deepmimic(path, deepmimic.DeepMimicConfig(loop_min_s=0.0))
-    tiled = deepmimic.load_deepmimic(path)
-    assert len(one) == _expected_frames(path, 0.0) and len(tiled) > 3 * len(one)
+@pytest.mark.parametrize("clip", ["humanoid3d_walk", "humanoid3d_run"])
+def test_tiled_loop_has_no_seam_jump(clips, clip):
+    """Loop closure: no bigger hinge step than inside one cycle, and no knee bent backwards (humanoid3d's
+    knees never pass straight; spreading the run's 18° seam mismatch over the whole cycle did that)."""
+    frames, looping = deepmimic.read_deepmimic(clips / f"{clip}.txt")
+    parts = deepmimic.split_frames(frames)
+    one = deepmimic.retarget(parts)  # at the source rate
+    tiled = deepmimic.retarget(deepmimic.close_and_tile_loop(parts, 4.0))
+    assert looping and len(tiled) > 3 * len(one)
     within_cycle = np.abs(np.diff(one[:, 7:], axis=0)).max()
     overall = np.abs(np.diff(tiled[:, 7:], axis=0)).max()
-    print(f"largest hinge step: one cycle {within_cycle:.3f} rad, tiled {overall:.3f} rad")
+    print(f"{clip}: largest hinge step: one cycle {within_cycle:.3f} rad, tiled {overall:.3f} rad")
     assert overall < 1.2 * within_cycle
+    names = humanoid.hinge_names()
+    assert min(tiled[:, 7 + names.index(k)].min() for k in ("ltibiarx", "rtibiarx")) > -0.01
 
 
 def _write(tmp_path, text: str):

@@ -30,8 +30,8 @@ own hip centre is put there. Height: humanoid3d's floor is the 2nd percentile of
 corner heights (its own kinematics, so the walker's longer feet do not decide it), mapped so that
 the walker standing in the rest pose on that floor has its lowest foot at z = 0. Then the same
 cleaning and resampling to 0.03 s as AMC clips (:mod:`lsp_core.mocap.amc`). Looping clips
-(``"Loop": "wrap"``) are first closed (the last-to-first mismatch spread over the cycle) and tiled
-into whole cycles.
+(``"Loop": "wrap"``) are first closed (the last-to-first mismatch blended out near the seam) and
+tiled into whole cycles.
 """
 from __future__ import annotations
 
@@ -178,22 +178,30 @@ def split_frames(frames: np.ndarray) -> dict[str, np.ndarray]:
     return parts
 
 
-def close_and_tile_loop(parts: dict[str, np.ndarray], min_s: float) -> dict[str, np.ndarray]:
+def close_and_tile_loop(parts: dict[str, np.ndarray], min_s: float, seam_fraction: float = 0.25) -> dict[str, np.ndarray]:
     """Make a looping clip periodic, then repeat it into whole cycles lasting at least ``min_s``.
 
-    Each rotation q(t) becomes c^(t/T)·q(t), c = q(0)·q(T)⁻¹, so the last frame (the next cycle's
-    first, T = sum of dt) equals the first; the root height mismatch is spread likewise. Later cycles
-    skip that repeated frame and are shifted by the cycle's horizontal displacement.
+    DeepMimic's last frame (at T = sum of dt) stands for the next cycle's first, but differs from it
+    (up to about 20° per joint). With c = q(0)·q(T)⁻¹, each rotation becomes c^w(t)·q(t), where w ramps
+    smoothly from -1/2 at t = 0 to 0 over the first ``seam_fraction`` of the cycle and from 0 to +1/2
+    over the last, so both ends meet halfway and the middle is untouched; the root height likewise.
+    Later cycles skip the repeated frame and are shifted by the cycle's horizontal displacement.
     """
     times = np.concatenate([[0.0], np.cumsum(parts["dt"][:-1])])
-    fraction = times / times[-1]
+    u = times / times[-1]
+
+    def ramp(x):
+        return 0.5 - 0.5 * np.cos(np.pi * np.clip(x, 0.0, 1.0))
+
+    weight = 0.5 * ramp((u - 1.0 + seam_fraction) / seam_fraction) - 0.5 * ramp((seam_fraction - u) / seam_fraction)
     out = dict(parts)
     for name in ("root",) + tuple(PARENT):
         q = parts[name]
         last = q[-1] if q[-1] @ q[0] >= 0 else -q[-1]
         correction = quat_mul(q[0], last * np.array([1.0, -1.0, -1.0, -1.0]))
-        out[name] = quat_mul(quat_power(np.broadcast_to(correction, q.shape), fraction), q)
-    out["root_pos"] = parts["root_pos"] - np.outer(fraction, [0.0, parts["root_pos"][-1, 1] - parts["root_pos"][0, 1], 0.0])
+        out[name] = quat_mul(quat_power(np.broadcast_to(correction, q.shape), weight), q)
+    rise = parts["root_pos"][0, 1] - parts["root_pos"][-1, 1]
+    out["root_pos"] = parts["root_pos"] + np.outer(weight, [0.0, rise, 0.0])
     shift = (out["root_pos"][-1] - out["root_pos"][0]) * np.array([1.0, 0.0, 1.0])
     cycles = max(1, math.ceil(min_s / times[-1] - 1e-6))  # tolerance: dt is printed to 6 digits
     tiled = {}
