@@ -233,11 +233,11 @@ def read_expmap_rows(path: str | Path) -> np.ndarray:
     """The numeric rows of an exp-map file with the rest-pose row 0 dropped: [N, 117] float64."""
     path = Path(path)
     try:
-        lines = [line for line in path.read_text().splitlines() if line.strip()]
+        lines = [(n, line) for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()]
     except (OSError, UnicodeDecodeError) as exc:
         raise ClipImportError(path, f"unreadable exp-map file ({type(exc).__name__}: {exc})") from exc
     rows = []
-    for number, line in enumerate(lines, start=1):
+    for number, line in lines:
         try:
             row = [float(x) for x in line.split(",")]
         except ValueError:
@@ -251,7 +251,7 @@ def read_expmap_rows(path: str | Path) -> np.ndarray:
     data = np.asarray(rows[1:], dtype=np.float64)
     if not np.isfinite(data).all():
         bad = int(np.argwhere(~np.isfinite(data).all(axis=1))[0, 0])
-        raise ClipImportError(path, f"non-finite values on line {bad + 2}")
+        raise ClipImportError(path, f"non-finite values on line {lines[bad + 1][0]}")
     return data
 
 
