@@ -1,0 +1,215 @@
+"""Transfer learning with the prior (issue 6): ``lsp serve prior``, ``lsp prior sample``, ``lsp train highlevel``,
+``lsp compare``, ``lsp plan``, ``lsp bench prior``, and the demo step (order 50)."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from services.common import add_data_flag, print_json
+
+
+def register(cli) -> None:
+    p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)")
+    _add_run_flags(p)
+    p.add_argument("--methods", default="none,explore", help="comma-separated: none, explore, regularize, options, repeat, "
+                   "explore-lstm, explore-dataset")
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
+    p.add_argument("--out", default=None, help="output folder for curves.json and the PNG (default: <run>/compare)")
+
+    p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task")
+    _add_run_flags(p)
+    p.add_argument("--method", default="none")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
+
+    p = cli.top("plan", cmd_plan, help="MPC with the prior on GoToSphere (App. 'Planning with latent space priors')")
+    _add_run_flags(p)
+    p.set_defaults(task="gotosphere")
+    p.add_argument("--goals", type=int, default=50, help="number of fixed goals (paper: 50)")
+    p.add_argument("--candidates", type=int, default=1024)
+    p.add_argument("--horizon", type=int, default=64)
+    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
+
+
+    from services.bus import add_bus_flags
+
+    p = cli.command("serve", "prior", cmd_serve_prior, help="serve the prior on prior/sample and prior/score (Zenoh)")
+    p.add_argument("--checkpoint", required=True, help="run directory with vae.pt and prior.pt")
+    p.add_argument("--prior-name", default="prior", help="prior checkpoint name in the run directory (prior, lstm_prior)")
+    p.add_argument("--workers", type=int, default=2, help="worker threads draining the query channel")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--metrics-every-s", type=float, default=5.0)
+    add_bus_flags(p)
+
+    p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer")
+    p.add_argument("--op", default="explore", choices=["explore", "option", "plan", "score"])
+    p.add_argument("--batch", type=int, default=1, help="B: contexts (zero latents) or first latents")
+    p.add_argument("--context", type=int, default=1, help="c: context length")
+    p.add_argument("--n", type=int, default=1, help="sequences per context")
+    p.add_argument("--horizon", type=int, default=8)
+    p.add_argument("--k", type=int, default=2, help="option length")
+    p.add_argument("--temperature", type=float, default=1.0)
+    p.add_argument("--mixture-temperature", type=float, default=1.0)
+    p.add_argument("--latent-dim", type=int, default=32)
+    p.add_argument("--timeout-s", type=float, default=10.0)
+    p.add_argument("--out", default=None, help="write the arrays to this .npz file")
+    p.add_argument("--json", action="store_true")
+    add_bus_flags(p)
+
+
+def _add_run_flags(p) -> None:
+    p.add_argument("--task", default="gototargets", help="transfer task (kinematic: gototargets, gotosphere)")
+    p.add_argument("--low-level", default="kinematic", choices=["kinematic"],
+                   help="kinematic: the VAE-decoded character (no trained physics pi_lo is wired in yet)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
+    p.add_argument("--samples", type=int, default=None, help="override the preset's total environment samples")
+    p.add_argument("--run", required=True, help="run directory with vae.pt and prior.pt (lsp train vae / prior)")
+    add_data_flag(p, help="clip store (for the dataset prior baseline; default: $LSP_DATA)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+
+
+def _load(args) -> dict:
+    import torch
+
+    from lsp_core.highlevel.pretrained import encode_clips, load_models
+    from lsp_core.models.prior import load_prior
+
+    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    vae, prior = load_models(args.run)
+    models = {"vae": vae, "prior": prior, "lstm": None, "dataset": None}
+    if (Path(args.run) / "lstm_prior.pt").exists():
+        models["lstm"] = load_prior(args.run, "lstm_prior", expect_latent_dim=vae.latent_dim)
+    if getattr(args, "data", None) or getattr(args, "store", None):
+        from lsp_core.mocap import ClipStore
+        from lsp_core.models.dataset_prior import DatasetPrior
+
+        store_dir = getattr(args, "store", None) or args.data
+        if (Path(store_dir) / "index.json").exists():
+            models["dataset"] = DatasetPrior(encode_clips(vae, ClipStore(store_dir)))
+    return models
+
+
+def _makers(args, models):
+    from lsp_core.highlevel import harness
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+
+    overrides = {"total_samples": args.samples} if args.samples else {}
+
+    def make_cfg(method):
+        return harness.preset(args.preset, method=method, **overrides)
+
+    base = make_cfg("none")
+    task_over = {k: v for k, v in base.task_overrides.items() if _task_has(args.task, k)}
+
+    def make_task(n):
+        return make_kinematic_task(args.task, models["vae"], n, **task_over)
+
+    return make_cfg, make_task
+
+
+def _task_has(task: str, field: str) -> bool:
+    import dataclasses
+
+    from lsp_core.envs import config
+
+    return field in {f.name for f in dataclasses.fields(config.CONFIGS[task])}
+
+
+def cmd_compare(args) -> int:
+    from lsp_core.highlevel.compare import compare, plot_curves
+    from lsp_core.runio import write_json
+
+    models = _load(args)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    make_cfg, make_task = _makers(args, models)
+    summary, curves = compare(methods, list(range(args.seeds)), make_cfg, make_task, models)
+    out = Path(args.out or Path(args.run) / "compare")
+    png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
+    write_json(out / "curves.json", {"summary": summary, "curves": curves})
+    summary_out = {**summary, "_plot": str(png)}
+    for method, row in summary.items():
+        print(f"{method}: mean return {row['mean_return']:.3f} +- {row['std_return']:.3f} over {args.seeds} seeds "
+              f"(auc {row['auc_return']:.3f})")
+    if args.json:
+        print_json(summary_out)
+    return 0
+
+
+def cmd_train_highlevel(args) -> int:
+    from lsp_core.highlevel import harness
+    from lsp_core.highlevel.compare import plot_curves, prior_sources_for
+    from lsp_core.runio import MetricsWriter, config_to_dict, load_torch, save_torch, write_json
+
+    models = _load(args)
+    make_cfg, make_task = _makers(args, models)
+    cfg = make_cfg(args.method)
+    out = Path(args.out)
+    write_json(out / "config.json", {"highlevel": config_to_dict(cfg), "task": args.task, "seed": args.seed,
+                                     "low_level": args.low_level, "models_run": str(args.run)})
+    writer = MetricsWriter(out / "metrics.jsonl")
+    trainer = harness.HighLevelTrainer(cfg, make_task, args.seed, prior_sources_for(args.method, models, args.seed),
+                                       log=lambda m: (print(m, flush=True)))
+    ckpt = out / "highlevel.pt"
+    if ckpt.exists():
+        trainer.load_state_dict(load_torch(ckpt))
+        print(f"resuming from {ckpt} at {trainer.samples} samples")
+    seen = len(trainer.curve)
+    while trainer.samples < cfg.total_samples:
+        trainer.run(min(cfg.total_samples, trainer.samples + cfg.eval_every))
+        for point in trainer.curve[seen:]:
+            writer.write(point)
+        seen = len(trainer.curve)
+        save_torch(ckpt, trainer.state_dict())
+    writer.close()
+    png = plot_curves({args.method: [trainer.curve]}, out / "plots" / "curve.png", f"{args.task}: {args.method}")
+    result = {"mean_return": trainer.curve[-1]["mean_return"], "samples": trainer.samples, "plot": str(png),
+              "checkpoint": str(ckpt)}
+    if args.json:
+        print_json(result)
+    else:
+        print(json.dumps(result))
+    return 0
+
+
+def cmd_serve_prior(args) -> int:
+    from services.prior_service import main
+
+    return main(args)
+
+
+def cmd_prior_sample(args) -> int:
+    import numpy as np
+
+    from lsp_core.prior_client import PriorClient
+
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    ctx = np.zeros((args.batch, args.context, args.latent_dim), np.float32)
+    with PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s) as client:
+        start = time.perf_counter()
+        if args.op == "explore":
+            arrays = {"latents": client.explore(ctx, args.n, args.horizon, args.temperature)}
+        elif args.op == "option":
+            arrays = {"latents": client.option(ctx[:, -1], args.k)}
+        elif args.op == "plan":
+            z, xy = client.plan(ctx, args.n, args.horizon, args.temperature, args.mixture_temperature)
+            arrays = {"latents": z, "root_xy": xy}
+        else:
+            arrays = {"log_prob": client.score(np.zeros((args.batch, args.horizon, args.latent_dim), np.float32))}
+        elapsed_ms = 1000 * (time.perf_counter() - start)
+    if args.out:
+        np.savez(args.out, **arrays)
+    summary = {"op": args.op, "ms": round(elapsed_ms, 2), **{k: list(v.shape) for k, v in arrays.items()},
+               **({"out": args.out} if args.out else {})}
+    if "root_xy" in arrays:
+        summary["max_path_m"] = float(np.linalg.norm(arrays["root_xy"], axis=-1).max())
+    if "log_prob" in arrays:
+        summary["mean_log_prob"] = float(arrays["log_prob"].mean())
+    print_json(summary) if args.json else print(json.dumps(summary))
+    return 0
+
+
+def cmd_plan(args) -> int:
+    raise SystemExit("lsp plan: not available yet")
