@@ -193,7 +193,8 @@ def _learner_counters(monitor) -> dict:
     return {"t": time.monotonic(), "env_steps": learner.get("learner/env_steps", 0),
             "updates": learner.get("learner/updates", 0),
             "actors": snap["num_actors_alive"], "dropped_overflow": learner.get("learner/dropped_overflow", 0),
-            "dropped_bad": learner.get("learner/dropped_bad", 0), "dropped_stale": learner.get("learner/dropped_stale", 0)}
+            "dropped_bad": learner.get("learner/dropped_bad", 0), "dropped_stale": learner.get("learner/dropped_stale", 0),
+            "dropped_buffer_full": learner.get("learner/dropped_buffer_full", 0)}
 
 
 def bench_pool(args, store, task_kwargs: dict) -> dict:
@@ -221,9 +222,12 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             _wait_for(flowing, 120)
             time.sleep(3.0)
             learner_proc = psutil.Process(sup.children["learner"].proc.pid)
-            first, rss0 = _learner_counters(monitor), learner_proc.memory_info().rss
-            time.sleep(args.seconds)
-            last, rss1 = _learner_counters(monitor), learner_proc.memory_info().rss
+            first, rss = _learner_counters(monitor), [learner_proc.memory_info().rss]
+            end = time.monotonic() + args.seconds
+            while time.monotonic() < end:
+                time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                rss.append(learner_proc.memory_info().rss)
+            last = _learner_counters(monitor)
     finally:
         sup.stop()
     dt = max(last["t"] - first["t"], 1e-9)
@@ -234,7 +238,9 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "ratio_vs_n_x_single_core_env": pool_sps / (args.actors * env1),
             "bus_overhead_per_actor": 1.0 - (pool_sps / args.actors) / baseline["actor_steps_per_s_no_bus"],
             "learner_updates_per_s": (last["updates"] - first["updates"]) / dt,
-            "learner_rss_mb_start": rss0 / 1e6, "learner_rss_mb_end": rss1 / 1e6,
+            "learner_rss_mb_start": rss[0] / 1e6, "learner_rss_mb_end": rss[-1] / 1e6, "learner_rss_mb_max": max(rss) / 1e6,
+            "learner_rss_growth_mb_second_half": (rss[-1] - rss[len(rss) // 2]) / 1e6,
+            "learner_dropped_buffer_full": last["dropped_buffer_full"],
             "dropped_overflow": last["dropped_overflow"], "dropped_bad": last["dropped_bad"],
             "dropped_stale": last["dropped_stale"], "measured_s": dt}
 
