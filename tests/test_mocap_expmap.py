@@ -117,7 +117,7 @@ def test_root_block_is_composed_z_x_y(data):
                                                      (zero, zero, angles[:, 2])))
     zxy_error = np.abs(np.swapaxes(rz @ rx @ ry, -1, -2) - stored).max()
     zyx_error = np.abs(np.swapaxes(rz @ ry @ rx, -1, -2) - stored).max()
-    print(f"root block vs AMC (32_01): Z-X-Y error {zxy_error:.1e}, Z-Y-X error {zyx_error:.2f}")
+    print(f"root block vs AMC (32_01), largest matrix-entry error: Z-X-Y {zxy_error:.1e}, Z-Y-X {zyx_error:.2f}")
     assert zxy_error < 1e-5 < 0.1 < zyx_error
 
 

@@ -10,9 +10,10 @@ the axis-angle vector of (C·M·C⁻¹)ᵀ. Row 0 of every file is a rest pose.
 The root differs from the README's description: its block is the axis-angle vector of
 (Rz·Rx·Ry)ᵀ built from the AMC root angles (rx, ry, rz), i.e. composed in Z-X-Y order rather than
 the Z-Y-X the AMC format means. Found by trying all six orders, transposed or not, against the
-paired AMC clips: only this one fits (to 1e-6, the files' precision); with Z-Y-X the root is off
-by up to 0.8°. Decomposing in the same Z-X-Y order recovers the AMC numbers themselves, which
-``parse_amc`` then reads the AMC way. Here the branch matters for the pose (the two Z-X-Y triples
+paired AMC clips: only this one fits (to 1e-6, the files' precision); read as Z-Y-X the root is
+off by up to 0.8° in 02_01 (small root angles) and wholly wrong in 32_01 (rx near -180°).
+Decomposing in the same Z-X-Y order recovers the AMC numbers themselves, which ``parse_amc``
+then reads the AMC way. Here the branch matters for the pose (the two Z-X-Y triples
 are different Z-Y-X rotations): the first frame takes |ry| <= 90° like AMC writers, later frames
 the triple continuous with the previous one (32_01 starts at rx = -182°; 29_01 passes rx = 90°);
 all 201 AMC files start with |ry| <= 90°. The root position columns are the AMC root position
