@@ -206,3 +206,13 @@ def test_same_seed_same_episode(store_dir):
         ob, rb, *_ = b.step(act)
     np.testing.assert_array_equal(oa["proprio"], ob["proprio"])
     np.testing.assert_array_equal(ra, rb)
+
+
+def test_bounded_quat_dist_matches_dm_control_on_unnormalised_quaternions():
+    from dm_control.locomotion.tasks.reference_pose import rewards as dm_rewards
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(7, 4)) * 3, rng.normal(size=(7, 4))
+    np.testing.assert_allclose(rewards.bounded_quat_dist(a, b), dm_rewards.bounded_quat_dist(a.copy(), b.copy())[:, 0])
+    assert rewards.bounded_quat_dist(a, a) == pytest.approx(np.zeros(7), abs=1e-6)
+    assert rewards.bounded_quat_dist(a, -a) == pytest.approx(np.zeros(7), abs=1e-6)  # q and -q: the same rotation

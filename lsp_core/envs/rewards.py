@@ -35,21 +35,27 @@ def termination_error(body_pos: np.ndarray, ref_body_pos: np.ndarray, joints: np
     return 0.5 * error_bodies + 0.5 * error_joints
 
 
+def _squared_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sum of squared differences over all but the batch axis. [n, ...] -> [n]."""
+    d = (a - b).reshape(len(a), -1)
+    return np.einsum("ni,ni->n", d, d)
+
+
 def comic_terms(walker: dict, reference: dict, error: np.ndarray, threshold: float) -> dict[str, np.ndarray]:
     """Per-term CoMic reward (each already scaled by 0.5) for a batch; their sum is the reward.
 
     walker / reference: ``center_of_mass`` [n,3], ``joints_velocity`` [n,J], ``appendages`` [n,A,3],
-    ``body_quaternions`` [n,B,4]; error [n] from :func:`termination_error`.
+    ``body_quaternions`` [n,B,4] (unit quaternions, as MuJoCo's xquat; :func:`bounded_quat_dist`
+    normalises general ones); error [n] from :func:`termination_error`.
     """
-    n = len(error)
-    d_com = np.sum((walker["center_of_mass"] - reference["center_of_mass"]) ** 2, axis=-1)
-    d_qvel = np.sum((walker["joints_velocity"] - reference["joints_velocity"]) ** 2, axis=-1)
-    d_app = np.sum(((walker["appendages"] - reference["appendages"]) ** 2).reshape(n, -1), axis=-1)
-    bq = bounded_quat_dist(walker["body_quaternions"], reference["body_quaternions"])
-    d_quat = np.sum(bq ** 2, axis=-1)
+    dot = np.einsum("nbi,nbi->nb", walker["body_quaternions"], reference["body_quaternions"])
+    bq = 0.5 * np.arccos(np.clip(2.0 * dot * dot - 1.0, -1.0, 1.0))
+    d_app = _squared_distance(walker["appendages"], reference["appendages"])
+    d_com = _squared_distance(walker["center_of_mass"], reference["center_of_mass"])
+    d_qvel = _squared_distance(walker["joints_velocity"], reference["joints_velocity"])
     return {
         "appendages": 0.5 * 0.15 * np.exp(-40.0 * d_app),
-        "body_quaternions": 0.5 * 0.65 * np.exp(-2.0 * d_quat),
+        "body_quaternions": 0.5 * 0.65 * np.exp(-2.0 * np.einsum("nb,nb->n", bq, bq)),
         "center_of_mass": 0.5 * 0.1 * np.exp(-10.0 * d_com),
         "joints_velocity": 0.5 * 1.0 * np.exp(-0.1 * d_qvel),
         "termination": 0.5 * (1.0 - error / threshold),
