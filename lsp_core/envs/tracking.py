@@ -161,5 +161,6 @@ class Tracking(Task):
         else:
             out["latent"][rows] = 0.0
         out["ref_offset_xy"][rows] = f["qpos"][self._frame_rows(rows), :2] - root[:, :2]
-        future = np.stack([f["qpos"][self._frame_rows(rows, s), :3] for s in self.future], axis=1) - root[:, None]
-        out["future_root"][rows] = future.reshape(len(rows), -1)
+        c = self.clip_index[rows]
+        future = self.offsets[c][:, None] + np.minimum(self.t[rows][:, None] + self.future, self.frames[c][:, None] - 1)
+        out["future_root"][rows] = (f["qpos"][future, :3] - root[:, None]).reshape(len(rows), -1)
