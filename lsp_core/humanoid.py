@@ -84,8 +84,12 @@ def walker_body_names() -> tuple[str, ...]:
 
 
 def standing_qpos() -> np.ndarray:
-    """A neutral standing pose: zero hinges, identity root rotation, root at 0.95 m."""
+    """A neutral upright pose: zero hinges, root at 1.1 m, facing -Y.
+
+    The walker's root frame is Y-up (CMU convention), so upright is a +90 degree rotation
+    about world X: quaternion (cos 45, sin 45, 0, 0). The identity quaternion lies it flat.
+    """
     qpos = np.zeros(NQ)
-    qpos[2] = 0.95
-    qpos[3] = 1.0
+    qpos[2] = 1.1
+    qpos[3:7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)
     return qpos

@@ -97,3 +97,12 @@ def test_quaternion_matrix_round_trip():
         mat = np.zeros(9)
         mujoco.mju_quat2Mat(mat, q)
         assert np.allclose(mat.reshape(3, 3), quat_to_matrix(torch.tensor(q)).numpy(), atol=1e-12)
+
+
+def test_standing_qpos_is_upright_with_feet_near_the_floor():
+    kin = HumanoidKinematics()
+    pos = kin.positions(torch.tensor(humanoid.standing_qpos()))
+    names = kin.body_names
+    head_z = pos[names.index("head"), 2].item()
+    foot_z = min(pos[names.index("lfoot"), 2].item(), pos[names.index("rfoot"), 2].item())
+    assert head_z > 1.5 and -0.05 < foot_z < 0.25
