@@ -103,3 +103,22 @@ def test_docs_task_layout_matches_obs(task):
     assert dict(rows) == {k: int(np.prod(v)) for k, v in env.obs_layout.items()}
     assert {k: v.shape[1:] for k, v in obs.items()} == env.obs_layout
     assert all(v.dtype == np.float32 for v in obs.values())
+
+
+def test_docs_action_order_matches_actuators_and_targets():
+    """The documented action order is the actuators', and v maps to lo + (v + 1)(hi - lo) / 2 (dm_control)."""
+    from dm_control.locomotion.walkers import cmu_humanoid
+
+    text = DOCS.read_text().split("## Actions", 1)[1].split("##", 1)[0]
+    names = re.search(r"order: `([^`]*)`", text, re.S).group(1)
+    env = BatchEnv("gototargets", 1, seed=0)
+    assert tuple(n.strip() for n in names.split(",")) == env.actuator_names
+    walker = cmu_humanoid.CMUHumanoidPositionControlledV2020()
+    pose = robot.upright_qpos()
+    pose[7:] = np.random.default_rng(0).uniform(-0.3, 0.3, 56)
+    ranges = env.models[0].jnt_range[env.models[0].actuator_trnid[:, 0]]
+    act = env.idx.pose_to_activation(pose)
+    np.testing.assert_allclose(act, np.clip(walker.cmu_pose_to_actuation(pose[7:]), -1, 1), atol=1e-12)
+    target = ranges[:, 0] + (act + 1) * (ranges[:, 1] - ranges[:, 0]) / 2
+    inside = np.abs(act) < 1
+    np.testing.assert_allclose(target[inside], pose[7:][env.idx.act_qpos - 7][inside], atol=1e-12)
