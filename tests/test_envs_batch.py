@@ -193,3 +193,20 @@ def test_demo_step_runs_every_transfer_task(tmp_path):
         assert summary[task]["steps"] == 3
         png = summary.get(f"{task}_png")
         assert png is None or Path(png).exists()
+
+
+def test_save_frames_formats_and_bad_suffix(tmp_path, monkeypatch):
+    from PIL import Image
+
+    from lsp_core.envs import render
+
+    frames = [np.full((12, 16, 3), 40 * k, np.uint8) for k in range(5)]
+    strip = render.save_frames(frames, tmp_path / "s.png", strip_frames=3)
+    assert Image.open(strip).size == (16 * 3, 12)
+    gif = Image.open(render.save_frames(frames, tmp_path / "a.gif"))
+    assert gif.n_frames == 5
+    with pytest.raises(ValueError, match="use .png"):
+        render.save_frames(frames, tmp_path / "x.avi")
+    monkeypatch.setattr(render.shutil, "which", lambda name: None)
+    with pytest.raises(render.RenderUnavailable, match="needs ffmpeg"):
+        render.save_frames(frames, tmp_path / "v.mp4")
