@@ -110,7 +110,7 @@ VMPO_PRESETS: dict[str, dict] = {
 }
 
 
-def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int, seed: int = 0):
+def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int, seed: int = 0, device: str = "cpu"):
     """(V-MPO learner, TrajectoryBatcher) for ``spec`` with the preset's config values."""
     import torch
 
@@ -123,14 +123,14 @@ def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int,
     torch.manual_seed(seed)
     policy = GaussianPolicy(spec.obs_policy_dim, spec.act_dim, cfg.hidden, cfg.layers)
     critic = MultiHeadValue(spec.obs_value_dim, len(spec.reward_names), cfg.hidden, cfg.layers)
-    return VMPOLearner(cfg, policy, critic), TrajectoryBatcher(spec, cfg.batch_trajectories, max_version_lag)
+    return VMPOLearner(cfg, policy, critic, device), TrajectoryBatcher(spec, cfg.batch_trajectories, max_version_lag)
 
 
 ALGORITHMS: dict[str, Callable] = {"vmpo": make_vmpo}
 
 
 def register_algorithm(name: str, factory: Callable) -> None:
-    """Add ``factory(spec, preset, overrides, max_version_lag, seed) -> (algorithm, feeder)`` as ``--algo name``."""
+    """Add ``factory(spec, preset, overrides, max_version_lag, seed, device) -> (algorithm, feeder)`` as ``--algo name``."""
     ALGORITHMS[name] = factory
 
 
@@ -148,6 +148,7 @@ class LearnerConfig:
     metrics_every_s: float = 1.0
     max_updates: int | None = None
     seed: int = 0
+    device: str = "cpu"                   # torch device of the learner's networks (e.g. cuda)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
@@ -198,7 +199,8 @@ class LearnerCore:
 
     def __init__(self, cfg: LearnerConfig, spec: ObsSpec, run_dir: Path, overrides: dict | None = None) -> None:
         self.cfg, self.spec, self.run_dir = cfg, spec, Path(run_dir)
-        self.algo, self.feeder = ALGORITHMS[cfg.algo](spec, cfg.preset, overrides or {}, cfg.max_version_lag, cfg.seed)
+        self.algo, self.feeder = ALGORITHMS[cfg.algo](spec, cfg.preset, overrides or {}, cfg.max_version_lag, cfg.seed,
+                                                      cfg.device)
         self.checkpoints = Checkpoints(self.run_dir / "checkpoints", cfg.keep_checkpoints)
         self.counts = collections.Counter()
         self.last_metrics: dict = {}

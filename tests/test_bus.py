@@ -76,10 +76,10 @@ def test_bus_inbox_drops_and_counts_bad_messages(router, caplog):
         raw = msgpack.unpackb(good, raw=False)
         raw["schema"] = wire.SCHEMA_VERSION + 1
         with caplog.at_level(logging.WARNING, logger="lsp.bus"):
-            actor.session.put("traj/9", b"\x93garbage")
-            actor.session.put("traj/9", msgpack.packb(raw, use_bin_type=True))
-            actor.session.put("traj/9", b"\0" * (wire.MAX_BYTES["unroll"] + 1))
-            actor.session.put("traj/8", good)
+            block = zenoh.CongestionControl.BLOCK               # no sample may be dropped by the transport
+            for key, payload in (("traj/9", b"\x93garbage"), ("traj/9", msgpack.packb(raw, use_bin_type=True)),
+                                 ("traj/9", b"\0" * (wire.MAX_BYTES["unroll"] + 1)), ("traj/8", good)):
+                actor.session.put(key, payload, congestion_control=block)
             assert _until(lambda: inbox.counts["received"] == 1 and inbox.counts["dropped_bad"] == 3)
         assert inbox.counts["refused_schema"] == 1
         assert any("peer speaks another schema" in r.getMessage() for r in caplog.records)
@@ -149,3 +149,28 @@ def test_stop_on_signal_sets_event_and_restores_handler():
         assert stop.wait(2.0)
     assert signal.getsignal(signal.SIGTERM) is before
     assert threading.current_thread() is threading.main_thread()
+
+
+def test_bus_actor_pool_command_starts_and_stops_its_actors(router, small_store):
+    """``lsp actors --count 2``: two actor processes join the run (and wait for a learner); Ctrl-C stops them all."""
+    import subprocess
+    import sys
+
+    import psutil
+
+    argv = [sys.executable, "-m", "services.cli", "actors", "--count", "2", "--start-id", "5", "--envs-per-actor", "1",
+            "--run", "pool", "--connect", router, "--data", str(small_store.path), "--latents", "no"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with _bus(router, "pool", "status") as watcher:
+            alive = AliveSet(watcher, "alive/actor/*")
+            assert _until(lambda: alive.alive == {"alive/actor/5", "alive/actor/6"}, 60), alive.alive
+            children = psutil.Process(proc.pid).children()
+            os.killpg(proc.pid, signal.SIGINT)
+            assert proc.wait(30) == 0
+            assert _until(lambda: not alive.alive, 10)
+            assert not any(c.is_running() and c.status() != psutil.STATUS_ZOMBIE for c in children)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)

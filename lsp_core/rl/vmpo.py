@@ -89,6 +89,9 @@ class Unroll:
         return cls(obs_policy=obs_policy, obs_value=torch.cat([obs_policy, cat("obs_value_extra")], dim=-1),
                    actions=cat("actions"), rewards=cat("rewards"), terminated=cat("terminated"), truncated=cat("truncated"))
 
+    def to(self, device: str | torch.device) -> "Unroll":
+        return Unroll(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
     @property
     def batch_size(self) -> int:
         return self.actions.shape[1]
@@ -200,6 +203,7 @@ class VMPOLearner:
     def step(self, batch: Unroll) -> dict[str, float]:
         """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``)."""
         cfg = self.cfg
+        batch = batch.to(self.device)
         values = self.critic(batch.obs_value)                                   # [T+1, B, K]
         returns = nstep_returns(batch.rewards, values, batch.terminated, batch.truncated, cfg.discount)
         value_loss = cfg.value_loss_scale * ((returns - values[:-1]) ** 2).sum(-1).mean()

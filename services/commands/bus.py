@@ -124,6 +124,7 @@ def _learner_flags(p) -> None:
                    help="ingest and validate only (bench pool)")
     p.add_argument("--obs-spec", default=None, help="JSON ObsSpec instead of reading it off an env")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
 
 
