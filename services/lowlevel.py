@@ -106,7 +106,8 @@ def bench_bus(num_actors: int, envs_per_actor: int, seconds: float, hidden: int)
             "unroll_kb": 1e3 * mbytes / max(msgs, 1), "dropped_bad": c1.get("dropped_bad", 0),
             "weights_mb": size / 1e6, "policy_params": torch_params, "weights_encode_publish_ms": 1e3 * encode_s,
             "weights_latency_ms_median": 1e3 * float(np.median(latencies)) if latencies else None,
-            "weights_latency_ms_max": 1e3 * float(np.max(latencies)) if latencies else None}
+            "weights_latency_ms_max": 1e3 * float(np.max(latencies)) if latencies else None,
+            "load_avg_1min": os.getloadavg()[0]}
 
 
 def _router_child(endpoint: str, run: str):
@@ -242,7 +243,8 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "learner_rss_growth_mb_second_half": (rss[-1] - rss[len(rss) // 2]) / 1e6,
             "learner_dropped_buffer_full": last["dropped_buffer_full"],
             "dropped_overflow": last["dropped_overflow"], "dropped_bad": last["dropped_bad"],
-            "dropped_stale": last["dropped_stale"], "measured_s": dt}
+            "dropped_stale": last["dropped_stale"], "measured_s": dt, "cpu_count": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
 
 
 LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
