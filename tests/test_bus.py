@@ -174,3 +174,17 @@ def test_bus_actor_pool_command_starts_and_stops_its_actors(router, small_store)
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
+
+
+def test_bus_bench_command_measures_throughput_and_weight_latency():
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "services.cli", "bench", "bus", "--seconds", "1", "--actors", "1",
+                          "--envs-per-actor", "2", "--hidden", "64", "--json"], capture_output=True, text=True, timeout=120)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["unroll_msgs_per_s"] > 10 and result["dropped_bad"] == 0, result
+    per_env_kb = 4 * (33 * (252 + 15) + 32 * (56 + 5)) / 1e3 + 32 * 2 / 1e3   # float32 obs/actions/rewards + bool flags
+    assert abs(result["unroll_kb"] / 2 - per_env_kb) < 1.0, result
+    assert 0 < result["weights_latency_ms_median"] <= result["weights_latency_ms_max"] < 10_000
