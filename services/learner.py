@@ -153,6 +153,8 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"LearnerConfig.algo {self.algo!r} is not registered; choose from {sorted(ALGORITHMS)}")
+        if self.algo == "vmpo" and self.preset not in VMPO_PRESETS:
+            raise ValueError(f"LearnerConfig.preset {self.preset!r} is not a V-MPO preset; choose from {sorted(VMPO_PRESETS)}")
         for name in ("publish_every", "keep_checkpoints", "inbox_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")

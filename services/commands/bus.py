@@ -176,6 +176,10 @@ def cmd_learner(args) -> int:
 
     _logging()
     torch.set_num_threads(args.threads)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        raise SystemExit(f"lsp learner: {exc}") from None
     if args.obs_spec:
         raw = json.loads(args.obs_spec)
         spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
@@ -188,7 +192,7 @@ def cmd_learner(args) -> int:
         key, _, value = item.partition("=")
         overrides[key] = json.loads(value)
     run_dir = Path(args.run_dir or Path("runs") / args.run)
-    return serve(config_from_args(args), bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
+    return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
 
 
 def cmd_up(args) -> int:
