@@ -98,13 +98,15 @@ def reward_terms(reward: np.ndarray, info: dict, keys: tuple[str, ...] = REWARD_
     return ["reward"], np.asarray(reward, np.float32)[:, None]
 
 
-def load_policy(weights: dict):
-    """Build the policy a weights message describes and load its parameters (1 thread, eval mode)."""
+def load_policy(weights: dict, reuse=None):
+    """The policy a weights message describes, with its parameters loaded (eval mode); ``reuse`` is
+    a previous policy that is updated in place when its architecture matches."""
     import torch
 
     from lsp_core.models.d2rl import policy_from_arch
 
-    policy = policy_from_arch(weights["arch"])
+    same = reuse is not None and reuse.arch() == dict(weights["arch"])
+    policy = reuse if same else policy_from_arch(weights["arch"])
     policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights["params"].items()})
     return policy.eval()
 
@@ -175,7 +177,7 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
     while not stop.is_set() and (cfg.max_unrolls is None or sent < cfg.max_unrolls):
         newest = weights.latest()
         if newest is not None and newest["version"] > version:
-            policy, version = load_policy(newest), int(newest["version"])
+            policy, version = load_policy(newest, reuse=policy), int(newest["version"])
         if policy is None or not sink.ready():
             if policy is not None and not waiting:
                 log.info("actor %d: no learner alive; waiting (unrolls paused)", cfg.actor_id)
