@@ -132,23 +132,27 @@ class _Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.norm2 = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, cache: tuple[torch.Tensor, torch.Tensor] | None = None):
-        """x [B,T,E]; with a cache (keys, values [B,S,E]) the T new tokens attend to S cached + themselves.
+    def forward(self, x: torch.Tensor, kv_buffers: tuple[torch.Tensor, torch.Tensor] | None = None, index: int = 0):
+        """Without buffers: causal attention over x [B,T,E]; returns (output, (keys, values) [B,T,E]).
 
-        Returns (output [B,T,E], (keys, values) including the new tokens).
+        With preallocated buffers (keys, values [B,L,E]) and one new token x [B,1,E] at ``index``: its key
+        and value are written in place and it attends to positions 0..index; returns (output, buffers).
         """
         q, k, v = self.qkv(x).chunk(3, dim=-1)
-        if cache is not None:
-            k = torch.cat([cache[0], k], dim=1)
-            v = torch.cat([cache[1], v], dim=1)
-        if x.shape[1] == 1:
-            attn = F.scaled_dot_product_attention(q, k, v)  # one query: every key is in its past
-        elif cache is None:
+        if kv_buffers is None:
             attn = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+            kv = (k, v)
         else:
-            raise ValueError("cached attention takes one new token at a time")
+            if x.shape[1] != 1:
+                raise ValueError("cached attention takes one new token at a time")
+            keys, values = kv_buffers
+            keys[:, index] = k[:, 0]
+            values[:, index] = v[:, 0]
+            scores = torch.bmm(q * q.shape[-1] ** -0.5, keys[:, :index + 1].transpose(1, 2))  # [B,1,index+1]
+            attn = torch.bmm(torch.softmax(scores, dim=-1), values[:, :index + 1])
+            kv = kv_buffers
         x = self.norm1(x + self.proj(attn))
-        return self.norm2(x + self.mlp(x)), (k, v)
+        return self.norm2(x + self.mlp(x)), kv
 
 
 class TransformerPrior(SequencePrior):
@@ -170,12 +174,13 @@ class TransformerPrior(SequencePrior):
         tokens = torch.cat([start, self.embed(z[:, :-1])], dim=1)
         return tokens + self.positions[: tokens.shape[1]]
 
-    def _forward_tokens(self, x: torch.Tensor, caches=None):
-        new_caches = []
-        for i, block in enumerate(self.blocks):
-            x, kv = block(x, None if caches is None else caches[i])
-            new_caches.append(kv)
-        return x, new_caches
+    def _forward_tokens(self, x: torch.Tensor):
+        """Full causal pass over tokens [B,T,E] -> (hidden [B,T,E], per-block (keys, values))."""
+        kvs = []
+        for block in self.blocks:
+            x, kv = block(x)
+            kvs.append(kv)
+        return x, kvs
 
     def next_step_mixture(self, z: torch.Tensor) -> gmm.Mixture:
         """Teacher forcing over z [B,T,D]; sequences longer than max_len are scored in re-anchored windows."""
@@ -198,18 +203,25 @@ class TransformerPrior(SequencePrior):
         context = context[:, -(self.cfg.max_len - 1):] if context.shape[1] >= self.cfg.max_len else context
         # tokens for [start, ctx_1..ctx_c]: pad one dummy so _tokens' shift keeps every context latent
         padded = torch.cat([context, context.new_zeros(context.shape[0], 1, context.shape[2])], dim=1)
-        h, caches = self._forward_tokens(self._tokens(padded))
-        return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (caches, context)
+        h, kvs = self._forward_tokens(self._tokens(padded))
+        buffers = []
+        for k, v in kvs:  # preallocated key/value caches, filled with the context's keys and values
+            kb = k.new_empty(k.shape[0], self.cfg.max_len, k.shape[2])
+            vb = v.new_empty(kb.shape)
+            kb[:, :k.shape[1]], vb[:, :v.shape[1]] = k, v
+            buffers.append((kb, vb))
+        return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (buffers, context)
 
     def _advance(self, z_new: torch.Tensor, state):
-        caches, history = state
+        buffers, history = state
         history = torch.cat([history, z_new[:, None]], dim=1)
         position = history.shape[1]  # the new token sits after the start token and earlier latents
         if position >= self.cfg.max_len:
             return self._start(history[:, -(self.cfg.max_len // 2):])
         x = self.embed(z_new[:, None]) + self.positions[position]
-        h, caches = self._forward_tokens(x, caches)
-        return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (caches, history)
+        for block, kv in zip(self.blocks, buffers):
+            x, _ = block(x, kv, position)
+        return gmm.split_raw(self.out(x[:, -1]), self.head_cfg), (buffers, history)
 
 
 def prior_from_config(kind: str, cfg_dict: dict) -> SequencePrior:
