@@ -216,3 +216,28 @@ def test_bounded_quat_dist_matches_dm_control_on_unnormalised_quaternions():
     np.testing.assert_allclose(rewards.bounded_quat_dist(a, b), dm_rewards.bounded_quat_dist(a.copy(), b.copy())[:, 0])
     assert rewards.bounded_quat_dist(a, a) == pytest.approx(np.zeros(7), abs=1e-6)
     assert rewards.bounded_quat_dist(a, -a) == pytest.approx(np.zeros(7), abs=1e-6)  # q and -q: the same rotation
+
+
+def test_open_loop_reference_targets_track_better_than_random_actions(store_dir):
+    """Actions set to the next reference pose's activations (so the actuator order and scaling must be
+    right) keep the walker on the clip far longer and scoring higher than random actions from the same starts."""
+    def run(policy: str) -> tuple[float, int]:
+        env = _env(store_dir, n=4, seed=8)
+        env.reset()
+        rng = np.random.default_rng(0)
+        total, alive, live = 0.0, 0, np.ones(4, bool)
+        for _ in range(12):
+            if policy == "reference":
+                rows = env.task._frame_rows(np.arange(4), 1)
+                actions = env.task._flat["activation"][rows]
+            else:
+                actions = rng.uniform(-1, 1, (4, 56))
+            _, reward, terminated, truncated, _ = env.step(actions)
+            total += float(reward[live].sum())
+            alive += int(live.sum())
+            live &= ~(terminated | truncated)
+        return total / max(alive, 1), alive
+
+    ref_reward, ref_alive = run("reference")
+    rand_reward, rand_alive = run("random")
+    assert ref_alive > rand_alive and ref_reward > rand_reward + 0.2, (ref_reward, ref_alive, rand_reward, rand_alive)
