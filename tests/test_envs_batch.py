@@ -182,17 +182,16 @@ def test_unstable_simulation_truncates_that_env_only():
 
 
 def test_demo_step_runs_every_transfer_task(tmp_path):
+    """Short episodes without rendering (the render test covers frames, in a fresh process)."""
     import argparse
 
     from services.commands.sim import DEMO_STEPS, TASKS
 
     (_, _, demo), = DEMO_STEPS
-    summary = demo(argparse.Namespace(store=None, env_demo_steps=3), tmp_path)
+    summary = demo(argparse.Namespace(store=None, env_demo_steps=3, env_demo_render=False), tmp_path)
     assert summary["tracking"] == "skipped: no clip store"
     for task in TASKS[1:]:
-        assert summary[task]["steps"] == 3
-        png = summary.get(f"{task}_png")
-        assert png is None or Path(png).exists()
+        assert summary[task]["steps"] == 3 and f"{task}_png" not in summary
 
 
 def test_save_frames_formats_and_bad_suffix(tmp_path, monkeypatch):

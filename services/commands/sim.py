@@ -103,6 +103,7 @@ def demo_tasks(args, out_dir: Path) -> dict:
     ok, message = gl_available()
     if not ok:
         print(f"rendering skipped: {message}")
+    ok = ok and bool(getattr(args, "env_demo_render", True))
     summary: dict = {"gl": message}
     store = getattr(args, "store", None)
     steps = int(getattr(args, "env_demo_steps", 60))
