@@ -123,5 +123,5 @@ def test_lstm_prior_trains_with_the_same_loop(store, tmp_path):
     cfg = LSTMPriorConfig(latent_dim=D, embed_dim=32, hidden_dim=32, num_layers=1, num_components=4)
     torch.manual_seed(0)
     untrained = heldout_nll(LSTMPrior(cfg), _valid(store))
-    train_prior(tmp_path, store, "lstm", cfg, _cfg(steps=100), name="prior_lstm", progress=False, log=lambda m: None)
-    assert heldout_nll(load_prior(tmp_path, "prior_lstm"), _valid(store)) < untrained - 1.0
+    train_prior(tmp_path, store, "lstm", cfg, _cfg(steps=100), name="lstm_prior", progress=False, log=lambda m: None)
+    assert heldout_nll(load_prior(tmp_path, "lstm_prior"), _valid(store)) < untrained - 1.0

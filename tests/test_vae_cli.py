@@ -55,11 +55,11 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     prior_eval = _last_json(capsys)
     for key in ("nll_gmm8", "nll_gaussian", "nll_lstm", "sample_log_prob", "real_log_prob", "sample_foot_skating_cm_s"):
         assert isinstance(prior_eval[key], float), key
-    assert (run / "prior_gaussian.pt").exists() and (run / "prior_lstm.pt").exists()
+    assert (run / "gaussian_prior.pt").exists() and (run / "lstm_prior.pt").exists()
     for name in ("vae_reconstruction", "prior_samples", "loss_curves"):
         assert (run / "plots" / f"{name}.png").stat().st_size > 1000
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert {"vae/loss", "prior/nll", "prior_lstm/nll", "prior_gaussian/nll"} <= {k for r in rows for k in r}
+    assert {"vae/loss", "prior/nll", "lstm_prior/nll", "gaussian_prior/nll"} <= {k for r in rows for k in r}
 
 
 def test_train_vae_with_another_preset_on_an_existing_run_is_refused(store_dir, tmp_path, capsys):

@@ -47,7 +47,8 @@ def plot_reconstruction(vae, store, clip_id: str, path: Path) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     axes[0].plot(ref_pos[0, :, 0, 0], ref_pos[0, :, 0, 1], color="0.6", lw=3, label="original")
     axes[0].plot(rec_pos[0, :, 0, 0], rec_pos[0, :, 0, 1], color="C3", label="reconstruction")
-    axes[0].set(title=f"{clip_id}: root X/Y (m)", xlabel="x", ylabel="y", aspect="equal")
+    axes[0].set(title=f"{clip_id}: root X/Y (m)", xlabel="x", ylabel="y")
+    axes[0].set_aspect("equal", adjustable="datalim")
     axes[0].legend()
     axes[1].plot(t, ref_pos[0, :, 0, 2], color="0.6", lw=3)
     axes[1].plot(t, rec_pos[0, :, 0, 2], color="C3")
@@ -62,7 +63,7 @@ def plot_reconstruction(vae, store, clip_id: str, path: Path) -> Path:
 
 
 @torch.no_grad()
-def plot_prior_samples(prior, vae, store, clip_id: str, path: Path, context: int = 16, horizon: int = 100,
+def plot_prior_samples(prior, vae, store, clip_id: str, path: Path, context: int = 16, horizon: int = 200,
                        num_samples: int = 6, seed: int = 0) -> Path:
     """Prior continuations (colour) from the first ``context`` latents of a clip, decoded to X/Y."""
     plt = _pyplot()
@@ -77,7 +78,8 @@ def plot_prior_samples(prior, vae, store, clip_id: str, path: Path, context: int
     for i, p in enumerate(paths):
         ax.plot(p[context - 1:, 0], p[context - 1:, 1], color=f"C{i}", lw=1.5)
     ax.plot(paths[0, :context, 0], paths[0, :context, 1], color="k", lw=2, label=f"context ({context} steps)")
-    ax.set(title=f"prior continuations ({horizon * feats.DT_S:.1f} s), X/Y (m)", xlabel="x", ylabel="y", aspect="equal")
+    ax.set(title=f"prior continuations ({horizon * feats.DT_S:.1f} s), X/Y (m)", xlabel="x", ylabel="y")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.legend()
     return _save(fig, path)
 
@@ -89,7 +91,8 @@ def plot_loss_curves(run_dir: Path, path: Path) -> Path:
     keys = sorted({k for r in rows for k in r if k.endswith(("/loss", "/nll", "/joint_error_cm", "/recons"))})
     groups: dict[str, list[str]] = {}
     for key in keys:
-        groups.setdefault(key.split("/")[0].removesuffix("_valid"), []).append(key)
+        kind = "joint error (cm)" if key.endswith("joint_error_cm") else "loss"
+        groups.setdefault(f"{key.split('/')[0].removesuffix('_valid')}: {kind}", []).append(key)
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(5 * max(1, len(groups)), 4), squeeze=False)
     for ax, (group, group_keys) in zip(axes[0], sorted(groups.items())):
         for key in group_keys:

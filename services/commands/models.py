@@ -4,7 +4,7 @@
 ``lsp demo`` steps that train the tiny VAE and prior, encode, evaluate and draw the plots.
 
 A run directory holds ``config.json`` (sections ``vae``, ``vae_train``, ``prior``, ``prior_train``),
-``vae.pt``, ``prior.pt`` (+ ``prior_gaussian.pt``, ``prior_lstm.pt`` from ``lsp eval prior``),
+``vae.pt``, ``prior.pt`` (+ ``gaussian_prior.pt``, ``lstm_prior.pt`` from ``lsp eval prior``),
 ``metrics.jsonl`` and ``plots/*.png``. Re-running a command resumes; flags override saved values.
 """
 from __future__ import annotations
@@ -110,7 +110,7 @@ def cmd_train_prior(args) -> int:
     preset, cfgs = _configs(run_dir, args.preset, args, ("prior", "prior_train"))
     model_cfg = _prior_model_config(run_dir, cfgs["prior"], args.kind, args.components)
     _save_config(run_dir, preset, store.path, cfgs)
-    name = args.name or {"transformer": "prior", "lstm": "prior_lstm"}[args.kind]
+    name = args.name or {"transformer": "prior", "lstm": "lstm_prior"}[args.kind]
     summary = train_prior(run_dir, store, args.kind, model_cfg, cfgs["prior_train"], name=name,
                           progress=not args.no_progress, log=_err)
     print_json({"run": str(run_dir), "preset": preset, "checkpoint": str(run_dir / f"{name}.pt"), **summary})
@@ -143,8 +143,7 @@ def cmd_eval_vae(args) -> int:
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
     _, cfgs = _configs(run_dir, None, None, ("vae_train",))
     result = evaluate_vae(vae, store, window=cfgs["vae_train"].window)
-    ids = store.ids(split="valid") or store.ids()
-    clip = max(ids, key=lambda c: store.info(c)["frames"])
+    clip = _showcase_clip(store)
     plots = [plot_reconstruction(vae, store, clip, run_dir / "plots" / "vae_reconstruction.png"),
              plot_loss_curves(run_dir, run_dir / "plots" / "loss_curves.png")]
     result.update({"run": str(run_dir), "plots": [str(p) for p in plots]})
@@ -166,8 +165,8 @@ def cmd_eval_prior(args) -> int:
     run_dir, store = Path(args.run), _store(args)
     preset, cfgs = _configs(run_dir, None, args, ("prior", "prior_train"))
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
-    baselines = {"prior_gaussian": ("transformer", dataclasses.replace(cfgs["prior"], num_components=1)),
-                 "prior_lstm": ("lstm", _prior_model_config(run_dir, cfgs["prior"], "lstm", None))}
+    baselines = {"gaussian_prior": ("transformer", dataclasses.replace(cfgs["prior"], num_components=1)),
+                 "lstm_prior": ("lstm", _prior_model_config(run_dir, cfgs["prior"], "lstm", None))}
     for name, (kind, model_cfg) in baselines.items():
         ckpt = run_dir / f"{name}.pt"
         if not ckpt.exists() or args.retrain_baselines or _unfinished(ckpt, cfgs["prior_train"].steps):
@@ -178,19 +177,25 @@ def cmd_eval_prior(args) -> int:
     windows = WindowSampler(valid, cfgs["prior_train"].window, 64).fixed_windows()
     result = {"run": str(run_dir), "preset": preset, "heldout_windows": sum(len(b.clip_ids) for b in windows)}
     priors = {}
-    for key, name in (("gmm8", "prior"), ("gaussian", "prior_gaussian"), ("lstm", "prior_lstm")):
+    for key, name in (("gmm8", "prior"), ("gaussian", "gaussian_prior"), ("lstm", "lstm_prior")):
         priors[key] = load_prior(run_dir, name, expect_latent_dim=vae.latent_dim)
         result[f"nll_{key}"] = heldout_nll(priors[key], windows)
     result["gmm8_beats_gaussian"] = result["nll_gmm8"] < result["nll_gaussian"]
     with torch.no_grad():
         result.update(ev.evaluate_samples(priors["gmm8"], vae, store, num_samples=args.samples, seed=args.seed or 0))
-    ids = store.ids(split="valid") or store.ids()
-    clip = max(ids, key=lambda c: store.info(c)["frames"])
+    clip = _showcase_clip(store)
     plots = [plot_prior_samples(priors["gmm8"], vae, store, clip, run_dir / "plots" / "prior_samples.png"),
              plot_loss_curves(run_dir, run_dir / "plots" / "loss_curves.png")]
     result["plots"] = [str(p) for p in plots]
     _emit(result, args.json)
     return 0
+
+
+def _showcase_clip(store) -> str:
+    """The held-out clip to draw: the longest turn if there is one, else the longest clip."""
+    ids = store.ids(split="valid") or store.ids()
+    turns = [c for c in ids if store.info(c).get("tag") == "turn"]
+    return max(turns or ids, key=lambda c: store.info(c)["frames"])
 
 
 def _unfinished(ckpt: Path, steps: int) -> bool:
@@ -244,7 +249,7 @@ def register(cli) -> None:
     p.add_argument("--run", required=True, help="run directory of the VAE (latents encoded with `lsp encode`)")
     p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer")
     p.add_argument("--components", type=int, default=None, help="mixture components (1 = single Gaussian)")
-    p.add_argument("--name", default=None, help="checkpoint name (default prior / prior_lstm)")
+    p.add_argument("--name", default=None, help="checkpoint name (default prior / lstm_prior)")
     _add_train_flags(p)
     p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
                     group_help="evaluation")
@@ -261,31 +266,43 @@ def register(cli) -> None:
     _add_train_flags(p, preset=False)
 
 
-def _demo_vae(args, out_dir: Path) -> dict:
+def _demo_data(args) -> str:
+    """The clip store of the demo (left on ``args.store`` by the data step), else --data / $LSP_DATA."""
+    return str(getattr(args, "store", None) or resolve_data(getattr(args, "data", None)))
+
+
+def _run(argv: list[str]) -> None:
     from services.cli import main
 
-    data = str(resolve_data(getattr(args, "data", None)))
-    run = out_dir / "models"
-    main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run), "--steps", "1200", "--no-progress"])
-    main(["encode", "--run", str(run), "--data", data, "--no-progress"])
+    if main(argv) != 0:
+        raise RuntimeError(f"`lsp {' '.join(argv)}` failed (see the message above)")
+
+
+DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each demo step stays well under 2 min
+
+
+def _demo_vae(args, out_dir: Path) -> dict:
+    data, run = _demo_data(args), out_dir / "models"
+    _run(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run), "--steps", str(DEMO_VAE_STEPS),
+          "--no-progress"])
+    _run(["encode", "--run", str(run), "--data", data, "--no-progress"])
+    args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
 
 
 def _demo_prior(args, out_dir: Path) -> dict:
-    from services.cli import main
-
-    data, run = str(resolve_data(getattr(args, "data", None))), out_dir / "models"
-    main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run), "--steps", "1000", "--no-progress"])
+    data, run = _demo_data(args), out_dir / "models"
+    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run), "--steps", str(DEMO_PRIOR_STEPS),
+          "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
 def _demo_eval(args, out_dir: Path) -> dict:
-    from services.cli import main
-
-    data, run = str(resolve_data(getattr(args, "data", None))), out_dir / "models"
-    main(["eval", "vae", "--run", str(run), "--data", data, "--json"])
-    main(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "20", "--steps", "1000", "--no-progress"])
-    return {"plots": sorted(str(p) for p in (run / "plots").glob("*.png"))}
+    data, run = _demo_data(args), out_dir / "models"
+    _run(["eval", "vae", "--run", str(run), "--data", data, "--json"])
+    _run(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "20", "--steps", str(DEMO_PRIOR_STEPS),
+          "--no-progress"])
+    return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 
 DEMO_STEPS = [(30, "train the tiny VAE and encode the clips", _demo_vae),
