@@ -150,3 +150,17 @@ def test_checkpoint_with_other_layout_or_latent_size_is_refused(store, tmp_path)
     save_torch(tmp_path / "vae.pt", ckpt)
     with pytest.raises(ValueError, match="feature layout 171 features .* but lsp_core.features has 177"):
         load_vae(tmp_path)
+
+
+def test_foot_skating_hand_computed():
+    """Left toe slides along the floor at 0.3 m/s; the right toe is lifted 0.5 m: skating = 30 cm/s."""
+    from lsp_core.training.eval import foot_skating
+
+    names = feats.kinematics().body_names
+    t = torch.arange(20, dtype=torch.float64) * feats.DT_S
+    pos = torch.zeros(1, 20, len(names), 3, dtype=torch.float64)
+    pos[0, :, names.index("ltoes"), 0] = 0.3 * t
+    pos[0, :, names.index("rtoes"), 2] = 0.5
+    assert foot_skating(pos) == pytest.approx(30.0)
+    pos[0, :, names.index("ltoes"), 0] = 0.0
+    assert foot_skating(pos) == pytest.approx(0.0)
