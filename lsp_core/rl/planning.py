@@ -1,0 +1,99 @@
+"""Model predictive control with a latent space prior (App. "Planning with latent space priors", Alg. 1).
+
+Every ``interval`` steps: take the recent latents as context (for the kinematic low level the executed
+latents are the encodings of the states they produced), sample ``candidates`` sequences of ``horizon``
+latents from the prior with high variance (mixture logits / 9, component std x 3), decode each into a
+root X/Y path, score it by the best reward reached along it (GoToSphere: -distance to the goal) and
+follow the best plan's first ``interval`` latents. Success: the character comes within the task's
+``reach_m`` of the goal (the task ends the episode); the paper reports 68% within 500 and 90% within
+1000 steps over 50 goals with the physics low level.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lsp_core.kinematic_lowlevel import rollout_root_paths
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """App. "Planning" values."""
+
+    candidates: int = 1024  # "sampling 1024 candidate sequences"
+    horizon: int = 64  # "of length 64"
+    interval: int = 4  # "re-plan every 4 environment steps"
+    temperature: float = 3.0  # "standard deviation of mixture components by 3"
+    mixture_temperature: float = 9.0  # "scale the logits of the mixture distribution by a factor of 9" (flatter)
+    context: int = 8  # recent latents conditioning the prior
+    max_steps: int = 1000  # "time limit of 1000 steps (30s)"
+
+    def __post_init__(self) -> None:
+        for name in ("candidates", "horizon", "interval", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PlanConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.interval > self.horizon:
+            raise ValueError(f"PlanConfig.interval {self.interval} exceeds horizon {self.horizon}")
+
+
+def best_plan(paths: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Score candidate root paths [n,N,h,2] against goals [n,2] by their best reward (-distance) -> (index [n], score [n])."""
+    dist = (paths - goal[:, None, None]).norm(dim=-1)  # [n,N,h]
+    score = (-dist).amax(dim=-1)  # best reward reached along each candidate
+    best = score.argmax(dim=-1)
+    return best, score.gather(1, best[:, None])[:, 0]
+
+
+class MPCPlanner:
+    """Plans for every env of a kinematic GoToSphere task at once; ``plan(task) -> (latents [n,h,D], paths [n,N,h,2])``."""
+
+    def __init__(self, vae, prior_source, cfg: PlanConfig = PlanConfig(), seed: int = 0) -> None:
+        self.vae, self.prior, self.cfg = vae, prior_source, cfg
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @torch.no_grad()
+    def plan(self, task) -> tuple[np.ndarray, np.ndarray]:
+        low, cfg = task.low, self.cfg
+        n, big = low.n, cfg.candidates
+        history = low.history  # [n,W,D]
+        context = history[:, history.shape[1] - min(cfg.context, history.shape[1]):].numpy()
+        rep = np.repeat(context, big, axis=0)
+        z = torch.as_tensor(self.prior.sample(rep, cfg.horizon, cfg.temperature, cfg.mixture_temperature))
+        paths = rollout_root_paths(self.vae, history.repeat_interleave(big, 0), z,
+                                   np.repeat(low.xy, big, 0), np.repeat(low.yaw, big, 0)).reshape(n, big, cfg.horizon, 2)
+        best, _ = best_plan(paths, torch.as_tensor(task.goals[:, 0], dtype=torch.float32))
+        chosen = z.reshape(n, big, cfg.horizon, -1)[torch.arange(n), best]
+        return chosen.numpy(), paths.numpy()
+
+
+def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = False) -> dict:
+    """One episode per env (fixed seeds): success within 500 and within ``max_steps`` steps, mean steps to success."""
+    cfg = planner.cfg
+    task.reset(seeds)
+    n = task.n
+    success_step = np.full(n, -1)
+    alive = np.ones(n, bool)
+    trace = {"xy": [task.low.xy.copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
+    plan = None
+    for step in range(cfg.max_steps):
+        if step % cfg.interval == 0:
+            plan, paths = planner.plan(task)
+            if keep_paths and trace["first_paths"] is None:
+                trace["first_paths"], trace["first_choice"] = paths[:, :64], plan
+        z = plan[:, step % cfg.interval]
+        _, _, term, trunc, info = task.step(z)
+        newly = term & alive
+        success_step[newly] = step + 1
+        alive &= ~(term | trunc)
+        trace["xy"].append(np.where(alive[:, None], task.low.xy, np.nan))
+        if log is not None and (step + 1) % 100 == 0:
+            log(f"planning step {step + 1}: {int((success_step > 0).sum())}/{n} goals reached")
+        if not alive.any():
+            break
+    reached = success_step > 0
+    result = {"goals": n, "success_500": float((reached & (success_step <= 500)).mean()),
+              f"success_{cfg.max_steps}": float(reached.mean()),
+              "mean_steps_to_success": float(success_step[reached].mean()) if reached.any() else None}
+    return (result, trace) if keep_paths else result
