@@ -136,7 +136,9 @@ class PriorClient:
     """
 
     def __init__(self, connect: str | list[str] = "tcp/127.0.0.1:7447", run: str = "default", timeout_s: float = 5.0,
-                 session=None) -> None:
+                 session=None, open_timeout_s: float = 30.0) -> None:
+        import time
+
         import zenoh
 
         self.timeout_s = timeout_s
@@ -147,7 +149,14 @@ class PriorClient:
             zc.insert_json5("scouting/multicast/enabled", "false")
             zc.insert_json5("connect/endpoints", json.dumps([connect] if isinstance(connect, str) else list(connect)))
             zc.insert_json5("namespace", json.dumps(run))
-            session = zenoh.open(zc)
+            deadline = time.monotonic() + open_timeout_s
+            while session is None:
+                try:
+                    session = zenoh.open(zc)
+                except zenoh.ZError as exc:  # the router may not be up yet
+                    if time.monotonic() > deadline:
+                        raise PriorUnavailable(f"no Zenoh router at {connect} within {open_timeout_s}s: {exc}") from None
+                    time.sleep(0.2)
         self.session = session
         self._seed = np.random.SeedSequence().entropy % (2**62)
 
