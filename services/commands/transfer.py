@@ -26,10 +26,10 @@ def register(cli) -> None:
     p = cli.top("plan", cmd_plan, help="MPC with the prior on GoToSphere (App. 'Planning with latent space priors')")
     _add_run_flags(p)
     p.set_defaults(task="gotosphere")
-    p.add_argument("--goals", type=int, default=50, help="number of fixed goals (paper: 50)")
-    p.add_argument("--candidates", type=int, default=1024)
-    p.add_argument("--horizon", type=int, default=64)
-    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--goals", type=int, default=None, help="number of fixed goals (paper 50; tiny 10)")
+    p.add_argument("--candidates", type=int, default=None, help="candidate sequences per re-plan (paper 1024; tiny 128)")
+    p.add_argument("--horizon", type=int, default=None, help="latents per candidate (paper 64; tiny 32)")
+    p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
     p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
 
 
@@ -211,5 +211,62 @@ def cmd_prior_sample(args) -> int:
     return 0
 
 
+PLAN_PRESETS = {"paper": {"goals": 50, "candidates": 1024, "horizon": 64},
+                "tiny": {"goals": 10, "candidates": 128, "horizon": 32}}
+
+
+def run_plan(args, models, out: Path, log=print) -> dict:
+    """MPC on kinematic GoToSphere over fixed goals; writes plan.json and a rollout PNG."""
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.rl.integrations import LocalPrior
+    from lsp_core.rl.planning import MPCPlanner, PlanConfig, run_planning
+    from lsp_core.runio import write_json
+
+    if args.task != "gotosphere":
+        raise SystemExit(f"lsp plan: task {args.task!r} is not supported; planning is defined on gotosphere")
+    sizes = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in PLAN_PRESETS[args.preset].items()}
+    cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps)
+    task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
+    planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], 0), cfg)
+    start = time.time()
+    result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
+    result.update({"low_level": "kinematic", "seconds": round(time.time() - start, 1), **sizes})
+    result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
+    write_json(out / "plan.json", result)
+    return result
+
+
+def plot_planning(trace: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    paths = trace["first_paths"][0]
+    for cand in paths[:64]:
+        ax.plot(cand[:, 0], cand[:, 1], color="0.8", lw=0.5)
+    xy = np.array(trace["xy"])[:, 0]
+    ax.plot(xy[:, 0], xy[:, 1], color="tab:orange", label="character (goal 1)")
+    goal = trace["goals"][0]
+    ax.scatter([goal[0]], [goal[1]], color="tab:blue", s=60, label="goal")
+    ax.scatter([0], [0], color="k", s=20)
+    ax.set_aspect("equal")
+    ax.legend()
+    ax.set_title("MPC with the prior (grey: first candidates)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def cmd_plan(args) -> int:
-    raise SystemExit("lsp plan: not available yet")
+    models = _load(args)
+    out = Path(args.out or Path(args.run) / "plan")
+    result = run_plan(args, models, out)
+    print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
+          f"{args.max_steps} over {result['goals']} goals ({result['low_level']} low level)")
+    if args.json:
+        print_json(result)
+    return 0
