@@ -73,14 +73,15 @@ def service(tiny_models):
     endpoint = f"tcp/127.0.0.1:{port}"
     router = _spawn("router", "--listen", endpoint)
     argv = ("serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name, "--workers", "2")
-    prior_proc = _spawn(*argv)
-    client = PriorClient(connect=endpoint, run=name, timeout_s=3.0)
-    state = {"proc": prior_proc, "argv": argv}
+    state = {"proc": _spawn(*argv), "argv": argv}
+    client = None
     try:
+        client = PriorClient(connect=endpoint, run=name, timeout_s=3.0)
         _wait_ready(client)
         yield client, state, tiny_models
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         _stop(state["proc"])
         _stop(router)
 
