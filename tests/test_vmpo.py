@@ -78,7 +78,7 @@ def test_gaussian_kl_loss_decoupled_hand_values_and_dual_gradient():
     kl_mu, kl_sigma = 0.5, math.log(2) + 1 / 8 - 0.5                     # (1-0)^2/2; log2 + 1/(2*4) - 1/2
     assert stats["kl/mu"] == pytest.approx(kl_mu, abs=1e-6)
     assert stats["kl/sigma"] == pytest.approx(kl_sigma, abs=1e-6)
-    assert float(loss) == pytest.approx(1.0 * 0.1 + 2.0 * 0.01, abs=1e-6)   # alpha*(eps - sg KL) + sg(alpha)*KL
+    assert float(loss.detach()) == pytest.approx(1.0 * 0.1 + 2.0 * 0.01, abs=1e-6)   # alpha*(eps - sg KL) + sg(alpha)*KL
     loss.backward()
     assert float(log_alpha[0].grad) == pytest.approx(1.0 * (0.1 - kl_mu), abs=1e-6)
     assert float(log_alpha[1].grad) == pytest.approx(2.0 * (0.01 - kl_sigma), abs=1e-6)
