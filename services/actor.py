@@ -221,14 +221,19 @@ def obs_spec_from_env(envs, policy_keys: tuple[str, ...] = POLICY_KEYS, value_ex
 class _ThrottledReport:
     """Publishes the actor's counters on ``metrics/actor/<id>`` at most every ``every_s`` seconds."""
 
-    def __init__(self, bus, every_s: float = 1.0) -> None:
-        self.bus, self.every_s, self.last = bus, every_s, 0.0
+    def __init__(self, bus, every_s: float = 1.0, log_every_s: float = 30.0) -> None:
+        self.bus, self.every_s, self.log_every_s = bus, every_s, log_every_s
+        self.last = self.last_log = time.monotonic()
 
     def __call__(self, stats: dict) -> None:
         now = time.monotonic()
         if now - self.last >= self.every_s:
             self.last = now
             self.bus.publish_metrics({k: v for k, v in stats.items() if not isinstance(v, list)})
+        if now - self.last_log >= self.log_every_s:
+            self.last_log = now
+            log.info("actor %s: %d unrolls, %d env steps (%.0f/s), policy version %d", self.bus.ident, stats["unrolls"],
+                     stats["env_steps"], stats["env_steps_per_s"], stats["policy_version"])
 
 
 def serve(cfg: ActorConfig, bus_cfg, env_factory: Callable[[], object], policy_name: str = "lowlevel") -> int:

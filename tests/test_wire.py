@@ -96,3 +96,19 @@ def test_metrics_values_must_be_flat_numbers():
     assert decode(encode("metrics", role="actor", id="0", values={"sps": 1.5, "n": 3}))["values"]["n"] == 3
     with pytest.raises(WireError, match="values.nested"):
         decode(encode("metrics", role="actor", id="0", values={"nested": {"a": 1}}))
+
+
+def test_weights_of_a_d2rl_policy_survive_the_wire_exactly():
+    import torch
+
+    from lsp_core.models.d2rl import GaussianPolicy, policy_from_arch
+
+    torch.manual_seed(0)
+    policy = GaussianPolicy(7, 3, hidden=16, layers=4)
+    data = encode("weights", policy="lowlevel", version=1, arch=policy.arch(),
+                  params={k: v.detach().numpy() for k, v in policy.state_dict().items()})
+    msg = decode(data, expect="weights")
+    clone = policy_from_arch(msg["arch"])
+    clone.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in msg["params"].items()})
+    x = torch.randn(4, 7)
+    assert all(torch.equal(a, b) for a, b in zip(policy(x), clone(x)))
