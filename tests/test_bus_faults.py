@@ -1,5 +1,6 @@
 """Faults with real processes on loopback: ``lsp up`` runs router, V-MPO learner and 2 actors;
-kill -9 an actor, feed bad messages, kill -9 the learner; everything recovers (issue 5, Faults)."""
+kill -9 an actor, feed bad messages, kill -9 the learner, kill -9 the router; everything recovers
+(issue 5, Faults)."""
 import json
 import os
 import re
@@ -117,6 +118,14 @@ def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
     for path in (run_dir / "checkpoints").glob("learner_*.pt"):
         state = torch.load(path, weights_only=True)
         assert state["algo"] == "vmpo" and int(path.stem.split("_")[1]) == state["version"]
+
+    # kill -9 the router: the launcher restarts it, every client reconnects, training goes on
+    router = _child(proc, r"services.cli router")
+    router.kill()
+    assert _until(lambda: (c := _child(proc, r"services.cli router")) is not None and c.pid != router.pid, 20)
+    before = updates()
+    assert _until(lambda: updates() >= before + 3 and monitor.snapshot()["num_actors_alive"] == 2
+                  and _service(monitor.snapshot(), "router").get("alive"), 60), "no recovery after a router restart"
 
     os.killpg(proc.pid, signal.SIGINT)     # Ctrl-C: the launcher stops every child cleanly
     assert proc.wait(40) == 0
