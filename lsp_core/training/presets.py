@@ -44,6 +44,10 @@ def get_preset(name: str) -> Preset:
             # lr 1e-3 instead of 3e-4: measured 4.9 cm vs 5.6 cm held-out pose error after 2000 updates
             VAETrainConfig(window=64, batch_size=32, steps=2000, lr=1e-3, log_every=50, checkpoint_every=500),
             TransformerPriorConfig(embed_dim=128, num_blocks=2, mlp_hidden=128, max_len=32),
-            PriorTrainConfig(window=32, batch_size=32, steps=2000, lr=1e-3, log_every=50, checkpoint_every=500),
+            # entropy weight 0.02, not 0.2: with a real (reparameterised) entropy gradient, 0.2 makes the mixture put
+            # ~90% of its weight on near-uniform components (measured on the tiny latents, 1000 updates: held-out
+            # NLL GMM-8 -23.4 vs Gaussian -23.4 at 0.2; -25.6 vs -23.6 at 0.02; -25.8 vs -23.6 at 0)
+            PriorTrainConfig(window=32, batch_size=32, steps=2000, lr=1e-3, entropy_weight=0.02, log_every=50,
+                             checkpoint_every=500),
         )
     raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
