@@ -157,35 +157,36 @@ def _policy_weights(spec, preset: str) -> dict:
 
 
 def measure_env_and_actor(store, task_kwargs: dict, task: str, envs_per_actor: int, preset: str, seconds: float) -> dict:
-    """Same-run baselines on one core: raw BatchEnv steps/s with random actions (the ``lsp bench env``
-    figure) and one actor loop (policy inference, unroll assembly, encoding) without the bus."""
+    """Same-run baselines on one core: the ``lsp bench env`` figure (BatchEnv steps/s with random
+    actions, and raw mj_step) and one actor loop (policy inference, unroll assembly, encoding) without the bus."""
     import threading
 
     import torch
 
+    from lsp_core.envs.bench import bench_env
     from services.actor import ActorConfig, InMemoryWeights, make_envs, obs_spec_from_env, run_actor
 
     torch.set_num_threads(1)
+    env_kwargs = {**task_kwargs, **({"store": str(store)} if store is not None else {})}
+    env_bench = bench_env(task, n=envs_per_actor, seconds=seconds, **env_kwargs)
     envs = make_envs(task, envs_per_actor, 0, store, **task_kwargs)
-    envs.reset()
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (64, envs_per_actor, 56)).astype(np.float32)
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        envs.step(actions[steps % 64])
-        steps += 1
-    env_sps = steps * envs_per_actor / (time.perf_counter() - start)
-    spec = obs_spec_from_env(envs)
-    source = InMemoryWeights()
-    source.set(**{k: v for k, v in _policy_weights(spec, preset).items()})
-    stop, sink = threading.Event(), _CountingSink()
-    timer = threading.Timer(seconds, stop.set)
+    source, stop, sink = InMemoryWeights(), threading.Event(), _CountingSink()
+    source.set(**_policy_weights(obs_spec_from_env(envs), preset))
     cfg = ActorConfig(actor_id=0, envs_per_actor=envs_per_actor)
-    start = time.perf_counter()
-    timer.start()
-    run_actor(cfg, envs, source, sink, stop)
-    actor_sps = sink.messages * cfg.unroll_len * envs_per_actor / (time.perf_counter() - start)
-    return {"env_steps_per_s_single_core": env_sps, "actor_steps_per_s_no_bus": actor_sps}
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if allowed:
+        os.sched_setaffinity(0, {min(allowed)})          # one core, as bench env measures
+    timer = threading.Timer(seconds, stop.set)
+    try:
+        start = time.perf_counter()
+        timer.start()
+        run_actor(cfg, envs, source, sink, stop)
+        actor_sps = sink.messages * cfg.unroll_len * envs_per_actor / (time.perf_counter() - start)
+    finally:
+        if allowed:
+            os.sched_setaffinity(0, allowed)
+    return {"env_steps_per_s_single_core": env_bench["env_steps_per_s"],
+            "raw_control_steps_per_s_single_core": env_bench["raw_control_steps_per_s"], "actor_steps_per_s_no_bus": actor_sps}
 
 
 def _learner_counters(monitor) -> dict:
