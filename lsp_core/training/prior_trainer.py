@@ -156,6 +156,9 @@ def train_prior(run_dir: str | Path, store, kind: str, model_cfg, cfg: PriorTrai
                 metrics.update({"step": step, "time/elapsed_s": time.time() - start})
                 writer.write(metrics)
                 bar.set_postfix(nll=f"{metrics[f'{name}/nll']:.2f}")
+                if not progress and f"{name}_valid/nll" in metrics:
+                    log(f"{name} step {step}/{cfg.steps}: nll {metrics[f'{name}/nll']:.2f}, held-out nll "
+                        f"{metrics[f'{name}_valid/nll']:.2f}, {step / max(time.time() - start, 1e-9):.1f} steps/s")
                 last = metrics
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_torch(ckpt_path, {**learner.state_dict(), "sampler": sampler.state_dict()})

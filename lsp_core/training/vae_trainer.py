@@ -168,6 +168,9 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
                 metrics.update({"step": step, "time/elapsed_s": time.time() - start})
                 writer.write(metrics)
                 bar.set_postfix(loss=f"{metrics['vae/loss']:.3f}", err_cm=f"{metrics['vae/joint_error_cm']:.1f}")
+                if not progress and "vae_valid/loss" in metrics:
+                    log(f"vae step {step}/{cfg.steps}: loss {metrics['vae/loss']:.3f}, held-out joint error "
+                        f"{metrics['vae_valid/joint_error_cm']:.1f} cm, {step / max(time.time() - start, 1e-9):.1f} steps/s")
                 last = metrics
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 checkpoint()
