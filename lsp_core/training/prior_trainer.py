@@ -142,7 +142,7 @@ def train_prior(run_dir: str | Path, store, kind: str, model_cfg, cfg: PriorTrai
         log(f"resuming {name} from {ckpt_path} at step {learner.num_steps}")
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     bar = _progress(cfg.steps, learner.num_steps, f"train {name}", progress)
-    start, last = time.time(), {}
+    start, last, first = time.time(), {}, learner.num_steps
     try:
         while learner.num_steps < cfg.steps:
             metrics = learner.step(sampler.sample())
@@ -158,7 +158,7 @@ def train_prior(run_dir: str | Path, store, kind: str, model_cfg, cfg: PriorTrai
                 bar.set_postfix(nll=f"{metrics[f'{name}/nll']:.2f}")
                 if not progress and f"{name}_valid/nll" in metrics:
                     log(f"{name} step {step}/{cfg.steps}: nll {metrics[f'{name}/nll']:.2f}, held-out nll "
-                        f"{metrics[f'{name}_valid/nll']:.2f}, {step / max(time.time() - start, 1e-9):.1f} steps/s")
+                        f"{metrics[f'{name}_valid/nll']:.2f}, {(step - first) / max(time.time() - start, 1e-9):.1f} steps/s")
                 last = metrics
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_torch(ckpt_path, {**learner.state_dict(), "sampler": sampler.state_dict()})

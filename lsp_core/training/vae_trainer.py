@@ -152,7 +152,7 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
               progress: bool, log) -> dict:
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     bar = _progress(cfg.steps, learner.num_steps, "train vae", progress)
-    start, last = time.time(), {}
+    start, last, first = time.time(), {}, learner.num_steps
 
     def checkpoint():
         save_torch(run_dir / "vae.pt", {**learner.state_dict(), "sampler": sampler.state_dict()})
@@ -169,8 +169,9 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
                 writer.write(metrics)
                 bar.set_postfix(loss=f"{metrics['vae/loss']:.3f}", err_cm=f"{metrics['vae/joint_error_cm']:.1f}")
                 if not progress and "vae_valid/loss" in metrics:
+                    rate = (step - first) / max(time.time() - start, 1e-9)
                     log(f"vae step {step}/{cfg.steps}: loss {metrics['vae/loss']:.3f}, held-out joint error "
-                        f"{metrics['vae_valid/joint_error_cm']:.1f} cm, {step / max(time.time() - start, 1e-9):.1f} steps/s")
+                        f"{metrics['vae_valid/joint_error_cm']:.1f} cm, {rate:.1f} steps/s")
                 last = metrics
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 checkpoint()
