@@ -1,0 +1,23 @@
+"""The linter is part of the suite (STYLE.md habit 14: ruff, line 127, mccabe <= 15)."""
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_ruff_is_clean():
+    ruff = shutil.which("ruff") or str(Path(sys.executable).parent / "ruff")
+    if not Path(ruff).exists():
+        pytest.skip("ruff is not installed (pip install -e '.[test]')")
+    result = subprocess.run([ruff, "check", "lsp_core", "services", "tests"], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_lsp_core_never_imports_services():
+    offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "lsp_core").rglob("*.py")
+                 if "import services" in p.read_text() or "from services" in p.read_text()]
+    assert offenders == []
