@@ -8,7 +8,10 @@ VAE, on held-out clips, latents = tanh(mu) of the encoder:
 
 Prior: held-out negative log-likelihood per step of tanh(mu) windows; for sampled 10 s continuations,
 the mean log-probability of the *re-encoded* decoded motion under the prior and a foot-skating
-measure, each against the same measure on real clips.
+measure, each against the same measures on real clips: ``real_log_prob`` scores the encoded real
+motion (App. "coverage"), ``real_round_trip_log_prob`` the real latents sent through the same
+decode -> re-encode round trip as the samples (the like-for-like reference: the round trip itself
+moves latents).
 """
 from __future__ import annotations
 
@@ -105,14 +108,16 @@ def evaluate_samples(prior, vae, store, num_samples: int = 100, context: int = 8
     re_mu, _ = vae.encode(decoded)
     sample_lp = _mean_log_prob(prior, torch.tanh(re_mu))
     sample_pos, _ = feats.features_to_pose_torch(decoded)
-    real_lp, real_skate, real_frames = 0.0, 0.0, 0
+    real_lp, real_round_trip_lp, real_skate, real_frames = 0.0, 0.0, 0.0, 0
     for cid, z in zip(ids, real_z):
         real_lp += _mean_log_prob(prior, z[None]) * len(z)
+        real_round_trip_lp += _mean_log_prob(prior, torch.tanh(vae.encode(vae.decode(z[None]))[0])) * len(z)
         pos, _ = feats.features_to_pose_torch(torch.as_tensor(store.features(cid), dtype=torch.float32)[None])
         real_skate += foot_skating(pos) * len(z)
         real_frames += len(z)
     return {"samples": num_samples, "sample_seconds": round(horizon * feats.DT_S, 2),
             "sample_log_prob": sample_lp, "real_log_prob": real_lp / real_frames,
+            "real_round_trip_log_prob": real_round_trip_lp / real_frames,
             "sample_foot_skating_cm_s": foot_skating(sample_pos), "real_foot_skating_cm_s": real_skate / real_frames}
 
 
