@@ -307,4 +307,4 @@ def _demo_eval(args, out_dir: Path) -> dict:
 
 DEMO_STEPS = [(30, "train the tiny VAE and encode the clips", _demo_vae),
               (31, "train the tiny Transformer prior", _demo_prior),
-              (32, "evaluate VAE and priors (GMM-8 vs Gaussian vs LSTM), draw plots", _demo_eval)]
+              (32, "evaluate the tiny VAE and priors (GMM-8 vs Gaussian vs LSTM), draw plots", _demo_eval)]
