@@ -44,6 +44,8 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     assert mu.shape == (store.info(store.ids()[0])["frames"], 32) and (std > 0).all()
     assert meta["squash"] == "tanh" and read_json(store_dir / "latents" / "meta.json")["vae_run"] == str(run.resolve())
 
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "other")] + SMALL) == 2
+    assert f"were encoded by the VAE of {run.resolve()}, not by {tmp_path / 'other'}" in capsys.readouterr().err
     assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4 and (run / "prior.pt").exists()
 
@@ -58,6 +60,9 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     assert (run / "gaussian_prior.pt").exists() and (run / "lstm_prior.pt").exists()
     for name in ("vae_reconstruction", "prior_samples", "loss_curves"):
         assert (run / "plots" / f"{name}.png").stat().st_size > 1000
+    assert main(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "2", "--baselines-from", str(run),
+                 "--steps", "5"]) == 0  # given checkpoints are evaluated as they are, not trained further
+    assert _last_json(capsys)["nll_lstm"] == prior_eval["nll_lstm"]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"vae/loss", "prior/nll", "lstm_prior/nll", "gaussian_prior/nll"} <= {k for r in rows for k in r}
 

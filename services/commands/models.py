@@ -107,6 +107,7 @@ def cmd_train_prior(args) -> int:
     _threads()
     run_dir = Path(args.run)
     store = _store(args)
+    _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, args.preset, args, ("prior", "prior_train"))
     model_cfg = _prior_model_config(run_dir, cfgs["prior"], args.kind, args.components)
     _save_config(run_dir, preset, store.path, cfgs)
@@ -115,6 +116,18 @@ def cmd_train_prior(args) -> int:
                           progress=not args.no_progress, log=_err)
     print_json({"run": str(run_dir), "preset": preset, "checkpoint": str(run_dir / f"{name}.pt"), **summary})
     return 0
+
+
+def _check_latents_from(store, run_dir: Path) -> None:
+    """Refuse a store whose latents were encoded by another VAE run than ``run_dir`` (names both)."""
+    from lsp_core.runio import read_json
+
+    meta_path = store.latents_dir / "meta.json"
+    if meta_path.exists():
+        encoded_by = read_json(meta_path).get("vae_run")
+        if encoded_by and Path(encoded_by).resolve() != run_dir.resolve():
+            raise ValueError(f"the latents in {store.latents_dir} were encoded by the VAE of {encoded_by}, not by {run_dir}; "
+                             f"run `lsp encode --run {run_dir} --data {store.path}` first")
 
 
 def _prior_model_config(run_dir: Path, cfg, kind: str, components: int | None):
@@ -163,12 +176,16 @@ def cmd_eval_prior(args) -> int:
 
     _threads()
     run_dir, store = Path(args.run), _store(args)
+    _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, None, args, ("prior", "prior_train"))
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
+    source = Path(args.baselines_from) if args.baselines_from else run_dir
     baselines = {"gaussian_prior": ("transformer", dataclasses.replace(cfgs["prior"], num_components=1)),
                  "lstm_prior": ("lstm", _prior_model_config(run_dir, cfgs["prior"], "lstm", None))}
     for name, (kind, model_cfg) in baselines.items():
         ckpt = run_dir / f"{name}.pt"
+        if args.baselines_from:
+            continue  # given checkpoints are evaluated as they are
         if not ckpt.exists() or args.retrain_baselines or _unfinished(ckpt, cfgs["prior_train"].steps):
             _err(f"training baseline {name} ({kind}) with the run's prior budget ({cfgs['prior_train'].steps} updates)")
             train_prior(run_dir, store, kind, model_cfg, cfgs["prior_train"], name=name,
@@ -178,7 +195,7 @@ def cmd_eval_prior(args) -> int:
     result = {"run": str(run_dir), "preset": preset, "heldout_windows": sum(len(b.clip_ids) for b in windows)}
     priors = {}
     for key, name in (("gmm8", "prior"), ("gaussian", "gaussian_prior"), ("lstm", "lstm_prior")):
-        priors[key] = load_prior(run_dir, name, expect_latent_dim=vae.latent_dim)
+        priors[key] = load_prior(run_dir if key == "gmm8" else source, name, expect_latent_dim=vae.latent_dim)
         result[f"nll_{key}"] = heldout_nll(priors[key], windows)
     result["gmm8_beats_gaussian"] = result["nll_gmm8"] < result["nll_gaussian"]
     with torch.no_grad():
@@ -263,6 +280,8 @@ def register(cli) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p.add_argument("--samples", type=int, default=100, help="number of sampled 10 s continuations")
     p.add_argument("--retrain-baselines", action="store_true", help="retrain the Gaussian and LSTM baselines")
+    p.add_argument("--baselines-from", default=None,
+                   help="directory with gaussian_prior.pt and lstm_prior.pt to evaluate instead of training them")
     _add_train_flags(p, preset=False)
 
 
