@@ -124,11 +124,9 @@ def test_load_prior_round_trip_and_latent_size_check(tmp_path):
 def test_dataset_prior_replays_demonstration_snippets():
     clips = [np.tanh(np.random.default_rng(i).normal(size=(40 + 10 * i, D))).astype(np.float32) for i in range(3)]
     prior = DatasetPrior(clips)
-    flat = np.concatenate(clips)
     out = prior.sample(torch.zeros(5, 1, D), 6, generator=torch.Generator().manual_seed(0)).numpy()
-    for snippet in out:  # every snippet is a run of consecutive demonstration frames
-        start = int(np.argmin(np.abs(flat - snippet[0]).sum(-1)))
-        assert np.allclose(flat[np.arange(start, start + 6) % len(flat)], snippet)
+    for snippet in out:  # every snippet is a run of consecutive frames of one demonstration
+        assert any(np.allclose(c[s:s + 6], snippet) for c in clips for s in range(len(c) - 5))
     context = torch.as_tensor(clips[1][10:13])[None]
     nearest = prior.sample(context, 4, temperature=0.0)
     assert torch.allclose(nearest[0], torch.as_tensor(clips[1][13:17]))  # continues after the matched frame

@@ -41,6 +41,16 @@ class DatasetPrior(LatentPrior):
         index = (frame + torch.arange(horizon)) % self._flat.shape[0]
         return self._flat[index]
 
+    def _random_starts(self, batch: int, horizon: int, generator: torch.Generator | None) -> list[int]:
+        """Uniform frames from which a whole snippet of ``horizon`` frames stays inside one clip (any frame,
+        continuing into the next clip, when no clip is that long)."""
+        remaining = self._clip_end[self._clip_of] - torch.arange(self._flat.shape[0])
+        candidates = torch.nonzero(remaining >= horizon).flatten()
+        if len(candidates) == 0:
+            candidates = torch.arange(self._flat.shape[0])
+        picks = torch.randint(0, len(candidates), (batch,), generator=generator)
+        return candidates[picks].tolist()
+
     def sample(self, context: torch.Tensor, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
                generator: torch.Generator | None = None) -> torch.Tensor:
         """Random demonstration snippets [B,horizon,D] (context ignored, as the paper's baseline);
@@ -54,7 +64,7 @@ class DatasetPrior(LatentPrior):
             nearest = dist.argmin(-1)
             starts = [int(i) + 1 if int(i) + 1 < int(self._clip_end[self._clip_of[i]]) else int(i) for i in nearest]
         else:
-            starts = torch.randint(0, self._flat.shape[0], (batch,), generator=generator).tolist()
+            starts = self._random_starts(batch, horizon, generator)
         out = torch.stack([self._snippet(s, horizon) for s in starts])
         return out.to(dtype=context.dtype, device=context.device)
 
