@@ -254,15 +254,15 @@ def _refusing(func):
 def register(cli) -> None:
     p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)",
                     group_help="training")
-    add_data_flag(p)
+    add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--out", required=True, help="run directory")
     _add_train_flags(p)
     p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store")
-    add_data_flag(p)
+    add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run", required=True, help="VAE run directory")
     p.add_argument("--no-progress", action="store_true")
     p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)")
-    add_data_flag(p)
+    add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run", required=True, help="run directory of the VAE (latents encoded with `lsp encode`)")
     p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer")
     p.add_argument("--components", type=int, default=None, help="mixture components (1 = single Gaussian)")
@@ -270,12 +270,12 @@ def register(cli) -> None:
     _add_train_flags(p)
     p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
                     group_help="evaluation")
-    add_data_flag(p)
+    add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run", required=True)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p = cli.command("eval", "prior", _refusing(cmd_eval_prior),
                     help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots")
-    add_data_flag(p)
+    add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run", required=True)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p.add_argument("--samples", type=int, default=100, help="number of sampled 10 s continuations")
