@@ -133,6 +133,7 @@ class PriorService:
             items = self._drain()
             if items:
                 self._serve(items)
+            del items  # a zenoh query is finalised when its last reference goes
 
     def _serve(self, items: list) -> None:
         good, errors = [], 0
