@@ -383,3 +383,56 @@ def cmd_plan(args) -> int:
     if args.json:
         print_json(result)
     return 0
+
+
+def _demo_models(args, out_dir: Path) -> dict:
+    """Models from the earlier demo steps (``args.vae_run`` / ``args.prior_run``), else a small fit on ``args.store``."""
+    from lsp_core.highlevel.pretrained import fit_small_models
+    from lsp_core.models.prior import load_prior
+    from lsp_core.models.vae import load_vae
+
+    vae_run, prior_run = getattr(args, "vae_run", None), getattr(args, "prior_run", None)
+    if vae_run and prior_run and (Path(prior_run) / "prior.pt").exists():
+        vae = load_vae(vae_run)
+        prior = load_prior(prior_run, expect_latent_dim=vae.latent_dim)
+        source = f"demo runs {vae_run}, {prior_run}"
+    else:
+        from lsp_core.mocap import ClipStore
+
+        run = out_dir / "transfer" / "models"
+        vae, prior = fit_small_models(ClipStore(args.store), run, log=lambda m: None)
+        source = f"small fit in {run}"
+    vae.requires_grad_(False)
+    prior.requires_grad_(False)
+    return {"vae": vae, "prior": prior, "lstm": None, "dataset": None, "source": source}
+
+
+def demo_transfer(args, out_dir: Path) -> dict:
+    """Explore vs no prior on kinematic GoToTargets (1 seed, CPU-sized) and one planning episode."""
+    import argparse
+
+    import torch
+
+    from lsp_core.highlevel.compare import compare, plot_curves
+
+    torch.set_num_threads(1)
+    models = _demo_models(args, out_dir)
+    out = out_dir / "transfer"
+    run_args = argparse.Namespace(preset="tiny", samples=2500, task="gototargets")
+    make_cfg, make_task = _makers(run_args, models)
+
+    def small_cfg(method):
+        import dataclasses
+
+        return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=500)
+
+    summary, curves = compare(["none", "explore"], [0], small_cfg, make_task, models, log=print)
+    png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
+    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200)
+    plan = run_plan(plan_args, models, out, log=print)
+    return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
+            "none_mean_return": summary["none"]["mean_return"], "explore_mean_return": summary["explore"]["mean_return"],
+            "plan_success_200": plan["success_200"]}
+
+
+DEMO_STEPS = [(50, "transfer: explore vs no prior, one planning episode", demo_transfer)]

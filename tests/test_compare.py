@@ -1,0 +1,59 @@
+"""`lsp compare` (App. C.4 protocol): summary numbers hand-computed, a short real run of the command
+(JSON keyed by method with mean_return, PNG written), and the paper's central claim as a slow check."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lsp_core.highlevel.compare import summarise
+from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
+from services import cli
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def tiny_models(small_store, tmp_path_factory):
+    run = tmp_path_factory.getbasetemp() / "transfer_models"
+    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
+    return run, vae, prior
+
+
+def test_summarise_hand_computed():
+    curves = {"a": [[{"samples": 0, "mean_return": 0.0}, {"samples": 10, "mean_return": 2.0}],
+                    [{"samples": 0, "mean_return": 1.0}, {"samples": 10, "mean_return": 4.0}]]}
+    row = summarise(curves)["a"]
+    assert row["mean_return"] == 3.0 and row["std_return"] == 1.0 and row["auc_return"] == 1.75 and row["samples"] == 10
+
+
+def test_compare_command_short_run(tiny_models, tmp_path, capsys):
+    run = tiny_models[0]
+    code = cli.main(["compare", "--run", str(run), "--task", "gototargets", "--methods", "none,explore", "--seeds", "1",
+                     "--samples", "2100", "--out", str(tmp_path), "--json"])
+    assert code == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(last) >= {"none", "explore"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "explore"))
+    assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "curves.json").read_text())
+    assert saved["curves"]["explore"][0][-1]["explore/prior_steps"] > 0
+
+
+def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path):
+    with pytest.raises(ValueError, match="method 'bogus'"):
+        cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "bogus", "--seeds", "1", "--samples", "10",
+                  "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="LSTM prior"):
+        cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "explore-lstm", "--seeds", "1", "--samples", "10",
+                  "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_explore_beats_no_prior_over_three_seeds(tiny_models, tmp_path, capsys):
+    """The paper's central claim at a CPU budget: z-prior Explore's mean return exceeds no prior's."""
+    code = cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "none,explore", "--seeds", "3",
+                     "--samples", "15000", "--out", str(tmp_path), "--json"])
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0 and last["explore"]["mean_return"] > last["none"]["mean_return"], last

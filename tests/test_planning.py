@@ -1,0 +1,61 @@
+"""MPC with the prior (App. "Planning"): scoring by the best reward along a path (hand-computed), and
+planning gets closer to goals than the same character under uniform random latents."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
+from lsp_core.rl.integrations import LocalPrior
+from lsp_core.rl.planning import MPCPlanner, PlanConfig, best_plan
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def tiny_models(small_store, tmp_path_factory):
+    run = tmp_path_factory.getbasetemp() / "transfer_models"
+    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
+    return run, vae, prior
+
+
+def test_plan_config_defaults_are_the_papers():
+    cfg = PlanConfig()
+    assert (cfg.candidates, cfg.horizon, cfg.interval, cfg.temperature, cfg.mixture_temperature, cfg.max_steps) == (
+        1024, 64, 4, 3.0, 9.0, 1000)
+    with pytest.raises(ValueError, match="interval"):
+        PlanConfig(horizon=2, interval=4)
+
+
+def test_best_plan_scores_the_best_reward_reached_along_a_path():
+    """Goal (1, 0). Path A passes (1, 0.1) then leaves (best -0.1); path B ends at (0.5, 0) (best -0.5)."""
+    paths = torch.tensor([[[[0.0, 0.1], [1.0, 0.1], [3.0, 0.0]], [[0.1, 0.0], [0.3, 0.0], [0.5, 0.0]]]])
+    best, score = best_plan(paths, torch.tensor([[1.0, 0.0]]))
+    assert int(best[0]) == 0 and float(score[0]) == pytest.approx(-0.1)
+
+
+def test_planning_gets_closer_than_random_latents(tiny_models):
+    _, vae, prior = tiny_models
+    seeds, steps = [11, 12, 13, 14], 60
+    task = make_kinematic_task("gotosphere", vae, 4, radius_m=1.5, max_steps=steps)
+    planner = MPCPlanner(vae, LocalPrior(prior, 0), PlanConfig(candidates=64, horizon=16, interval=4, max_steps=steps))
+    angles = np.array([-0.9, -0.4, 0.4, 0.9])  # goals ahead-left/right: reachable by bending the walk
+    goals = 1.5 * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    task.reset(seeds)
+    task.goals[:] = goals[:, None]
+    best_mpc = np.linalg.norm(task.low.xy - task.goals[:, 0], axis=1)
+    for t in range(steps):
+        if t % 4 == 0:
+            plan, _ = planner.plan(task)
+        task.step(plan[:, t % 4])
+        best_mpc = np.minimum(best_mpc, np.linalg.norm(task.low.xy - task.goals[:, 0], axis=1))
+    rng = np.random.default_rng(0)
+    task.reset(seeds)
+    task.goals[:] = goals[:, None]
+    best_random = np.linalg.norm(task.low.xy - task.goals[:, 0], axis=1)
+    for _ in range(steps):
+        task.step(rng.uniform(-1, 1, size=(4, 32)).astype(np.float32))
+        best_random = np.minimum(best_random, np.linalg.norm(task.low.xy - task.goals[:, 0], axis=1))
+    assert best_mpc.mean() < best_random.mean() and (best_mpc <= best_random + 0.01).sum() >= 3, (best_mpc, best_random)
