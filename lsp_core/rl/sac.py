@@ -210,6 +210,12 @@ class SACLearner:
     def export_weights(self) -> tuple[int, dict]:
         return self.version, {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
 
+    def policy_weights(self) -> tuple[dict, dict]:
+        """(arch, params as numpy) for the learner service's weights messages (services.learner.Algorithm)."""
+        arch = {"net": "sac_tanh_gaussian_d2rl", "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "hidden": self.cfg.hidden, "layers": self.cfg.layers}
+        return arch, {k: v.detach().cpu().numpy() for k, v in self.policy.state_dict().items()}
+
     def state_dict(self) -> dict:
         return {"config": asdict(self.cfg), "obs_dim": self.obs_dim, "act_dim": self.act_dim,
                 "policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
