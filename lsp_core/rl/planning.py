@@ -11,6 +11,7 @@ follow the best plan's first ``interval`` latents. Success: the character comes 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -97,3 +98,29 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
               f"success_{cfg.max_steps}": float(reached.mean()),
               "mean_steps_to_success": float(success_step[reached].mean()) if reached.any() else None}
     return (result, trace) if keep_paths else result
+
+
+def plot_planning(trace: dict, path) -> Path:
+    """PNG of the first goal's episode: the first re-plan's candidate paths (grey), the character's path, the goal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    paths = trace["first_paths"][0]
+    for cand in paths[:64]:
+        ax.plot(cand[:, 0], cand[:, 1], color="0.8", lw=0.5)
+    xy = np.array(trace["xy"])[:, 0]
+    ax.plot(xy[:, 0], xy[:, 1], color="tab:orange", label="character (goal 1)")
+    goal = trace["goals"][0]
+    ax.scatter([goal[0]], [goal[1]], color="tab:blue", s=60, label="goal")
+    ax.scatter([0], [0], color="k", s=20)
+    ax.set_aspect("equal")
+    ax.legend()
+    ax.set_title("MPC with the prior (grey: first candidates)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

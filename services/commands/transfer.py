@@ -228,7 +228,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     """MPC on kinematic GoToSphere over fixed goals; writes plan.json and a rollout PNG."""
     from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
     from lsp_core.rl.integrations import LocalPrior
-    from lsp_core.rl.planning import MPCPlanner, PlanConfig, run_planning
+    from lsp_core.rl.planning import MPCPlanner, PlanConfig, plot_planning, run_planning
     from lsp_core.runio import write_json
 
     if args.task != "gotosphere":
@@ -245,31 +245,6 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     return result
 
 
-def plot_planning(trace: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(5, 5))
-    paths = trace["first_paths"][0]
-    for cand in paths[:64]:
-        ax.plot(cand[:, 0], cand[:, 1], color="0.8", lw=0.5)
-    xy = np.array(trace["xy"])[:, 0]
-    ax.plot(xy[:, 0], xy[:, 1], color="tab:orange", label="character (goal 1)")
-    goal = trace["goals"][0]
-    ax.scatter([goal[0]], [goal[1]], color="tab:blue", s=60, label="goal")
-    ax.scatter([0], [0], color="k", s=20)
-    ax.set_aspect("equal")
-    ax.legend()
-    ax.set_title("MPC with the prior (grey: first candidates)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
 def _bench_models(args, tmp: Path):
     """The run's models, or paper-sized untrained ones saved to ``tmp`` (timing does not need training)."""
     from lsp_core.highlevel.pretrained import load_models
@@ -284,6 +259,20 @@ def _bench_models(args, tmp: Path):
     return tmp, *load_models(tmp)
 
 
+def _wait_for_service(client, ctx, timeout_s: float = 120.0) -> None:
+    from lsp_core.rl.integrations import PriorUnavailable
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            client.explore(ctx, 1, 4)
+            return
+        except PriorUnavailable:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.3)
+
+
 def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
     """Router + `lsp serve prior` subprocesses; ``clients`` threads with one session each send explore queries."""
     import socket
@@ -296,7 +285,6 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
 
     from lsp_core.highlevel.bench import latency_stats
     from lsp_core.prior_client import PriorClient
-    from lsp_core.rl.integrations import PriorUnavailable
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -310,15 +298,7 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
     try:
         sessions = [PriorClient(connect=endpoint, run=name, timeout_s=5.0) for _ in range(clients)]
         ctx = np.zeros((1, 1, 32), np.float32)
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                sessions[0].explore(ctx, 1, 4)
-                break
-            except PriorUnavailable:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.3)
+        _wait_for_service(sessions[0], ctx)
         solo = []
         for _ in range(50):
             start = time.perf_counter()
@@ -385,28 +365,6 @@ def cmd_plan(args) -> int:
     return 0
 
 
-def _demo_models(args, out_dir: Path) -> dict:
-    """Models from the earlier demo steps (``args.vae_run`` / ``args.prior_run``), else a small fit on ``args.store``."""
-    from lsp_core.highlevel.pretrained import fit_small_models
-    from lsp_core.models.prior import load_prior
-    from lsp_core.models.vae import load_vae
-
-    vae_run, prior_run = getattr(args, "vae_run", None), getattr(args, "prior_run", None)
-    if vae_run and prior_run and (Path(prior_run) / "prior.pt").exists():
-        vae = load_vae(vae_run)
-        prior = load_prior(prior_run, expect_latent_dim=vae.latent_dim)
-        source = f"demo runs {vae_run}, {prior_run}"
-    else:
-        from lsp_core.mocap import ClipStore
-
-        run = out_dir / "transfer" / "models"
-        vae, prior = fit_small_models(ClipStore(args.store), run, log=lambda m: None)
-        source = f"small fit in {run}"
-    vae.requires_grad_(False)
-    prior.requires_grad_(False)
-    return {"vae": vae, "prior": prior, "lstm": None, "dataset": None, "source": source}
-
-
 def demo_transfer(args, out_dir: Path) -> dict:
     """Explore vs no prior on kinematic GoToTargets (1 seed, CPU-sized) and one planning episode."""
     import argparse
@@ -416,7 +374,11 @@ def demo_transfer(args, out_dir: Path) -> dict:
     from lsp_core.highlevel.compare import compare, plot_curves
 
     torch.set_num_threads(1)
-    models = _demo_models(args, out_dir)
+    from lsp_core.highlevel.pretrained import load_or_fit
+
+    vae, prior, source = load_or_fit(getattr(args, "vae_run", None), getattr(args, "prior_run", None), args.store,
+                                     out_dir / "transfer" / "models")
+    models = {"vae": vae, "prior": prior, "lstm": None, "dataset": None, "source": source}
     out = out_dir / "transfer"
     run_args = argparse.Namespace(preset="tiny", samples=2500, task="gototargets")
     make_cfg, make_task = _makers(run_args, models)

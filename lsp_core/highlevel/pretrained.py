@@ -1,0 +1,124 @@
+"""Loading (or quickly fitting) the frozen VAE and prior that transfer learning builds on (Section 2.2).
+
+``load_models(run_dir)`` reads the run directory written by ``lsp train vae`` / ``lsp train prior``
+(``vae.pt``, ``prior.pt``). ``fit_small_models`` trains a small VAE with the models engineer's
+:func:`~lsp_core.training.vae_trainer.train_vae` and a small Transformer prior on its encoded clips
+(maximum likelihood, App. C.2 without the entropy term) for tests, demos and CPU smoke runs; the
+models are the real architectures at reduced widths, trained on real mocap, just briefly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lsp_core.models.prior import TransformerPrior, TransformerPriorConfig, load_prior, prior_checkpoint
+from lsp_core.models.vae import VAE, VAEConfig, load_vae
+from lsp_core.runio import save_torch
+
+
+@dataclass(frozen=True)
+class SmallFitConfig:
+    """Budget of :func:`fit_small_models` (seconds on 2 cores, not the paper's 100k / 1M steps)."""
+
+    vae_channels: int = 32
+    vae_res_blocks: int = 2
+    vae_steps: int = 120
+    vae_window: int = 64
+    vae_batch: int = 16
+    prior_embed: int = 64
+    prior_blocks: int = 2
+    prior_steps: int = 300
+    prior_window: int = 32
+    prior_batch: int = 32
+    prior_lr: float = 1e-3
+    seed: int = 0
+
+
+def load_models(run_dir: str | Path, prior_name: str = "prior") -> tuple[VAE, torch.nn.Module]:
+    """The frozen (eval-mode) VAE and prior of a run directory; errors name the missing file."""
+    vae = load_vae(run_dir)
+    prior = load_prior(run_dir, prior_name, expect_latent_dim=vae.latent_dim)
+    for model in (vae, prior):
+        model.requires_grad_(False)
+    return vae, prior
+
+
+@torch.no_grad()
+def encode_clips(vae: VAE, store, split: str = "train") -> list[np.ndarray]:
+    """Latents z = tanh(mu) [T, D] of every clip of ``split`` (what ``lsp encode`` stores, squashed)."""
+    out = []
+    for clip_id in store.ids(split=split):
+        mu, _ = vae.encode(torch.as_tensor(store.features(clip_id), dtype=torch.float32)[None])
+        out.append(torch.tanh(mu[0]).numpy())
+    return out
+
+
+def _windows(clips: list[np.ndarray], window: int, batch: int, rng: np.random.Generator) -> torch.Tensor:
+    usable = [c for c in clips if len(c) >= window] or clips
+    picks = rng.integers(0, len(usable), size=batch)
+    rows = []
+    for i in picks:
+        clip = usable[i]
+        start = int(rng.integers(0, max(1, len(clip) - window + 1)))
+        rows.append(clip[start:start + window])
+    length = min(len(r) for r in rows)
+    return torch.as_tensor(np.stack([r[:length] for r in rows]), dtype=torch.float32)
+
+
+def fit_prior(clips: list[np.ndarray], cfg: SmallFitConfig, log=print) -> TransformerPrior:
+    """Maximum-likelihood fit of a small Transformer prior on latent clips [T_i, D]."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    prior = TransformerPrior(TransformerPriorConfig(latent_dim=clips[0].shape[-1], embed_dim=cfg.prior_embed,
+                                                    num_blocks=cfg.prior_blocks, mlp_hidden=cfg.prior_embed,
+                                                    max_len=max(cfg.prior_window, 2)))
+    opt = torch.optim.Adam(prior.parameters(), lr=cfg.prior_lr)
+    for step in range(cfg.prior_steps):
+        z = _windows(clips, cfg.prior_window, cfg.prior_batch, rng).clamp(-0.999, 0.999)
+        loss = -prior.log_prob(z).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(prior.parameters(), 10.0)
+        opt.step()
+        if step % 100 == 0 or step == cfg.prior_steps - 1:
+            log(f"prior step {step}: nll {loss.item():.2f}")
+    return prior.eval()
+
+
+def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitConfig(), log=print):
+    """Train a small VAE and prior on ``store`` into ``run_dir`` (vae.pt, prior.pt); returns (vae, prior).
+
+    Reuses both checkpoints when they already exist, so callers can share one fit.
+    """
+    from lsp_core.training.vae_trainer import VAETrainConfig, train_vae
+
+    run_dir = Path(run_dir)
+    if (run_dir / "vae.pt").exists() and (run_dir / "prior.pt").exists():
+        return load_models(run_dir)
+    torch.manual_seed(cfg.seed)
+    train_vae(run_dir, store, VAEConfig(channels=cfg.vae_channels, num_res_blocks=cfg.vae_res_blocks),
+              VAETrainConfig(window=cfg.vae_window, batch_size=cfg.vae_batch, steps=cfg.vae_steps, seed=cfg.seed,
+                             warmup_steps=10, lr=1e-3, checkpoint_every=cfg.vae_steps), progress=False, log=log)
+    vae = load_vae(run_dir)
+    prior = fit_prior(encode_clips(vae, store), cfg, log)
+    save_torch(run_dir / "prior.pt", prior_checkpoint(prior, "transformer"))
+    return load_models(run_dir)
+
+
+def load_or_fit(vae_run, prior_run, store_dir, fit_dir) -> tuple[VAE, torch.nn.Module, str]:
+    """The VAE / prior of earlier runs when both exist, else a small fit on ``store_dir`` into ``fit_dir``."""
+    if vae_run and prior_run and (Path(prior_run) / "prior.pt").exists():
+        vae = load_vae(vae_run)
+        prior = load_prior(prior_run, expect_latent_dim=vae.latent_dim)
+        for model in (vae, prior):
+            model.requires_grad_(False)
+        return vae, prior, f"runs {vae_run}, {prior_run}"
+    if not store_dir:
+        raise ValueError("no trained VAE/prior runs and no clip store to fit small ones on")
+    from lsp_core.mocap import ClipStore
+
+    vae, prior = fit_small_models(ClipStore(store_dir), fit_dir, log=lambda m: None)
+    return vae, prior, f"small fit in {fit_dir}"
