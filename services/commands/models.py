@@ -69,7 +69,7 @@ def _store(args):
 
 def _threads():
     """Torch intra-op threads: $LSP_THREADS, default 1 (the 2-core machines are shared; measured: 2 threads
-    under contention ran the tiny VAE about 50x slower than 1)."""
+    under contention ran the tiny VAE about 20x slower than 1: 4.7 vs 0.2 s per update)."""
     import os
 
     import torch
