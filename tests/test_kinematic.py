@@ -71,9 +71,14 @@ def test_rollout_paths_agree_with_stepping(tiny_models):
     start_xy, start_yaw = np.array([[1.0, 2.0]] * 4), np.array([0.3, -1.0, 2.0, 0.0])
     low.reset(np.arange(4), start_xy, start_yaw)
     paths = rollout_root_paths(vae, low.history.clone(), z, low.xy.copy(), low.yaw.copy()).numpy()
+    travelled = np.zeros(4)
     for t in range(20):
+        before = low.xy.copy()
         low.step(z[:, t].numpy())
-        assert np.abs(paths[:, t] - low.xy).max() < 0.05 + 0.01 * t, t  # only the decoder's look-ahead differs
+        travelled += np.linalg.norm(low.xy - before, axis=1)
+        err = np.linalg.norm(paths[:, t] - low.xy, axis=1)
+        assert (err < 0.05 + 0.2 * travelled).all(), (t, err, travelled)  # only the decoder's look-ahead differs
+    assert travelled.min() > 0.3  # the comparison is not between characters standing still
 
 
 def test_kinematic_step_rejects_bad_latents(tiny_models):
