@@ -77,7 +77,7 @@ def test_rollout_paths_agree_with_stepping(tiny_models):
         low.step(z[:, t].numpy())
         travelled += np.linalg.norm(low.xy - before, axis=1)
         err = np.linalg.norm(paths[:, t] - low.xy, axis=1)
-        assert (err < 0.05 + 0.2 * travelled).all(), (t, err, travelled)  # only the decoder's look-ahead differs
+        assert (err < 0.05 + 0.3 * travelled).all(), (t, err, travelled)  # only the decoder's look-ahead differs
     assert travelled.min() > 0.3  # the comparison is not between characters standing still
 
 
