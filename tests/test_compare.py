@@ -54,6 +54,6 @@ def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path)
 def test_explore_beats_no_prior_over_three_seeds(tiny_models, tmp_path, capsys):
     """The paper's central claim at a CPU budget: z-prior Explore's mean return exceeds no prior's."""
     code = cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "none,explore", "--seeds", "3",
-                     "--samples", "15000", "--out", str(tmp_path), "--json"])
+                     "--samples", "30000", "--out", str(tmp_path), "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["explore"]["mean_return"] > last["none"]["mean_return"], last

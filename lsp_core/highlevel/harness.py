@@ -193,6 +193,8 @@ class HighLevelTrainer:
         sac = self.cfg.sac
         if self.samples < sac.warmup_samples or self.samples - self.last_update < sac.samples_per_update:
             return
+        if len(self.replay) < sac.batch_size:  # after a resume the replay (not checkpointed) refills first
+            return
         self.last_update = self.samples
         for _ in range(sac.grad_steps):
             batch = self.replay.sample(sac.batch_size, self.rng)
