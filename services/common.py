@@ -25,16 +25,6 @@ def resolve_data(value: str | None) -> Path:
 
 def print_json(obj) -> None:
     """Print one JSON object on one line (the last line of a --json command)."""
-    print(json.dumps(obj, sort_keys=True, default=_default), flush=True)
+    from lsp_core.runio import _json_default
 
-
-def _default(obj):
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(type(obj))
+    print(json.dumps(obj, sort_keys=True, default=_json_default), flush=True)
