@@ -42,6 +42,17 @@ def small_store(tmp_path_factory, amc_dir):
     return ClipStore(out)
 
 
+@pytest.fixture(scope="session")
+def tiny_models(small_store, tmp_path_factory):
+    """A small VAE + Transformer prior fitted once per session on ``small_store`` (seconds);
+    returns (run_dir, vae, prior) for the transfer-learning tests."""
+    from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
+
+    run = tmp_path_factory.getbasetemp() / "transfer_models"
+    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
+    return run, vae, prior
+
+
 def pytest_collection_modifyitems(config, items):
     """Long learning checks are marked ``slow``; they run only with LSP_SLOW=1 (CI runs the
     short versions that every slow test has beside it)."""

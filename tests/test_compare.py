@@ -9,17 +9,9 @@ import pytest
 import torch
 
 from lsp_core.highlevel.compare import summarise
-from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
 from services import cli
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="session")
-def tiny_models(small_store, tmp_path_factory):
-    run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
-    return run, vae, prior
 
 
 def test_summarise_hand_computed():

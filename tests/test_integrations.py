@@ -8,18 +8,10 @@ import torch
 
 from lsp_core.highlevel import harness
 from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
-from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
 from lsp_core.models.dataset_prior import DatasetPrior
 from lsp_core.rl import integrations as integ
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="session")
-def tiny_models(small_store, tmp_path_factory):
-    run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
-    return run, vae, prior
 
 
 def test_linear_schedule_hand_computed_and_paper_defaults():

@@ -10,17 +10,10 @@ import torch
 
 from lsp_core import features as feats
 from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
-from lsp_core.highlevel.pretrained import SmallFitConfig, encode_clips, fit_small_models
+from lsp_core.highlevel.pretrained import encode_clips
 from lsp_core.kinematic_lowlevel import KinematicLowLevel, heading_relative_motion, rollout_root_paths
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="session")
-def tiny_models(small_store, tmp_path_factory):
-    run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
-    return run, vae, prior
 
 
 def _features_with(yaw: float, vel_xy) -> torch.Tensor:

@@ -7,18 +7,10 @@ import pytest
 import torch
 
 from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
-from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
 from lsp_core.rl.integrations import LocalPrior
 from lsp_core.rl.planning import MPCPlanner, PlanConfig, best_plan
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="session")
-def tiny_models(small_store, tmp_path_factory):
-    run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
-    return run, vae, prior
 
 
 def test_plan_config_defaults_are_the_papers():

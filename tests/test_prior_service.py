@@ -19,18 +19,10 @@ import pytest
 import torch
 
 from lsp_core import wire
-from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
 from lsp_core.prior_client import PriorClient, PriorQueryError, encode_msg
 from lsp_core.rl import integrations as integ
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="session")
-def tiny_models(small_store, tmp_path_factory):
-    run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
-    return run, vae, prior
 
 
 def _free_port() -> int:
