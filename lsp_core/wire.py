@@ -13,6 +13,10 @@ Kinds:
   ``actions`` [T, B, A], ``rewards`` [T, B, K] (one column per reward term),
   ``terminated`` / ``truncated`` [T, B] bool; ``reward_names`` (K strings);
   ``episode_lengths`` / ``episode_returns`` (episodes that finished during the unroll).
+- ``transitions``: N off-policy transitions of one actor (high-level SAC, paper App. C.4):
+  ``obs`` / ``next_obs`` [N, O] (``next_obs`` is the observation at the episode end for envs that
+  ended), ``actions`` [N, A], ``rewards`` [N], ``terminated`` [N] bool (no bootstrap), the policy
+  version that acted, ``episode_lengths`` / ``episode_returns`` (episodes finished in the batch).
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
   of ints/floats/strings that rebuilds the network).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
@@ -26,7 +30,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAX_BYTES = {"unroll": 16 << 20, "weights": 512 << 20, "metrics": 1 << 20}
+MAX_BYTES = {"unroll": 16 << 20, "transitions": 16 << 20, "weights": 512 << 20, "metrics": 1 << 20}
 _ALLOWED_DTYPES = {"float32", "float64", "int32", "int64", "uint8", "bool"}
 
 
@@ -85,11 +89,15 @@ def _float_list(name: str, value: Any) -> list:
 
 _F32 = Array(("float32",), 3)
 _BOOL2 = Array(("bool",), 2)
+_F32_2, _F32_1, _BOOL1 = Array(("float32",), 2), Array(("float32",), 1), Array(("bool",), 1)
 FIELDS: dict[str, dict[str, Any]] = {
     "unroll": {"actor_id": _scalar(int), "policy_version": _scalar(int), "seq": _scalar(int),
                "obs_policy": _F32, "obs_value_extra": _F32, "actions": _F32, "rewards": _F32,
                "terminated": _BOOL2, "truncated": _BOOL2, "reward_names": _str_list,
                "episode_lengths": _int_list, "episode_returns": _float_list},
+    "transitions": {"actor_id": _scalar(int), "policy_version": _scalar(int), "seq": _scalar(int),
+                    "obs": _F32_2, "actions": _F32_2, "rewards": _F32_1, "next_obs": _F32_2, "terminated": _BOOL1,
+                    "episode_lengths": _int_list, "episode_returns": _float_list},
     "weights": {"policy": _scalar(str), "version": _scalar(int), "arch": _flat_map, "params": dict},
     "metrics": {"role": _scalar(str), "id": _scalar(str), "values": _flat_map},
 }
@@ -170,6 +178,8 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None, max_
     out = _decode_fields(kind, msg)
     if kind == "unroll":
         _check_unroll_shapes(out)
+    elif kind == "transitions":
+        _check_transition_shapes(out)
     return out
 
 
@@ -209,5 +219,21 @@ def _check_unroll_shapes(msg: dict) -> None:
     if len(msg["episode_lengths"]) != len(msg["episode_returns"]):
         raise WireError("episode_returns", "not as many entries as episode_lengths")
     for name in ("obs_policy", "obs_value_extra", "actions", "rewards"):
+        if not np.isfinite(msg[name]).all():
+            raise WireError(name, "holds NaN or inf")
+
+
+def _check_transition_shapes(msg: dict) -> None:
+    """Cross-field checks of a transitions batch: N and O agree everywhere, values finite."""
+    count, obs_dim = msg["obs"].shape
+    if count < 1:
+        raise WireError("obs", f"shape {msg['obs'].shape} holds no transitions")
+    expect = {"next_obs": (count, obs_dim), "actions": (count,), "rewards": (count,), "terminated": (count,)}
+    for name, lead in expect.items():
+        if msg[name].shape[:len(lead)] != lead:
+            raise WireError(name, f"shape {msg[name].shape} does not start with {lead} (from obs)")
+    if len(msg["episode_lengths"]) != len(msg["episode_returns"]):
+        raise WireError("episode_returns", "not as many entries as episode_lengths")
+    for name in ("obs", "next_obs", "actions", "rewards"):
         if not np.isfinite(msg[name]).all():
             raise WireError(name, "holds NaN or inf")

@@ -242,9 +242,10 @@ class ZenohWeightsSource:
 class ZenohTrajectorySink:
     """TrajectorySink on the bus: ``put(fields)`` encodes an unroll and publishes it on ``traj/<actor>``."""
 
-    def __init__(self, bus: Bus, actor_id: int) -> None:
+    def __init__(self, bus: Bus, actor_id: int, kind: str = "unroll") -> None:
         import zenoh
 
+        self.kind = kind                                 # wire kind: unroll (V-MPO) or transitions (SAC)
         block = zenoh.CongestionControl.BLOCK            # back-pressure instead of silently dropping unrolls
         self.pub = bus.declare(bus.session.declare_publisher(f"traj/{actor_id}", congestion_control=block))
         self.bytes_sent = 0
@@ -256,7 +257,7 @@ class ZenohTrajectorySink:
         return bool(self.learners.alive)
 
     def put(self, unroll: dict) -> None:
-        data = wire.encode("unroll", **unroll)
+        data = wire.encode(self.kind, **unroll)
         self.pub.put(data)
         self.bytes_sent += len(data)
         self.messages_sent += 1
@@ -292,7 +293,8 @@ class TrajectoryInbox:
     when the queue is full the oldest unroll is dropped and counted.
     """
 
-    def __init__(self, bus: Bus, capacity: int = 1024) -> None:
+    def __init__(self, bus: Bus, capacity: int = 1024, kind: str = "unroll") -> None:
+        self.kind = kind                                 # the wire kind this learner accepts
         self.queue: collections.deque = collections.deque(maxlen=capacity)
         self.cond = threading.Condition()
         self.counts = collections.Counter()
@@ -303,14 +305,14 @@ class TrajectoryInbox:
         data = sample.payload.to_bytes()
         key = str(sample.key_expr)
         try:
-            msg = wire.decode(data, expect="unroll")
+            msg = wire.decode(data, expect=self.kind)
         except wire.WireError as exc:
             self.counts["dropped_bad"] += 1
             if exc.field == "schema":
                 self.counts["refused_schema"] += 1
-                self._log.warning(f"{key}:schema", "refused unroll on %s: peer speaks another schema (%s)", key, exc)
+                self._log.warning(f"{key}:schema", "refused message on %s: peer speaks another schema (%s)", key, exc)
             else:
-                self._log.warning(f"{key}:{exc.field}", "dropped malformed unroll on %s: %s", key, exc)
+                self._log.warning(f"{key}:{exc.field}", "dropped malformed message on %s: %s", key, exc)
             return
         with self.cond:
             if len(self.queue) == self.queue.maxlen:

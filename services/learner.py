@@ -126,7 +126,13 @@ def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int,
     return VMPOLearner(cfg, policy, critic, device), TrajectoryBatcher(spec, cfg.batch_trajectories, max_version_lag)
 
 
-ALGORITHMS: dict[str, Callable] = {"vmpo": make_vmpo}
+def _make_sac(*args, **kwargs):
+    from services.sac_learner import make_sac        # torch-heavy; imported when --algo sac is used
+
+    return make_sac(*args, **kwargs)
+
+
+ALGORITHMS: dict[str, Callable] = {"vmpo": make_vmpo, "sac": _make_sac}
 
 
 def register_algorithm(name: str, factory: Callable) -> None:
@@ -220,10 +226,10 @@ class LearnerCore:
 
     def ingest(self, unrolls: list[dict]) -> None:
         for msg in unrolls:
-            steps, batch = msg["actions"].shape[:2]
+            transitions = msg.get("kind") == "transitions"      # SAC: [N] rows; V-MPO unroll: [T, B] steps
             self.counts["unrolls"] += 1
-            self.counts["env_steps"] += steps * batch
-            self.step_rewards.append(float(msg["rewards"].sum(-1).mean()))
+            self.counts["env_steps"] += len(msg["actions"]) if transitions else int(np.prod(msg["actions"].shape[:2]))
+            self.step_rewards.append(float(msg["rewards"].mean() if transitions else msg["rewards"].sum(-1).mean()))
             self.episode_lengths.extend(msg["episode_lengths"])
             if self.cfg.train:
                 self.feeder.add(msg)
@@ -300,7 +306,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     rates = _Rates()
     with StopOnSignal() as stop, Bus(bus_cfg, "learner", ident, stop) as bus:
-        inbox = TrajectoryInbox(bus, cfg.inbox_capacity)
+        inbox = TrajectoryInbox(bus, cfg.inbox_capacity, getattr(core.feeder, "message_kind", "unroll"))
         server = WeightsServer(bus, cfg.policy)
         server.publish(core.algo.version, *core.algo.policy_weights())
         last_metrics = last_ckpt = time.monotonic()

@@ -1,0 +1,127 @@
+"""Distributed high-level SAC (issue 6 item 2) with real processes on loopback: a router, ``lsp learner
+--algo sac`` and two ``lsp highlevel actor`` processes on the kinematic GoToTargets task. The test's own
+bus session watches ``metrics/**`` and injects malformed transitions."""
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lsp_core import wire
+from services.launcher import free_port
+
+zenoh = pytest.importorskip("zenoh")
+LSP = str(Path(sys.executable).parent / "lsp")
+
+
+def _spawn(argv, log_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([LSP, *argv], stdout=open(log_path, "w"), stderr=subprocess.STDOUT, env=env)
+
+
+def _stop(procs):
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(timeout=8)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class _Watch:
+    """Latest metrics values per ``<role>/<id>`` seen on the bus."""
+
+    def __init__(self, session) -> None:
+        self.latest: dict[str, dict] = {}
+        self.sub = session.declare_subscriber("metrics/**", self._on)
+
+    def _on(self, sample) -> None:
+        msg = wire.decode(sample.payload.to_bytes(), expect="metrics")
+        self.latest[f"{msg['role']}/{msg['id']}"] = msg["values"]
+
+    def get(self, who: str, key: str, default=0):
+        return self.latest.get(who, {}).get(key, default)
+
+
+def _open(config, timeout_s=15.0):
+    end = time.monotonic() + timeout_s
+    while True:                                   # the router process may still be starting
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.2)
+
+
+def _bad_messages(obs_dim: int, act_dim: int) -> list[bytes]:
+    good = dict(actor_id=77, policy_version=0, seq=0, obs=np.zeros((4, obs_dim), np.float32),
+                actions=np.zeros((4, act_dim), np.float32), rewards=np.zeros(4, np.float32),
+                next_obs=np.zeros((4, obs_dim), np.float32), terminated=np.zeros(4, bool), episode_lengths=[],
+                episode_returns=[])
+    short_next = wire.encode("transitions", **{**good, "next_obs": np.zeros((3, obs_dim), np.float32)})
+    nan_reward = wire.encode("transitions", **{**good, "rewards": np.full(4, np.nan, np.float32)})
+    return [b"\x93garbage", short_next, nan_reward]
+
+
+def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):
+    from services.bus import BusConfig, make_zenoh_config
+    from services.highlevel_actor import obs_spec
+
+    run_dir, _, _ = tiny_models
+    spec = obs_spec(str(run_dir), "gototargets")
+    port, run = free_port(), "sacdist"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bus = ["--connect", endpoint, "--run", run]
+    procs = [_spawn(["router", "--listen", endpoint], tmp_path / "router.log")]
+    session = None
+    try:
+        procs.append(_spawn(["learner", "--algo", "sac", "--preset", "tiny", "--policy", "highlevel", "--publish-every", "2",
+                             "--run-dir", str(tmp_path / "learner"), "--obs-spec", json.dumps(dataclasses.asdict(spec)),
+                             "--set", "warmup_samples=64", "--set", "batch_size=32", "--set", "samples_per_update=16",
+                             "--set", "grad_steps=4", "--set", "hidden=32", *bus], tmp_path / "learner.log"))
+        for ident in (1, 2):
+            procs.append(_spawn(["highlevel", "actor", "--id", str(ident), "--vae-run", str(run_dir), "--envs", "2",
+                                 "--batch-steps", "8", *bus], tmp_path / f"actor{ident}.log"))
+        session = _open(make_zenoh_config(BusConfig(connect=[endpoint], run=run)))
+        watch = _Watch(session)
+        injector = session.declare_publisher("traj/77", congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def done() -> bool:
+            return (all(watch.get("learner/0", f"learner/from_actor_{i}") > 0 for i in (1, 2))
+                    and watch.get("learner/0", "learner/updates") >= 8
+                    and all(watch.get(f"actor/{i}", "policy_version") >= 4 for i in (1, 2))
+                    and watch.get("learner/0", "learner/dropped_bad") >= 3)
+
+        deadline, injected = time.monotonic() + 30, False
+        while time.monotonic() < deadline and not done():
+            assert all(p.poll() is None for p in procs), [(p.args[1:3], p.returncode) for p in procs]
+            if not injected and "learner/0" in watch.latest:
+                for data in _bad_messages(spec.obs_policy_dim, spec.act_dim):
+                    injector.put(data)
+                injected = True
+            time.sleep(0.2)
+        learner = watch.latest.get("learner/0", {})
+        assert all(learner.get(f"learner/from_actor_{i}", 0) > 0 for i in (1, 2)), learner
+        assert learner.get("learner/updates", 0) >= 8 and learner.get("policy_version", 0) >= 8, learner
+        assert learner.get("learner/dropped_bad", 0) >= 3, learner          # all three malformed messages refused
+        assert learner.get("learner/from_actor_77", 0) == 0, learner
+        for i in (1, 2):
+            actor = watch.latest.get(f"actor/{i}", {})
+            assert actor.get("policy_version", 0) >= 4 and actor.get("weights_applied", 0) >= 2, actor
+        assert np.isfinite(learner["loss/critic"]) and np.isfinite(learner["loss/policy"]), learner
+    finally:
+        if session is not None:
+            session.close()
+        _stop(procs)
+    assert procs[1].returncode == 0, (tmp_path / "learner.log").read_text()[-3000:]
+    assert list((tmp_path / "learner" / "checkpoints").glob("learner_*.pt"))
