@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from lsp_core import wire
 from services.launcher import free_port
@@ -71,6 +72,52 @@ def _bad_messages(obs_dim: int, act_dim: int) -> list[bytes]:
     short_next = wire.encode("transitions", **{**good, "next_obs": np.zeros((3, obs_dim), np.float32)})
     nan_reward = wire.encode("transitions", **{**good, "rewards": np.full(4, np.nan, np.float32)})
     return [b"\x93garbage", short_next, nan_reward]
+
+
+def _transitions(n=5, obs_dim=3, act_dim=2, actor_id=1, version=0):
+    rng = np.random.default_rng(actor_id)
+    return dict(actor_id=actor_id, policy_version=version, seq=0, obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
+                actions=rng.uniform(-1, 1, (n, act_dim)).astype(np.float32), rewards=rng.random(n, dtype=np.float32),
+                next_obs=rng.standard_normal((n, obs_dim), dtype=np.float32), terminated=np.arange(n) % 2 == 0,
+                episode_lengths=[7], episode_returns=[1.5])
+
+
+def test_transitions_round_trip_and_named_errors():
+    fields = _transitions()
+    msg = wire.decode(wire.encode("transitions", **fields), expect="transitions")
+    for key in ("obs", "actions", "rewards", "next_obs", "terminated"):
+        np.testing.assert_array_equal(msg[key], fields[key])
+    assert (msg["actor_id"], msg["episode_lengths"], msg["episode_returns"]) == (1, [7], [1.5])
+    bad = {"actions": np.zeros((4, 2), np.float32), "terminated": np.zeros((5, 1), bool),
+           "rewards": np.zeros((5, 1), np.float32), "obs": np.zeros((5, 3), np.float64)}
+    for name, value in bad.items():
+        with pytest.raises(wire.WireError) as err:
+            wire.decode(wire.encode("transitions", **{**fields, name: value}), expect="transitions")
+        assert err.value.field == name
+    with pytest.raises(wire.WireError) as err:                 # a V-MPO learner refuses SAC data by kind
+        wire.decode(wire.encode("transitions", **fields), expect="unroll")
+    assert err.value.field == "kind"
+
+
+def test_replay_feeder_follows_the_warmup_and_update_schedule():
+    from lsp_core.rl.sac import SACConfig
+    from services.sac_learner import ReplayFeeder, sac_config
+
+    cfg = SACConfig(batch_size=4, samples_per_update=10, grad_steps=3, warmup_samples=20, replay_size=100, hidden=8)
+    feeder = ReplayFeeder(cfg, obs_dim=3, act_dim=2)
+    batches = []
+    for chunk in range(9):                                    # 5 samples per message: 45 samples in all
+        feeder.add(wire.decode(wire.encode("transitions", **_transitions(actor_id=chunk % 2)), expect="transitions"))
+        while (batch := feeder.next_batch(version=len(batches))) is not None:
+            batches.append(batch)
+    assert len(batches) == (45 - 20) // 10 * 3                # hand count: 2 update rounds of 3 steps after warm-up
+    assert batches[0]["obs"].shape == (4, 3) and batches[0]["done"].dtype == torch.float32
+    assert feeder.counts["from_actor_0"] == 25 and feeder.counts["from_actor_1"] == 20
+    feeder.add({**_transitions(obs_dim=4), "kind": "transitions"})
+    assert feeder.counts["dropped_shape"] == 1 and feeder.replay.num_added == 45
+    assert sac_config("tiny", {"hidden": 32}).hidden == 32
+    with pytest.raises(ValueError, match="unknown SAC config fields"):
+        sac_config("tiny", {"hiden": 32})
 
 
 def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):

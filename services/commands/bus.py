@@ -111,7 +111,7 @@ def _actor_flags(p) -> None:
 
 
 def _learner_flags(p) -> None:
-    p.add_argument("--algo", default="vmpo", help="registered algorithm (vmpo; sac when added)")
+    p.add_argument("--algo", default="vmpo", help="registered algorithm (vmpo; sac: high-level, needs --obs-spec)")
     p.add_argument("--preset", default="paper")
     p.add_argument("--policy", default="lowlevel")
     p.add_argument("--id", default="0")
@@ -180,6 +180,8 @@ def cmd_learner(args) -> int:
         cfg = config_from_args(args)
     except ValueError as exc:
         raise SystemExit(f"lsp learner: {exc}") from None
+    if args.algo == "sac" and not args.obs_spec:
+        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run RUN`)")
     if args.obs_spec:
         raw = json.loads(args.obs_spec)
         spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
