@@ -100,3 +100,19 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def linear_warmup(step: int, warmup_steps: int) -> float:
     """Learning-rate factor with a linear warm-up over ``warmup_steps`` updates (App. C.1)."""
     return min(1.0, (step + 1) / max(1, warmup_steps))
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite loss; the message names the step and the batch, the last good checkpoint is kept."""
+
+
+def warmup_adam_update(optimizer, loss, step: int, base_lr: float, warmup_steps: int, what: str, batch) -> None:
+    """One optimiser update at the warmed-up learning rate (App. C.1 / C.2: Adam, linear warm-up
+    over 100 updates); a non-finite ``loss`` raises TrainingDiverged naming ``what``, the step and the batch."""
+    for group in optimizer.param_groups:
+        group["lr"] = base_lr * linear_warmup(step, warmup_steps)
+    if not torch.isfinite(loss):
+        raise TrainingDiverged(f"{what} loss is {loss.item()} at step {step} on batch [{batch.describe()}]")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()

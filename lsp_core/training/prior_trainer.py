@@ -18,8 +18,8 @@ import torch
 from lsp_core.models import gmm
 from lsp_core.models.prior import SequencePrior, prior_checkpoint, prior_from_config
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
-from lsp_core.training.data import WindowBatch, WindowSampler, linear_warmup, masked_mean
-from lsp_core.training.vae_trainer import TrainingDiverged, _progress
+from lsp_core.training.data import WindowBatch, WindowSampler, masked_mean, warmup_adam_update
+from lsp_core.training.vae_trainer import _progress
 
 
 @dataclass(frozen=True)
@@ -85,14 +85,8 @@ class PriorLearner:
 
     def step(self, batch: WindowBatch) -> dict[str, float]:
         self.model.train()
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.cfg.lr * linear_warmup(self.num_steps, self.cfg.warmup_steps)
         loss, metrics = prior_batch_loss(self.model, batch, self.cfg.entropy_weight, self.generator)
-        if not torch.isfinite(loss):
-            raise TrainingDiverged(f"prior loss is {loss.item()} at step {self.num_steps} on batch [{batch.describe()}]")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        warmup_adam_update(self.optimizer, loss, self.num_steps, self.cfg.lr, self.cfg.warmup_steps, "prior", batch)
         self.num_steps += 1
         return metrics
 

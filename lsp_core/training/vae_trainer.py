@@ -18,11 +18,7 @@ import torch
 from lsp_core.models.vae import VAE, VAEConfig, check_vae_checkpoint, kl_to_standard_normal, vae_checkpoint
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
 from lsp_core.training import vae_loss
-from lsp_core.training.data import WindowBatch, WindowSampler, linear_warmup, masked_mean
-
-
-class TrainingDiverged(RuntimeError):
-    """A non-finite loss; the message names the step and the batch, the last good checkpoint is kept."""
+from lsp_core.training.data import TrainingDiverged, WindowBatch, WindowSampler, masked_mean, warmup_adam_update  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -77,14 +73,8 @@ class VAELearner:
 
     def step(self, batch: WindowBatch) -> dict[str, float]:
         self.model.train()
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.cfg.lr * linear_warmup(self.num_steps, self.cfg.warmup_steps)
         loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator)
-        if not torch.isfinite(loss):
-            raise TrainingDiverged(f"VAE loss is {loss.item()} at step {self.num_steps} on batch [{batch.describe()}]")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        warmup_adam_update(self.optimizer, loss, self.num_steps, self.cfg.lr, self.cfg.warmup_steps, "VAE", batch)
         self.num_steps += 1
         return metrics
 
