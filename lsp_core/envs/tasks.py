@@ -8,12 +8,14 @@ offsets from the root body rotated into the heading frame (x forward, y left).
 """
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from lsp_core.envs import arenas, config, robot
 
 
-class Task:
+class Task(abc.ABC):
     """Base: the robot starts upright at the origin facing +X, zero velocity, activations at the pose."""
 
     per_env_model = False  # True: geometry/sites change per episode, so each env gets a model copy
@@ -39,9 +41,9 @@ class Task:
     def observe(self, buf: robot.StateBuffers, rows: np.ndarray, out: dict) -> None:
         out["ref_offset_xy"][rows] = 0.0  # zero on transfer tasks (App. C)
 
+    @abc.abstractmethod
     def evaluate(self, buf: robot.StateBuffers, datas: list):
         """-> reward [n], terminated [n] bool, truncated [n] bool (task-level), info {key: [n]}."""
-        raise NotImplementedError
 
     def _root(self, buf, rows=slice(None)):
         pos, mat = robot.root_frame(buf, self.idx, rows)

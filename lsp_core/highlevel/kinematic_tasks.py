@@ -12,6 +12,8 @@ evaluation protocol's fixed per-instance seeds); episodes that end restart from 
 """
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from lsp_core.envs import config as task_config
@@ -26,7 +28,7 @@ def to_heading_frame(vec_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return np.stack([c * vec_xy[..., 0] + s * vec_xy[..., 1], -s * vec_xy[..., 0] + c * vec_xy[..., 1]], axis=-1)
 
 
-class KinematicTask:
+class KinematicTask(abc.ABC):
     """Batched episodes of a task on the kinematic character; subclasses set goals and rewards."""
 
     task_obs_dim = 0
@@ -53,14 +55,17 @@ class KinematicTask:
         self.steps[i] = 0
         self._new_goals(i)
 
+    @abc.abstractmethod
     def _new_goals(self, i: int) -> None:
-        raise NotImplementedError
+        """Draw new goals for env ``i``."""
 
+    @abc.abstractmethod
     def _task_obs(self) -> np.ndarray:
-        raise NotImplementedError
+        """Task observation [n, D]."""
 
+    @abc.abstractmethod
     def _evaluate(self) -> tuple[np.ndarray, np.ndarray, dict]:
-        raise NotImplementedError
+        """-> reward [n], terminated [n] bool, info."""
 
     def observe(self) -> np.ndarray:
         last = self.low.history[:, -1].numpy()
