@@ -39,8 +39,13 @@ class SmallFitConfig:
 
 def load_models(run_dir: str | Path, prior_name: str = "prior") -> tuple[VAE, torch.nn.Module]:
     """The frozen (eval-mode) VAE and prior of a run directory; errors name the missing file."""
-    vae = load_vae(run_dir)
-    prior = load_prior(run_dir, prior_name, expect_latent_dim=vae.latent_dim)
+    return load_frozen(run_dir, run_dir, prior_name)
+
+
+def load_frozen(vae_run: str | Path, prior_run: str | Path, prior_name: str = "prior") -> tuple[VAE, torch.nn.Module]:
+    """The VAE of ``vae_run`` and the prior of ``prior_run``, frozen; the prior must match the VAE's latent size."""
+    vae = load_vae(vae_run)
+    prior = load_prior(prior_run, prior_name, expect_latent_dim=vae.latent_dim)
     for model in (vae, prior):
         model.requires_grad_(False)
     return vae, prior
@@ -111,10 +116,7 @@ def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitC
 def load_or_fit(vae_run, prior_run, store_dir, fit_dir) -> tuple[VAE, torch.nn.Module, str]:
     """The VAE / prior of earlier runs when both exist, else a small fit on ``store_dir`` into ``fit_dir``."""
     if vae_run and prior_run and (Path(prior_run) / "prior.pt").exists():
-        vae = load_vae(vae_run)
-        prior = load_prior(prior_run, expect_latent_dim=vae.latent_dim)
-        for model in (vae, prior):
-            model.requires_grad_(False)
+        vae, prior = load_frozen(vae_run, prior_run)
         return vae, prior, f"runs {vae_run}, {prior_run}"
     if not store_dir:
         raise ValueError("no trained VAE/prior runs and no clip store to fit small ones on")

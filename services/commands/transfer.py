@@ -376,8 +376,8 @@ def demo_transfer(args, out_dir: Path) -> dict:
     torch.set_num_threads(1)
     from lsp_core.highlevel.pretrained import load_or_fit
 
-    vae, prior, source = load_or_fit(getattr(args, "vae_run", None), getattr(args, "prior_run", None), args.store,
-                                     out_dir / "transfer" / "models")
+    models_run = getattr(args, "models_run", None)  # the demo's tiny VAE + prior (models step), if it ran
+    vae, prior, source = load_or_fit(models_run, models_run, args.store, out_dir / "transfer" / "models")
     models = {"vae": vae, "prior": prior, "lstm": None, "dataset": None, "source": source}
     out = out_dir / "transfer"
     run_args = argparse.Namespace(preset="tiny", samples=2500, task="gototargets")
