@@ -116,3 +116,27 @@ def warmup_adam_update(optimizer, loss, step: int, base_lr: float, warmup_steps:
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
+
+
+class WarmupAdamLearner:
+    """Shared state of the VAE and prior learners: Adam with linear warm-up (App. C.1, C.2), an update
+    counter and the sampling generator; subclasses add ``step(batch)`` and the model checkpoint fields."""
+
+    def __init__(self, model: torch.nn.Module, lr: float, warmup_steps: int, seed: int) -> None:
+        self.model, self.lr, self.warmup_steps = model, lr, warmup_steps
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        self.num_steps = 0
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def update(self, loss: torch.Tensor, what: str, batch) -> None:
+        warmup_adam_update(self.optimizer, loss, self.num_steps, self.lr, self.warmup_steps, what, batch)
+        self.num_steps += 1
+
+    def training_state(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "num_steps": self.num_steps, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.num_steps = int(state["num_steps"])
+        self.generator.set_state(state["generator"])

@@ -18,7 +18,7 @@ import torch
 from lsp_core.models import gmm
 from lsp_core.models.prior import SequencePrior, prior_checkpoint, prior_from_config
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
-from lsp_core.training.data import WindowBatch, WindowSampler, masked_mean, warmup_adam_update
+from lsp_core.training.data import WindowBatch, WindowSampler, masked_mean, WarmupAdamLearner
 from lsp_core.training.vae_trainer import _progress
 
 
@@ -74,31 +74,21 @@ def heldout_nll(model: SequencePrior, batches: list[WindowBatch]) -> float:
     return total / max(count, 1.0)
 
 
-class PriorLearner:
+class PriorLearner(WarmupAdamLearner):
     """Adam updates of a sequence prior; ``step(batch) -> metrics``. No files, no logging."""
 
     def __init__(self, model: SequencePrior, kind: str, cfg: PriorTrainConfig) -> None:
-        self.model, self.kind, self.cfg = model, kind, cfg
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        self.num_steps = 0
-        self.generator = torch.Generator().manual_seed(cfg.seed + 2)
+        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 2)
+        self.kind, self.cfg = kind, cfg
 
     def step(self, batch: WindowBatch) -> dict[str, float]:
         self.model.train()
         loss, metrics = prior_batch_loss(self.model, batch, self.cfg.entropy_weight, self.generator)
-        warmup_adam_update(self.optimizer, loss, self.num_steps, self.cfg.lr, self.cfg.warmup_steps, "prior", batch)
-        self.num_steps += 1
+        self.update(loss, "prior", batch)
         return metrics
 
     def state_dict(self) -> dict:
-        return {**prior_checkpoint(self.model, self.kind), "optimizer": self.optimizer.state_dict(),
-                "num_steps": self.num_steps, "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.num_steps = int(state["num_steps"])
-        self.generator.set_state(state["generator"])
+        return {**prior_checkpoint(self.model, self.kind), **self.training_state()}
 
 
 def latent_clips(store, split: str, latent_dim: int) -> dict[str, dict]:

@@ -18,7 +18,7 @@ import torch
 from lsp_core.models.vae import VAE, VAEConfig, check_vae_checkpoint, kl_to_standard_normal, vae_checkpoint
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
 from lsp_core.training import vae_loss
-from lsp_core.training.data import TrainingDiverged, WindowBatch, WindowSampler, masked_mean, warmup_adam_update  # noqa: F401
+from lsp_core.training.data import TrainingDiverged, WindowBatch, WindowSampler, masked_mean, WarmupAdamLearner  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -62,31 +62,21 @@ def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: 
     return loss, metrics
 
 
-class VAELearner:
+class VAELearner(WarmupAdamLearner):
     """Adam updates of a VAE; ``step(batch) -> metrics``. Never logs, never touches files."""
 
     def __init__(self, model: VAE, cfg: VAETrainConfig) -> None:
-        self.model, self.cfg = model, cfg
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        self.num_steps = 0
-        self.generator = torch.Generator().manual_seed(cfg.seed + 1)
+        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 1)
+        self.cfg = cfg
 
     def step(self, batch: WindowBatch) -> dict[str, float]:
         self.model.train()
         loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator)
-        warmup_adam_update(self.optimizer, loss, self.num_steps, self.cfg.lr, self.cfg.warmup_steps, "VAE", batch)
-        self.num_steps += 1
+        self.update(loss, "VAE", batch)
         return metrics
 
     def state_dict(self) -> dict:
-        return {**vae_checkpoint(self.model), "optimizer": self.optimizer.state_dict(), "num_steps": self.num_steps,
-                "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.num_steps = int(state["num_steps"])
-        self.generator.set_state(state["generator"])
+        return {**vae_checkpoint(self.model), **self.training_state()}
 
 
 @torch.no_grad()
