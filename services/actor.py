@@ -111,7 +111,7 @@ def load_policy(weights: dict, reuse=None):
     return policy.eval()
 
 
-class _Episodes:
+class EpisodeStats:
     """Running per-env episode return and length; collects finished episodes."""
 
     def __init__(self, n: int) -> None:
@@ -122,10 +122,10 @@ class _Episodes:
     def step(self, reward: np.ndarray, done: np.ndarray) -> None:
         self.ret += reward
         self.len += 1
-        for i in np.flatnonzero(done):
-            self.lengths.append(int(self.len[i]))
-            self.returns.append(float(self.ret[i]))
-        self.ret[done], self.len[done] = 0.0, 0
+        ended = np.flatnonzero(done)
+        self.lengths += self.len[ended].tolist()
+        self.returns += self.ret[ended].tolist()
+        self.ret[ended], self.len[ended] = 0.0, 0
 
     def drain(self) -> tuple[list[int], list[float]]:
         out = self.lengths, self.returns
@@ -133,7 +133,7 @@ class _Episodes:
         return out
 
 
-def collect_unroll(cfg: ActorConfig, envs, policy, obs: dict, gen, episodes: _Episodes) -> tuple[dict, dict]:
+def collect_unroll(cfg: ActorConfig, envs, policy, obs: dict, gen, episodes: EpisodeStats) -> tuple[dict, dict]:
     """Step ``envs`` for ``cfg.unroll_len`` steps with ``policy``; returns (unroll fields, next obs)."""
     import torch
 
@@ -172,7 +172,7 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(cfg.env_seed)
     obs = envs.reset()
-    episodes = _Episodes(cfg.envs_per_actor)
+    episodes = EpisodeStats(cfg.envs_per_actor)
     policy, version, sent, env_steps, start, waiting = None, -1, 0, 0, time.monotonic(), False
     while not stop.is_set() and (cfg.max_unrolls is None or sent < cfg.max_unrolls):
         newest = weights.latest()

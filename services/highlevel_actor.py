@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.actor import EpisodeStats
+
 log = logging.getLogger("lsp.highlevel_actor")
 SAC_ARCH = "sac_tanh_gaussian_d2rl"
 
@@ -50,27 +52,7 @@ def policy_from_weights(msg: dict, reuse=None):
     return policy.eval()
 
 
-class _Episodes:
-    def __init__(self, n: int) -> None:
-        self.ret, self.len = np.zeros(n), np.zeros(n, int)
-        self.lengths: list[int] = []
-        self.returns: list[float] = []
-
-    def step(self, reward, ended) -> None:
-        self.ret += reward
-        self.len += 1
-        for i in np.flatnonzero(ended):
-            self.lengths.append(int(self.len[i]))
-            self.returns.append(float(self.ret[i]))
-            self.ret[i], self.len[i] = 0.0, 0
-
-    def drain(self) -> tuple[list[int], list[float]]:
-        out = (self.lengths, self.returns)
-        self.lengths, self.returns = [], []
-        return out
-
-
-def collect(cfg: HighLevelActorConfig, task, policy, obs, rng, gen, episodes: _Episodes) -> tuple[dict, np.ndarray]:
+def collect(cfg: HighLevelActorConfig, task, policy, obs, rng, gen, episodes: EpisodeStats) -> tuple[dict, np.ndarray]:
     """``batch_steps`` steps of every env -> the fields of one transitions message, and the next obs."""
     import torch
 
@@ -100,7 +82,7 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
     torch.set_num_threads(1)
     rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
     obs = task.reset([cfg.seed * 100_003 + i for i in range(task.n)])
-    episodes = _Episodes(task.n)
+    episodes = EpisodeStats(task.n)
     policy, version, sent, applied, start = None, -1, 0, 0, time.monotonic()
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
