@@ -57,6 +57,17 @@ def load_torch(path: str | os.PathLike) -> Any:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def save_png(fig, path: str | os.PathLike, dpi: int = 100, **savefig_kwargs) -> Path:
+    """Write a matplotlib figure as PNG atomically (parents created) and close it; returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi, **savefig_kwargs)
+    plt.close(fig)
+    return path
+
+
 def config_to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg)
 

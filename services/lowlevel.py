@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsp_core.runio import save_png
 from services.launcher import Supervisor, free_port, lsp_argv, make_children, supervise
 
 log = logging.getLogger("lsp.lowlevel")
@@ -326,10 +327,7 @@ def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
     axes[1].plot(x, [r.get("rollout/episode_length", float("nan")) for r in rows])
     axes[1].set(xlabel="learner updates", ylabel="episode length (steps)", title="episode length before termination")
     fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=100)
-    plt.close(fig)
-    return out_png
+    return save_png(fig, out_png)
 
 
 def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:

@@ -13,6 +13,7 @@ import numpy as np
 
 from lsp_core.highlevel import harness
 from lsp_core.rl import integrations as integ
+from lsp_core.runio import save_png
 
 
 def prior_sources_for(method: str, models: dict, seed: int):
@@ -57,11 +58,7 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: str | Path, title: st
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: dict, log=print) -> tuple[dict, dict]:

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lsp_core.runio import save_png
+
 
 def stick_segments(positions: np.ndarray, parents: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Body positions [B, 3] -> (child, parent) point pairs for drawing bones."""
@@ -57,11 +59,7 @@ def plot_clip(qpos: np.ndarray, out: str | Path, title: str = "", num_poses: int
         ax.set_yticks([])
     fig.suptitle(title)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_png(fig, out, dpi=90)
 
 
 def _draw_pose(ax, positions: np.ndarray, parents: list[int], color) -> None:

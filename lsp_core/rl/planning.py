@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from lsp_core.kinematic_lowlevel import rollout_root_paths
+from lsp_core.runio import save_png
 
 
 @dataclass(frozen=True)
@@ -119,8 +120,4 @@ def plot_planning(trace: dict, path) -> Path:
     ax.set_aspect("equal")
     ax.legend()
     ax.set_title("MPC with the prior (grey: first candidates)")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from lsp_core import features as feats
-from lsp_core.runio import atomic_path, read_metrics
+from lsp_core.runio import read_metrics, save_png
 
 
 def _pyplot():
@@ -27,10 +27,7 @@ def _pyplot():
 
 
 def _save(fig, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    _pyplot().close(fig)
-    return path
+    return save_png(fig, path, dpi=110, bbox_inches="tight")
 
 
 @torch.no_grad()
