@@ -17,9 +17,17 @@ Kinds:
   ``obs`` / ``next_obs`` [N, O] (``next_obs`` is the observation at the episode end for envs that
   ended), ``actions`` [N, A], ``rewards`` [N], ``terminated`` [N] bool (no bootstrap), the policy
   version that acted, ``episode_lengths`` / ``episode_returns`` (episodes finished in the batch).
+  Optional (same schema version: a message without them is the plain one-step kind above):
+  ``step_index`` [N] int32 (i, the step inside the option, Sec. 3.3), ``discount`` [N] float32 in
+  (0, 1] (gamma^(k-i); ``rewards`` is then the discounted sum to the option's end) and ``context``
+  [N, c, A] float32 (the last c executed latents before ``obs``, for Regularize, Sec. 3.2).
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
   of ints/floats/strings that rebuilds the network).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
+
+Schema rule: a field is added without a version bump only as an *optional* field (:data:`OPTIONAL`)
+that old decoders never see from old senders and new decoders validate when present; changing or
+removing a field bumps :data:`SCHEMA_VERSION`.
 """
 from __future__ import annotations
 
@@ -101,6 +109,10 @@ FIELDS: dict[str, dict[str, Any]] = {
     "weights": {"policy": _scalar(str), "version": _scalar(int), "arch": _flat_map, "params": dict},
     "metrics": {"role": _scalar(str), "id": _scalar(str), "values": _flat_map},
 }
+# Optional fields per kind (additive extensions, validated when present; see the schema rule above).
+OPTIONAL: dict[str, dict[str, Any]] = {
+    "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
+}
 
 
 def _pack_array(array: np.ndarray) -> dict:
@@ -136,7 +148,7 @@ def encode(kind: str, **fields: Any) -> bytes:
     if kind not in FIELDS:
         raise WireError("kind", f"unknown kind {kind!r}")
     missing = set(FIELDS[kind]) - set(fields)
-    extra = set(fields) - set(FIELDS[kind])
+    extra = set(fields) - set(FIELDS[kind]) - set(OPTIONAL.get(kind, {}))
     if missing or extra:
         name = sorted(missing or extra)[0]
         raise WireError(name, "missing" if missing else "not part of this message kind")
@@ -184,13 +196,14 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None, max_
 
 
 def _decode_fields(kind: str, msg: dict) -> dict:
-    spec = FIELDS[kind]
+    spec, optional = FIELDS[kind], OPTIONAL.get(kind, {})
     keys = set(msg) - {"schema", "kind"}
-    if keys != set(spec):
-        name = sorted((set(spec) - keys) or (keys - set(spec)))[0]
+    missing, unexpected = set(spec) - keys, keys - set(spec) - set(optional)
+    if missing or unexpected:
+        name = sorted(missing or unexpected)[0]
         raise WireError(name, "missing" if name in spec else "unexpected field")
     out: dict[str, Any] = {"kind": kind}
-    for name, check in spec.items():
+    for name, check in {**spec, **{k: v for k, v in optional.items() if k in keys}}.items():
         value = msg[name]
         if isinstance(check, Array):
             out[name] = _unpack_array(name, value, check)
@@ -237,3 +250,24 @@ def _check_transition_shapes(msg: dict) -> None:
     for name in ("obs", "next_obs", "actions", "rewards"):
         if not np.isfinite(msg[name]).all():
             raise WireError(name, "holds NaN or inf")
+    _check_transition_extensions(msg, count)
+
+
+def _check_transition_extensions(msg: dict, count: int) -> None:
+    """The optional step-conditioned (Sec. 3.3) and context (Sec. 3.2) fields, when present."""
+    if "step_index" in msg:
+        if msg["step_index"].shape != (count,):
+            raise WireError("step_index", f"shape {msg['step_index'].shape}, expected {(count,)} (from obs)")
+        if (msg["step_index"] < 0).any():
+            raise WireError("step_index", "holds negative step indices")
+    if "discount" in msg:
+        if msg["discount"].shape != (count,):
+            raise WireError("discount", f"shape {msg['discount'].shape}, expected {(count,)} (from obs)")
+        if not (np.isfinite(msg["discount"]).all() and (msg["discount"] > 0).all() and (msg["discount"] <= 1).all()):
+            raise WireError("discount", "values must be finite and in (0, 1]")
+    if "context" in msg:
+        act = msg["actions"].shape[1:]
+        if msg["context"].shape[0] != count or msg["context"].shape[2:] != act:
+            raise WireError("context", f"shape {msg['context'].shape}, expected ({count}, c, {act[0] if act else '?'})")
+        if not np.isfinite(msg["context"]).all():
+            raise WireError("context", "holds NaN or inf")

@@ -112,3 +112,47 @@ def test_weights_of_a_d2rl_policy_survive_the_wire_exactly():
     clone.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in msg["params"].items()})
     x = torch.randn(4, 7)
     assert all(torch.equal(a, b) for a, b in zip(policy(x), clone(x)))
+
+
+def _transition_fields(n=4, obs_dim=3, act=2, c=2):
+    rng = np.random.default_rng(1)
+    return dict(actor_id=1, policy_version=0, seq=0, obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
+                actions=rng.uniform(-1, 1, (n, act)).astype(np.float32), rewards=np.ones(n, np.float32),
+                next_obs=rng.standard_normal((n, obs_dim), dtype=np.float32), terminated=np.zeros(n, bool),
+                episode_lengths=[], episode_returns=[], step_index=np.array([0, 1, 0, 1], np.int32)[:n],
+                discount=np.array([0.99**2, 0.99, 0.99**2, 0.99], np.float32)[:n],
+                context=rng.uniform(-1, 1, (n, c, act)).astype(np.float32))
+
+
+def test_transitions_optional_fields_round_trip_and_old_messages_stay_valid():
+    fields = _transition_fields()
+    out = decode(encode("transitions", **fields), expect="transitions")
+    for name in ("step_index", "discount", "context"):
+        assert out[name].dtype == fields[name].dtype and np.array_equal(out[name], fields[name])
+    plain = {k: v for k, v in fields.items() if k not in wire.OPTIONAL["transitions"]}
+    old = decode(encode("transitions", **plain), expect="transitions")      # a sender without the extension
+    assert not set(wire.OPTIONAL["transitions"]) & set(old)
+    with pytest.raises(WireError, match="seq"):                              # required fields stay required
+        encode("transitions", **{k: v for k, v in fields.items() if k != "seq"})
+
+
+@pytest.mark.parametrize("name, value", [
+    ("step_index", np.array([0, 1, 0], np.int32)),                    # not N entries
+    ("step_index", np.array([0, 1, -1, 0], np.int32)),                # negative
+    ("step_index", np.array([0, 1, 0, 1], np.float32)),               # wrong dtype
+    ("discount", np.array([0.9, 0.9, np.nan, 0.9], np.float32)),
+    ("discount", np.array([0.9, 0.9, 1.5, 0.9], np.float32)),        # not a discount
+    ("discount", np.zeros(4, np.float32)),
+    ("context", np.zeros((4, 2, 3), np.float32)),                     # latent size differs from actions
+    ("context", np.zeros((3, 2, 2), np.float32)),
+    ("context", np.full((4, 1, 2), np.inf, np.float32)),
+    ("context", np.zeros((4, 2), np.float32)),                        # not [N, c, A]
+])
+def test_transitions_bad_optional_fields_are_named(name, value):
+    with pytest.raises(WireError) as err:
+        decode(encode("transitions", **{**_transition_fields(), name: value}), expect="transitions")
+    assert err.value.field == name
+    msg = _raw(encode("transitions", **_transition_fields()))
+    msg["step_indx"] = msg.pop("step_index")                          # a misspelt optional field is unexpected
+    with pytest.raises(WireError, match="step_indx"):
+        decode(msgpack.packb(msg, use_bin_type=True), expect="transitions")
