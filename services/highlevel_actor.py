@@ -5,20 +5,40 @@ latent; nothing of the low level trains), acts with the newest ``weights/<policy
 publishes every ``batch_steps`` env steps one ``transitions`` message on ``traj/<actor>``. While it
 holds version 0 (the learner has not updated yet: SAC warm-up, App. C.4) it acts with uniform random
 latents in [-1, 1]^D. Newer weights are applied between batches; their version goes with the data.
+
+Methods (``--method``; the in-process twin is :mod:`lsp_core.highlevel.harness`):
+
+- ``none``: plain SAC; ``explore`` (Sec. 3.1): :class:`~lsp_core.rl.integrations.Explore` with the
+  prior service as its source; eps is annealed over the *global* sample count, the learner's count
+  broadcast in the weights (``arch["samples"]``) plus this actor's steps since those weights.
+- ``options`` (Sec. 3.3) / ``repeat`` (action-repeat baseline): an
+  :class:`~lsp_core.rl.integrations.OptionController` of length k (the learner's
+  ``SACConfig.option_length``, broadcast as ``arch["option_length"]``) continues the first latent with
+  the prior at temperature 0 (or repeats it); transitions are step-conditioned: ``step_index`` i, the
+  reward discounted to the option's end and ``discount`` gamma^(k-i), gamma from ``arch["gamma"]``.
+- ``regularize`` (Sec. 3.2): plain acting; each transition carries ``context``, the last c executed
+  latents before its observation, for the learner's prior regularizer.
+
+A prior service that is down makes Explore follow the policy and Options repeat the first latent;
+both are counted (``explore/prior_failures``, ``options/prior_failures``) and the prior is asked
+again after a short back-off (:mod:`services.prior_sources`).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from lsp_core.rl import integrations as integ
 from services.actor import EpisodeStats
 
 log = logging.getLogger("lsp.highlevel_actor")
 SAC_ARCH = "sac_tanh_gaussian_d2rl"
+METHODS = ("none", "explore", "options", "repeat", "regularize")
 
 
 @dataclass(frozen=True)
@@ -29,11 +49,20 @@ class HighLevelActorConfig:
     batch_steps: int = 16                # env steps per transitions message
     seed: int = 0
     max_batches: int | None = None
+    method: str = "none"                 # one of METHODS (Section 3)
+    context: int = 1                     # c: latents conditioning Explore / sent for Regularize (c in {1, 4, 8})
+    explore: integ.ExploreConfig = field(default_factory=integ.ExploreConfig)
 
     def __post_init__(self) -> None:
-        for name in ("envs", "batch_steps"):
+        for name in ("envs", "batch_steps", "context"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HighLevelActorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.method not in METHODS:
+            raise ValueError(f"HighLevelActorConfig.method {self.method!r} is not one of {METHODS}")
+
+    @property
+    def needs_prior(self) -> bool:
+        return self.method in ("explore", "options")
 
 
 def policy_from_weights(msg: dict, reuse=None):
@@ -52,68 +81,160 @@ def policy_from_weights(msg: dict, reuse=None):
     return policy.eval()
 
 
-def collect(cfg: HighLevelActorConfig, task, policy, obs, rng, gen, episodes: EpisodeStats) -> tuple[dict, np.ndarray]:
-    """``batch_steps`` steps of every env -> the fields of one transitions message, and the next obs."""
-    import torch
+def learner_schedule(arch: dict, method: str) -> tuple[int, float, int]:
+    """(samples, gamma, option_length) a learner broadcasts; an options/repeat actor needs k > 1 and vice versa."""
+    samples, gamma, k = int(arch.get("samples", 0)), float(arch.get("gamma", 0.99)), int(arch.get("option_length", 1))
+    if (method in ("options", "repeat")) != (k > 1):
+        raise ValueError(f"actor method {method!r} does not match the learner's option_length {k} "
+                         "(run the learner with --method options/repeat for k > 1)")
+    return samples, gamma, k
 
-    rows = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated")}
-    for _ in range(cfg.batch_steps):
+
+class HighLevelStepper:
+    """One actor's envs with their option, Explore and history state (the harness's step, Sec. 3).
+
+    ``collect(policy, samples, steps)`` -> (transitions fields, env steps taken); ``policy`` None acts
+    with uniform random latents (warm-up). Rows are emitted when an option (k = 1: every step) ends.
+    """
+
+    def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float) -> None:
+        from lsp_core.highlevel.harness import _Pending
+        from services.prior_sources import RepeatOnFailure
+
+        n, dim = task.n, task.latent_dim
+        self.cfg, self.task, self.k, self.gamma = cfg, task, option_length, gamma
+        self.continuation = RepeatOnFailure(prior_source) if cfg.method == "options" else None
+        opts = integ.OptionsConfig(option_length, "prior" if cfg.method == "options" else "repeat")
+        self.ctrl = integ.OptionController(opts, n, dim, self.continuation)
+        explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
+        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, cfg.seed) if cfg.method == "explore" else None
+        self.pending = _Pending(n)
+        self.history = np.zeros((n, cfg.context, dim), np.float32)
+        self.obs = task.reset([cfg.seed * 100_003 + i for i in range(n)])
+        self.episodes = EpisodeStats(n)
+        self.rng = np.random.default_rng(cfg.seed)
+
+    def _decide(self, policy, gen) -> None:
+        import torch
+
+        rows = np.flatnonzero(self.ctrl.needs_decision)
+        if not len(rows):
+            return
         if policy is None:
-            z = rng.uniform(-1.0, 1.0, (task.n, task.latent_dim)).astype(np.float32)
+            first = self.rng.uniform(-1.0, 1.0, (len(rows), self.task.latent_dim)).astype(np.float32)
         else:
-            z = policy.act(torch.as_tensor(obs), deterministic=False, generator=gen).numpy()
-        nxt, reward, term, trunc, info = task.step(z)
+            first = policy.act(torch.as_tensor(self.obs[rows]), deterministic=False, generator=gen).numpy()
+        self.ctrl.begin(rows, first, self.history[rows])
+
+    def step(self, policy, gen, samples: int) -> list[dict]:
+        """One env step of every instance; returns the transitions whose option ended."""
+        self._decide(policy, gen)
+        decision = self.ctrl.plan[:, 0].copy()
+        z, step_index = self.ctrl.next()
+        if self.explore is not None:
+            z, _ = self.explore.select(z, self.history, samples)
+        stored = z if self.k == 1 else decision
+        nxt, reward, term, trunc, info = self.task.step(z)
         ended = term | trunc
-        final = np.where(ended[:, None], info["final_obs"], nxt)     # bootstrap from the true last state
-        for key, value in zip(rows, (obs, z, reward, final, term)):
-            rows[key].append(np.asarray(value))
-        episodes.step(reward, ended)
-        obs = nxt
-    out = {k: np.concatenate(v) for k, v in rows.items()}
-    out = {k: v.astype(bool) if k == "terminated" else v.astype(np.float32) for k, v in out.items()}
-    out["episode_lengths"], out["episode_returns"] = episodes.drain()
-    return out, obs
+        for i in range(self.task.n):
+            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
+        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
+        rows = []
+        for i in np.flatnonzero(ended | (self.ctrl.index >= self.k)):
+            rows += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.gamma)
+        ended_rows = np.flatnonzero(ended)
+        self.ctrl.end(ended_rows)
+        self.history[ended_rows] = 0.0
+        if self.explore is not None:
+            self.explore.reset(ended_rows)
+        self.episodes.step(reward, ended)
+        self.obs = nxt
+        return rows
+
+    def collect(self, policy, gen, samples: int) -> tuple[dict | None, int]:
+        rows, steps = [], 0
+        for _ in range(self.cfg.batch_steps):
+            rows += self.step(policy, gen, samples + steps)
+            steps += self.task.n
+        if not rows:
+            return None, steps
+        out = {"obs": np.stack([r["obs"] for r in rows]), "actions": np.stack([r["action"] for r in rows]),
+               "rewards": np.array([r["reward"] for r in rows]), "next_obs": np.stack([r["next_obs"] for r in rows]),
+               "terminated": np.array([r["done"] for r in rows]) > 0.5}
+        out = {k: v if k == "terminated" else v.astype(np.float32) for k, v in out.items()}
+        if self.k > 1:
+            out["step_index"] = np.array([r["step_index"] for r in rows], np.int32)
+            out["discount"] = np.array([r["discount"] for r in rows], np.float32)
+        if self.cfg.method == "regularize":
+            out["context"] = np.stack([r["context"] for r in rows]).astype(np.float32)
+        out["episode_lengths"], out["episode_returns"] = self.episodes.drain()
+        return out, steps
+
+    def counts(self, samples: int) -> dict:
+        out = {"samples/global": samples}
+        if self.explore is not None:
+            out.update(self.explore.counts)
+            out["explore/eps"] = self.explore.eps(samples)
+        if self.continuation is not None:
+            out["options/prior_failures"] = self.continuation.failures
+        return out
 
 
-def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: threading.Event, report=None) -> int:
+def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: threading.Event, report=None,
+                        prior_source=None) -> int:
     """Act and publish until ``stop`` or ``cfg.max_batches``; apply newer weights between batches. Returns batches sent."""
     import torch
 
+    if cfg.needs_prior and prior_source is None:
+        raise ValueError(f"method {cfg.method!r} needs a prior source")
     torch.set_num_threads(1)
-    rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
-    obs = task.reset([cfg.seed * 100_003 + i for i in range(task.n)])
-    episodes = EpisodeStats(task.n)
-    policy, version, sent, applied, start = None, -1, 0, 0, time.monotonic()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
+    base_samples, own_steps, steps = 0, 0, 0
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
         if newest is not None and newest["version"] > version:
             version = int(newest["version"])
             policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
-            applied += 1
+            base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
+            own_steps, applied = 0, applied + 1
+            if stepper is None:
+                stepper = HighLevelStepper(cfg, task, prior_source, k, gamma)
+            elif (stepper.k, stepper.gamma) != (k, gamma):
+                raise ValueError(f"the learner changed option_length/gamma from {(stepper.k, stepper.gamma)} to {(k, gamma)}")
         if version < 0 or not sink.ready():
             stop.wait(0.05)
             continue
-        fields, obs = collect(cfg, task, policy, obs, rng, gen, episodes)
-        sink.put({**fields, "actor_id": cfg.actor_id, "policy_version": version, "seq": sent})
-        sent += 1
+        samples = base_samples + own_steps
+        fields, taken = stepper.collect(policy, gen, samples)
+        own_steps, steps = own_steps + taken, steps + taken
+        if fields is not None:
+            sink.put({**fields, "actor_id": cfg.actor_id, "policy_version": version, "seq": sent})
+            sent += 1
         if report is not None:
-            steps = sent * cfg.batch_steps * task.n
-            report({"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
-                    "policy_version": version, "weights_applied": applied})
+            stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
+                     "policy_version": version, "weights_applied": applied, **stepper.counts(base_samples + own_steps)}
+            report({**stats, **getattr(prior_source, "counts", {})})
     return sent
 
 
-def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "highlevel", task_overrides=None) -> int:
-    """``lsp highlevel actor`` (STYLE.md shape C): join the bus, load the frozen VAE, act until stopped."""
+def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "highlevel", task_overrides=None,
+          prior_cfg=None) -> int:
+    """``lsp highlevel actor`` (STYLE.md shape C): join the bus, load the frozen VAE, act until stopped.
+
+    ``prior_cfg`` (:class:`~services.prior_sources.PriorSourceConfig`; None or no endpoints): query the
+    prior service through this actor's own bus session (same router, same run)."""
     from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
     from lsp_core.models.vae import load_vae
     from services.bus import Bus, StopOnSignal, ZenohTrajectorySink, ZenohWeightsSource
+    from services.prior_sources import PriorSourceConfig, ResilientPrior
 
     vae = load_vae(vae_run).requires_grad_(False).eval()
     task = make_kinematic_task(cfg.task, vae, cfg.envs, **(task_overrides or {}))
     with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:
         source = ZenohWeightsSource(bus, policy_name)
         sink = ZenohTrajectorySink(bus, cfg.actor_id, kind="transitions")
+        prior = ResilientPrior(prior_cfg or PriorSourceConfig(run=bus_cfg.run), bus.session) if cfg.needs_prior else None
         while not stop.is_set() and source.latest() is None:
             if not source.fetch(timeout_s=2.0):
                 log.info("actor %d: waiting for weights on weights/%s", cfg.actor_id, policy_name)
@@ -124,7 +245,11 @@ def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "
             if time.monotonic() - last[0] >= 0.5:
                 last[0] = time.monotonic()
                 bus.publish_metrics(stats)
-        sent = run_highlevel_actor(cfg, task, source, sink, stop, report)
+        try:
+            sent = run_highlevel_actor(cfg, task, source, sink, stop, report, prior)
+        finally:
+            if prior is not None:
+                prior.close()
         log.info("actor %d: stopped after %d transition batches (%d bytes)", cfg.actor_id, sent, sink.bytes_sent)
     return 0
 

@@ -126,6 +126,9 @@ def _learner_flags(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
+    from services.commands.highlevel_bus import add_sac_learner_flags
+
+    add_sac_learner_flags(p)
 
 
 def _up_flags(p) -> None:
@@ -193,6 +196,9 @@ def cmd_learner(args) -> int:
     for item in args.set:
         key, _, value = item.partition("=")
         overrides[key] = json.loads(value)
+    from services.commands.highlevel_bus import sac_learner_overrides
+
+    overrides.update(sac_learner_overrides(args))
     run_dir = Path(args.run_dir or Path("runs") / args.run)
     return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
 
