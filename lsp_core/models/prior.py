@@ -132,25 +132,28 @@ class _Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.norm2 = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, kv_buffers: tuple[torch.Tensor, torch.Tensor] | None = None, index: int = 0):
-        """Without buffers: causal attention over x [B,T,E]; returns (output, (keys, values) [B,T,E]).
+    def forward(self, x: torch.Tensor, kv_buffer: torch.Tensor | None = None, index: int = 0):
+        """Without a buffer: causal attention over x [B,T,E]; returns (output, keys and values [B,T,2E]).
 
-        With preallocated buffers (keys, values [B,L,E]) and one new token x [B,1,E] at ``index``: its key
-        and value are written in place and it attends to positions 0..index; returns (output, buffers).
+        With a preallocated buffer (keys and values side by side, [B,L,2E]) and one new token x [B,1,E]
+        at ``index``: its key and value are written in place with one copy and it attends to positions
+        0..index; returns (output, buffer). The 1/sqrt(E) scale is applied to the [B,1,index+1] scores.
         """
-        q, k, v = self.qkv(x).chunk(3, dim=-1)
-        if kv_buffers is None:
+        qkv = self.qkv(x)
+        dim = x.shape[-1]
+        q = qkv[..., :dim]
+        if kv_buffer is None:
+            k, v = qkv[..., dim:2 * dim], qkv[..., 2 * dim:]
             attn = F.scaled_dot_product_attention(q, k, v, is_causal=True)
-            kv = (k, v)
+            kv = qkv[..., dim:]
         else:
             if x.shape[1] != 1:
                 raise ValueError("cached attention takes one new token at a time")
-            keys, values = kv_buffers
-            keys[:, index] = k[:, 0]
-            values[:, index] = v[:, 0]
-            scores = torch.bmm(q * q.shape[-1] ** -0.5, keys[:, :index + 1].transpose(1, 2))  # [B,1,index+1]
-            attn = torch.bmm(torch.softmax(scores, dim=-1), values[:, :index + 1])
-            kv = kv_buffers
+            kv_buffer[:, index] = qkv[:, 0, dim:]
+            keys, values = kv_buffer[:, :index + 1, :dim], kv_buffer[:, :index + 1, dim:]
+            scores = torch.bmm(q, keys.transpose(1, 2))  # [B,1,index+1]
+            attn = torch.bmm(torch.softmax(scores * dim ** -0.5, dim=-1), values)
+            kv = kv_buffer
         x = self.norm1(x + self.proj(attn))
         return self.norm2(x + self.mlp(x)), kv
 
@@ -200,28 +203,33 @@ class TransformerPrior(SequencePrior):
         return gmm.split_raw(torch.cat(raws, dim=1), self.head_cfg)
 
     def _start(self, context: torch.Tensor):
-        context = context[:, -(self.cfg.max_len - 1):] if context.shape[1] >= self.cfg.max_len else context
+        """KV-cached sampling state: per-block key/value buffers [B,L,2E], a latent history buffer [B,L,D]
+        and the number of latents in it (preallocated once, so each step copies one token, not the past)."""
+        length = self.cfg.max_len
+        context = context[:, -(length - 1):] if context.shape[1] >= length else context
         # tokens for [start, ctx_1..ctx_c]: pad one dummy so _tokens' shift keeps every context latent
         padded = torch.cat([context, context.new_zeros(context.shape[0], 1, context.shape[2])], dim=1)
         h, kvs = self._forward_tokens(self._tokens(padded))
         buffers = []
-        for k, v in kvs:  # preallocated key/value caches, filled with the context's keys and values
-            kb = k.new_empty(k.shape[0], self.cfg.max_len, k.shape[2])
-            vb = v.new_empty(kb.shape)
-            kb[:, :k.shape[1]], vb[:, :v.shape[1]] = k, v
-            buffers.append((kb, vb))
-        return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (buffers, context)
+        for kv in kvs:
+            buffer = kv.new_empty(kv.shape[0], length, kv.shape[2])
+            buffer[:, :kv.shape[1]] = kv
+            buffers.append(buffer)
+        history = context.new_empty(context.shape[0], length, context.shape[2])
+        history[:, :context.shape[1]] = context
+        return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (buffers, history, context.shape[1])
 
     def _advance(self, z_new: torch.Tensor, state):
-        buffers, history = state
-        history = torch.cat([history, z_new[:, None]], dim=1)
-        position = history.shape[1]  # the new token sits after the start token and earlier latents
-        if position >= self.cfg.max_len:
-            return self._start(history[:, -(self.cfg.max_len // 2):])
+        buffers, history, count = state
+        position = count + 1  # the new token sits after the start token and the earlier latents
+        if position >= self.cfg.max_len:  # window full: re-anchor on the newest half (App. C.2 windows)
+            keep = self.cfg.max_len // 2
+            return self._start(torch.cat([history[:, count - keep + 1:count], z_new[:, None]], dim=1))
+        history[:, count] = z_new
         x = self.embed(z_new[:, None]) + self.positions[position]
-        for block, kv in zip(self.blocks, buffers):
-            x, _ = block(x, kv, position)
-        return gmm.split_raw(self.out(x[:, -1]), self.head_cfg), (buffers, history)
+        for block, buffer in zip(self.blocks, buffers):
+            x, _ = block(x, buffer, position)
+        return gmm.split_raw(self.out(x[:, -1]), self.head_cfg), (buffers, history, count + 1)
 
 
 def prior_from_config(kind: str, cfg_dict: dict) -> SequencePrior:
