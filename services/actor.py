@@ -16,8 +16,9 @@ from typing import Callable
 
 import numpy as np
 
+from lsp_core.lowlevel_policy import POLICY_KEYS, flatten_obs, load_policy
+
 log = logging.getLogger("lsp.actor")
-POLICY_KEYS = ("proprio", "latent", "ref_offset_xy")        # paper App. C.3: proprio + z_{t+k} + X/Y offset
 VALUE_EXTRA_KEYS = ("future_root",)                           # the value also sees future root positions
 # The CoMic tracking reward's terms as the tracking env reports them in ``info`` (lsp_core.envs.rewards).
 REWARD_KEYS = ("appendages", "body_quaternions", "center_of_mass", "joints_velocity", "termination")
@@ -79,36 +80,12 @@ class InMemorySink(TrajectorySink):
         self.unrolls.append(unroll)
 
 
-def flatten_obs(obs: dict, keys: tuple[str, ...]) -> np.ndarray:
-    """Concatenate ``obs[key]`` (each [n, ...]) in ``keys`` order to float32 [n, D]; KeyError names a missing key."""
-    parts = []
-    for key in keys:
-        if key not in obs:
-            raise KeyError(f"observation has no {key!r} (has {sorted(obs)})")
-        value = np.asarray(obs[key], dtype=np.float32)
-        parts.append(value.reshape(value.shape[0], -1))
-    return np.concatenate(parts, axis=1)
-
-
 def reward_terms(reward: np.ndarray, info: dict, keys: tuple[str, ...] = REWARD_KEYS) -> tuple[list[str], np.ndarray]:
     """(names, [n, K] float32): the env's separate reward terms ``info[key]`` (they sum to the reward;
     the value head predicts each, App. C.3) when all ``keys`` are present, else the reward alone."""
     if keys and isinstance(info, dict) and all(k in info for k in keys):
         return list(keys), np.stack([np.asarray(info[k], np.float32) for k in keys], axis=1)
     return ["reward"], np.asarray(reward, np.float32)[:, None]
-
-
-def load_policy(weights: dict, reuse=None):
-    """The policy a weights message describes, with its parameters loaded (eval mode); ``reuse`` is
-    a previous policy that is updated in place when its architecture matches."""
-    import torch
-
-    from lsp_core.models.d2rl import policy_from_arch
-
-    same = reuse is not None and reuse.arch() == dict(weights["arch"])
-    policy = reuse if same else policy_from_arch(weights["arch"])
-    policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights["params"].items()})
-    return policy.eval()
 
 
 class EpisodeStats:

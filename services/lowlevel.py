@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsp_core.lowlevel_policy import weights_from_checkpoint
 from lsp_core.runio import save_png
 from services.launcher import Supervisor, free_port, lsp_argv, make_children, supervise
 
@@ -297,15 +298,6 @@ def compare_policies(before: dict, after: dict, store, task_kwargs: dict, task: 
     out["improved"] = bool(a["episode_length"] >= 1.3 * b["episode_length"]
                            and a["reward_per_step_paired"] >= b["reward_per_step_paired"] + 0.03)
     return out
-
-
-def weights_from_checkpoint(path: Path) -> dict:
-    """The policy weights message (version, arch, params) stored in a learner checkpoint."""
-    from lsp_core.runio import load_torch
-
-    state = load_torch(path)
-    return {"version": int(state["version"]), "arch": dict(state["policy_arch"]),
-            "params": {k: v.numpy() for k, v in state["policy"].items()}}
 
 
 def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:

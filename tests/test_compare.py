@@ -49,3 +49,39 @@ def test_explore_beats_no_prior_over_three_seeds(tiny_models, tmp_path, capsys):
                      "--samples", "30000", "--out", str(tmp_path), "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["explore"]["mean_return"] > last["none"]["mean_return"], last
+
+
+def test_trainer_resumed_mid_run_keeps_replay_and_annealing(tiny_models, tmp_path):
+    """A trainer restored from a checkpoint file (weights_only) holds the same replay, sample count and
+    annealed eps / delta, and keeps training from there instead of refilling its replay."""
+    from lsp_core.highlevel import harness
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.rl.integrations import LocalPrior
+    from lsp_core.runio import load_torch, save_torch
+
+    _, vae, prior = tiny_models
+    base = harness.preset("tiny", method="explore", total_samples=3000, num_envs=4, eval_episodes=2, eval_every=3000)
+    sac = harness.SACConfig(**{**base.sac.__dict__, "warmup_samples": 200, "hidden": 16, "grad_steps": 2, "batch_size": 32})
+
+    def make_task(n):
+        return make_kinematic_task("gototargets", vae, n, area_m=4.0, max_steps=50)
+
+    for method in ("explore", "regularize"):
+        cfg = harness.HighLevelConfig(**{**base.__dict__, "method": method, "sac": sac})
+        first = harness.HighLevelTrainer(cfg, make_task, 0, LocalPrior(prior), log=lambda m: None)
+        first.run(800)
+        save_torch(tmp_path / f"{method}.pt", first.state_dict())
+        second = harness.HighLevelTrainer(cfg, make_task, 0, LocalPrior(prior), log=lambda m: None)
+        assert len(second.replay) == 0
+        second.load_state_dict(load_torch(tmp_path / f"{method}.pt"))
+        assert second.samples == first.samples == 800 and len(second.replay) == len(first.replay) > 0
+        assert np.array_equal(second.replay.data["obs"][:len(first.replay)], first.replay.data["obs"][:len(first.replay)])
+        if method == "explore":
+            assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 800 / 3000))
+            assert second.explore.counts == first.explore.counts and second.explore.counts["explore/segments"] > 0
+        else:
+            assert second.regularize.delta(second.samples) == pytest.approx(0.01 * (1 - 800 / 3000))
+        version = second.learner.version
+        second.run(1000)
+        assert second.samples == 1000 and second.learner.version > version  # updates go on at once: replay was kept
+        assert len(second.replay) > len(first.replay)

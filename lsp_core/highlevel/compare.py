@@ -18,7 +18,7 @@ from lsp_core.runio import save_png
 
 def prior_sources_for(method: str, models: dict, seed: int):
     """The prior a method uses: transformer (explore/regularize/options), LSTM or dataset prior, or none."""
-    if method in ("none", "repeat"):
+    if method in harness.NO_PRIOR_METHODS:
         return None
     key = {"explore-lstm": "lstm", "explore-dataset": "dataset"}.get(method, "prior")
     if models.get(key) is None:
@@ -62,11 +62,16 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: str | Path, title: st
 
 
 def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: dict, log=print) -> tuple[dict, dict]:
-    """Train each method on each seed; returns (summary by method, raw curves by method)."""
+    """Train each method on each seed; returns (summary by method, raw curves by method).
+
+    ``make_task(num_envs, method)`` builds the task a method runs on (``raw`` needs the physics task
+    without pi_lo; every other method the same task with it).
+    """
     curves: dict[str, list[list[dict]]] = {}
     for method in methods:
         for seed in seeds:
             cfg = make_cfg(method)
-            trainer = harness.HighLevelTrainer(cfg, make_task, seed, prior_sources_for(method, models, seed), log)
+            trainer = harness.HighLevelTrainer(cfg, lambda n, m=method: make_task(n, m), seed,
+                                               prior_sources_for(method, models, seed), log)
             curves.setdefault(method, []).append(trainer.run())
     return summarise(curves), curves

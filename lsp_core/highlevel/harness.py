@@ -8,10 +8,17 @@ replay with the step-conditioned fields of Sec. 3.3 (step index i, reward sum to
 discount gamma^(k-i)); every ``samples_per_update`` samples SAC takes ``grad_steps`` steps.
 Evaluation (App. C.4): every ``eval_every`` samples, ``eval_episodes`` instances with fixed
 per-instance seeds, deterministic policy, one episode each; the mean return is the curve point.
+
+Tasks: the kinematic character (:mod:`~lsp_core.highlevel.kinematic_tasks`) or the physics humanoid with a frozen
+pi_lo (:mod:`~lsp_core.highlevel.physics_tasks`); method ``raw`` (App. "SAC and Action Repeat": SAC on raw
+actions) needs a physics task built without pi_lo (``raw_actions``), and such a task takes no other method.
+``state_dict`` holds the learner, the replay, the counters and the random states, so a resumed run continues
+with the same replay and annealing (eps, delta follow the sample count); episodes in flight restart.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass, field
 
@@ -22,7 +29,8 @@ from lsp_core.rl import integrations as integ
 from lsp_core.rl.replay import ReplayBuffer
 from lsp_core.rl.sac import SACConfig, SACLearner
 
-METHODS = ("none", "explore", "regularize", "options", "repeat", "explore-lstm", "explore-dataset")
+METHODS = ("none", "explore", "regularize", "options", "repeat", "explore-lstm", "explore-dataset", "raw")
+NO_PRIOR_METHODS = ("none", "repeat", "raw")  # raw: SAC on the 56 actuator commands, no pi_lo (physics tasks only)
 EVAL_SEED_BASE = 1_000_000  # evaluation instance i uses seed EVAL_SEED_BASE + i, the same for every run
 
 
@@ -126,6 +134,16 @@ def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None) -> dict:
     return {"mean_return": float(returns.mean()), "std_return": float(returns.std()), "success_rate": float(successes.mean())}
 
 
+def check_task_fits_method(task, method: str) -> None:
+    """Method ``raw`` needs a raw-action physics task, and a raw-action task takes only ``raw`` (ValueError)."""
+    raw_task = bool(getattr(task, "raw_actions", False))
+    if method == "raw" and not raw_task:
+        raise ValueError(f"method 'raw' (SAC on raw actions) needs the physics low level without pi_lo "
+                         f"(--low-level physics); got a {type(task).__name__}")
+    if raw_task and method != "raw":
+        raise ValueError(f"a raw-action task (no pi_lo) takes only method 'raw', not {method!r}")
+
+
 class HighLevelTrainer:
     """Holds the learner, replay, integrations and counters; ``run(until_samples)`` trains and evaluates."""
 
@@ -134,7 +152,8 @@ class HighLevelTrainer:
         self.task = make_task(cfg.num_envs)
         self.eval_task = make_task(cfg.eval_episodes)
         n, dim = self.task.n, self.task.latent_dim
-        needs_prior = cfg.method not in ("none", "repeat")
+        check_task_fits_method(self.task, cfg.method)
+        needs_prior = cfg.method not in NO_PRIOR_METHODS
         if needs_prior and prior_source is None:
             raise ValueError(f"method {cfg.method!r} needs a prior source")
         self.prior = prior_source
@@ -193,7 +212,7 @@ class HighLevelTrainer:
         sac = self.cfg.sac
         if self.samples < sac.warmup_samples or self.samples - self.last_update < sac.samples_per_update:
             return
-        if len(self.replay) < sac.batch_size:  # after a resume the replay (not checkpointed) refills first
+        if len(self.replay) < sac.batch_size:  # a resume from a checkpoint without the replay refills it first
             return
         self.last_update = self.samples
         for _ in range(sac.grad_steps):
@@ -227,10 +246,23 @@ class HighLevelTrainer:
         self.log(f"[{self.cfg.method} seed {self.seed}] samples {self.samples}: mean return {point['mean_return']:.3f}")
 
     def state_dict(self) -> dict:
-        return {"learner": self.learner.state_dict(), "samples": self.samples, "last_update": self.last_update,
-                "next_eval": self.next_eval, "curve": self.curve}
+        """Learner, replay, counters, curve and random states (numpy states as JSON text: weights_only loads)."""
+        state = {"learner": self.learner.state_dict(), "replay": self.replay.state_dict(), "samples": self.samples,
+                 "last_update": self.last_update, "next_eval": self.next_eval, "curve": self.curve,
+                 "rng": json.dumps(self.rng.bit_generator.state), "generator": self.generator.get_state()}
+        if self.explore is not None:
+            state["explore"] = {"counts": dict(self.explore.counts), "rng": json.dumps(self.explore.rng.bit_generator.state)}
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
         self.samples, self.last_update = int(state["samples"]), int(state["last_update"])
         self.next_eval, self.curve = int(state["next_eval"]), list(state["curve"])
+        if "replay" in state:  # checkpoints before the replay was saved refill it instead
+            self.replay.load_state_dict(state["replay"])
+        if "rng" in state:
+            self.rng.bit_generator.state = json.loads(state["rng"])
+            self.generator.set_state(state["generator"])
+        if self.explore is not None and "explore" in state:
+            self.explore.counts.update(state["explore"]["counts"])
+            self.explore.rng.bit_generator.state = json.loads(state["explore"]["rng"])

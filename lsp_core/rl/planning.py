@@ -1,12 +1,16 @@
 """Model predictive control with a latent space prior (App. "Planning with latent space priors", Alg. 1).
 
-Every ``interval`` steps: take the recent latents as context (for the kinematic low level the executed
-latents are the encodings of the states they produced), sample ``candidates`` sequences of ``horizon``
+Every ``interval`` steps: take the recent latents as context, sample ``candidates`` sequences of ``horizon``
 latents from the prior with high variance (mixture logits / 9, component std x 3), decode each into a
 root X/Y path, score it by the best reward reached along it (GoToSphere: -distance to the goal) and
 follow the best plan's first ``interval`` latents. Success: the character comes within the task's
 ``reach_m`` of the goal (the task ends the episode); the paper reports 68% within 500 and 90% within
 1000 steps over 50 goals with the physics low level.
+
+Context (Alg. 1: z <- q(states)): on the kinematic low level the executed latents are the encodings of the
+states they produced, so its latent window is used as is; on the physics low level the last frames' qpos
+become App. A features (:func:`lsp_core.features.qpos_to_features_torch`) and the VAE encoder's tanh(mu)
+of them is the context. Decoded root paths start from the character's real root X/Y and heading.
 """
 from __future__ import annotations
 
@@ -16,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lsp_core.kinematic_lowlevel import rollout_root_paths
+from lsp_core import features as feats
+from lsp_core.kinematic_lowlevel import decoder_half_width, rollout_root_paths
 from lsp_core.runio import save_png
 
 
@@ -31,13 +36,17 @@ class PlanConfig:
     mixture_temperature: float = 9.0  # "scale the logits of the mixture distribution by a factor of 9" (flatter)
     context: int = 8  # recent latents conditioning the prior
     max_steps: int = 1000  # "time limit of 1000 steps (30s)"
+    latent_offset: int = 0  # step t follows plan latent t + offset (Alg. 1: z*_t, offset 0)
 
     def __post_init__(self) -> None:
         for name in ("candidates", "horizon", "interval", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PlanConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.interval > self.horizon:
-            raise ValueError(f"PlanConfig.interval {self.interval} exceeds horizon {self.horizon}")
+        if self.latent_offset < 0:
+            raise ValueError(f"PlanConfig.latent_offset must be >= 0, got {self.latent_offset}")
+        if self.interval + self.latent_offset > self.horizon:
+            raise ValueError(f"PlanConfig.interval {self.interval} + latent_offset {self.latent_offset} exceeds "
+                             f"horizon {self.horizon}")
 
 
 def best_plan(paths: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,8 +57,37 @@ def best_plan(paths: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, to
     return best, score.gather(1, best[:, None])[:, 0]
 
 
+@torch.no_grad()
+def encode_recent_states(vae, qpos: np.ndarray) -> torch.Tensor:
+    """Recent states qpos [n,T,63] -> their latents tanh(mu) [n,T,D] under the VAE encoder (Alg. 1: q(states))."""
+    features = feats.qpos_to_features_torch(torch.as_tensor(qpos, dtype=torch.float64)).float()
+    mu, _ = vae.encode(features)
+    return torch.tanh(mu)
+
+
+def planning_state(task, vae, context: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """(latent window [n,W,D] that the decoder continues, root X/Y [n,2], heading [n]) of a GoToSphere task.
+
+    Physics tasks (``recent_qpos``): W = max(context, decoder look-back) latents of the last frames, encoded
+    with the encoder's half width of extra frames before them; kinematic tasks: the character's latent window.
+    """
+    if hasattr(task, "recent_qpos"):
+        window = max(context, decoder_half_width(vae) + 2)
+        frames = min(task.history_frames, window + vae.cfg.encoder_half_width)
+        latents = encode_recent_states(vae, task.recent_qpos(frames))
+        return latents[:, -min(window, frames):], task.xy, task.yaw
+    low = task.low
+    return low.history, low.xy, low.yaw
+
+
+def character_xy(task) -> np.ndarray:
+    """Root X/Y [n,2] of a physics or kinematic task's characters."""
+    return task.xy if hasattr(task, "recent_qpos") else task.low.xy
+
+
 class MPCPlanner:
-    """Plans for every env of a kinematic GoToSphere task at once; ``plan(task) -> (latents [n,h,D], paths [n,N,h,2])``."""
+    """Plans for every env of a GoToSphere task (kinematic or physics) at once;
+    ``plan(task) -> (latents [n,h,D], paths [n,N,h,2])``."""
 
     def __init__(self, vae, prior_source, cfg: PlanConfig = PlanConfig(), seed: int = 0) -> None:
         self.vae, self.prior, self.cfg = vae, prior_source, cfg
@@ -57,14 +95,14 @@ class MPCPlanner:
 
     @torch.no_grad()
     def plan(self, task) -> tuple[np.ndarray, np.ndarray]:
-        low, cfg = task.low, self.cfg
-        n, big = low.n, cfg.candidates
-        history = low.history  # [n,W,D]
+        cfg = self.cfg
+        n, big = task.n, cfg.candidates
+        history, xy, yaw = planning_state(task, self.vae, cfg.context)  # [n,W,D], [n,2], [n]
         context = history[:, history.shape[1] - min(cfg.context, history.shape[1]):].numpy()
         rep = np.repeat(context, big, axis=0)
         z = torch.as_tensor(self.prior.sample(rep, cfg.horizon, cfg.temperature, cfg.mixture_temperature))
         paths = rollout_root_paths(self.vae, history.repeat_interleave(big, 0), z,
-                                   np.repeat(low.xy, big, 0), np.repeat(low.yaw, big, 0)).reshape(n, big, cfg.horizon, 2)
+                                   np.repeat(xy, big, 0), np.repeat(yaw, big, 0)).reshape(n, big, cfg.horizon, 2)
         best, _ = best_plan(paths, torch.as_tensor(task.goals[:, 0], dtype=torch.float32))
         chosen = z.reshape(n, big, cfg.horizon, -1)[torch.arange(n), best]
         return chosen.numpy(), paths.numpy()
@@ -77,19 +115,19 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
     n = task.n
     success_step = np.full(n, -1)
     alive = np.ones(n, bool)
-    trace = {"xy": [task.low.xy.copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
+    trace = {"xy": [character_xy(task).copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
     plan = None
     for step in range(cfg.max_steps):
         if step % cfg.interval == 0:
             plan, paths = planner.plan(task)
             if keep_paths and trace["first_paths"] is None:
                 trace["first_paths"], trace["first_choice"] = paths[:, :64], plan
-        z = plan[:, step % cfg.interval]
+        z = plan[:, step % cfg.interval + cfg.latent_offset]
         _, _, term, trunc, info = task.step(z)
         newly = term & alive
         success_step[newly] = step + 1
         alive &= ~(term | trunc)
-        trace["xy"].append(np.where(alive[:, None], task.low.xy, np.nan))
+        trace["xy"].append(np.where(alive[:, None], character_xy(task), np.nan))
         if log is not None and (step + 1) % 100 == 0:
             log(f"planning step {step + 1}: {int((success_step > 0).sum())}/{n} goals reached")
         if not alive.any():

@@ -1,5 +1,5 @@
 """Transfer learning with the prior (issue 6): ``lsp serve prior``, ``lsp prior sample``, ``lsp train highlevel``,
-``lsp compare``, ``lsp plan``, ``lsp bench prior``, and the demo step (order 50)."""
+``lsp compare``, ``lsp plan``, and the demo step (order 50); ``lsp bench prior`` is in prior_bench.py."""
 from __future__ import annotations
 
 import json
@@ -13,15 +13,17 @@ def register(cli) -> None:
     p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)")
     _add_run_flags(p)
     p.add_argument("--methods", default="none,explore", help="comma-separated: none, explore, regularize, options, repeat, "
-                   "explore-lstm, explore-dataset")
+                   "explore-lstm, explore-dataset, raw (SAC on raw actions; physics low level only)")
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
     p.add_argument("--out", default=None, help="output folder for curves.json and the PNG (default: <run>/compare)")
+    _add_budget_flags(p)
 
     p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task")
     _add_run_flags(p)
     p.add_argument("--method", default="none")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
+    _add_budget_flags(p)
 
     p = cli.top("plan", cmd_plan, help="MPC with the prior on GoToSphere (App. 'Planning with latent space priors')")
     _add_run_flags(p)
@@ -60,24 +62,24 @@ def register(cli) -> None:
     add_bus_flags(p)
 
 
-    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark (issue 6 targets)")
-    p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (default: paper-sized, untrained)")
-    p.add_argument("--candidates", type=int, default=1024)
-    p.add_argument("--horizon", type=int, default=64)
-    p.add_argument("--clients", type=int, default=16, help="concurrent explore clients")
-    p.add_argument("--seconds", type=float, default=5.0, help="duration of the concurrent explore phase")
-    p.add_argument("--json", action="store_true")
-
-
 def _add_run_flags(p) -> None:
-    p.add_argument("--task", default="gototargets", help="transfer task (kinematic: gototargets, gotosphere)")
-    p.add_argument("--low-level", default="kinematic", choices=["kinematic"],
-                   help="kinematic: the VAE-decoded character (no trained physics pi_lo is wired in yet)")
+    p.add_argument("--task", default="gototargets", help="transfer task (kinematic: gototargets, gotosphere; physics: "
+                   "also gaps, butterflies, stairs)")
+    p.add_argument("--low-level", default="kinematic", choices=["kinematic", "physics"],
+                   help="kinematic: the VAE-decoded character; physics: MuJoCo humanoid with a frozen pi_lo (--lowlevel-run)")
+    p.add_argument("--lowlevel-run", default=None, help="low-level run directory or learner_*.pt checkpoint (V-MPO pi_lo; "
+                   "--low-level physics)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
     p.add_argument("--samples", type=int, default=None, help="override the preset's total environment samples")
-    p.add_argument("--run", required=True, help="run directory with vae.pt and prior.pt (lsp train vae / prior)")
+    p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (lsp train vae / prior); needed "
+                   "by the kinematic low level, prior methods and planning")
     add_data_flag(p, help="clip store (for the dataset prior baseline; default: $LSP_DATA)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+
+
+def _add_budget_flags(p) -> None:
+    p.add_argument("--eval-episodes", type=int, default=None, help="override the preset's evaluation instances (paper 50)")
+    p.add_argument("--episode-steps", type=int, default=None, help="override the preset's episode time limit (paper 1000)")
 
 
 def _load(args) -> dict:
@@ -87,8 +89,16 @@ def _load(args) -> dict:
     from lsp_core.models.prior import load_prior
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
-    vae, prior = load_models(args.run)
-    models = {"vae": vae, "prior": prior, "lstm": None, "dataset": None}
+    models = {"vae": None, "prior": None, "lstm": None, "dataset": None, "lowlevel": _load_lowlevel(args)}
+    if args.run is None:
+        if args.low_level == "kinematic":
+            raise SystemExit("--run (VAE and prior run directory) is required with --low-level kinematic")
+        return models
+    vae, models["prior"] = load_models(args.run)
+    models["vae"] = vae
+    if models["lowlevel"] is not None and models["lowlevel"][1] != vae.latent_dim:
+        raise SystemExit(f"pi_lo in {args.lowlevel_run} takes {models['lowlevel'][1]}-d latents, the VAE in {args.run} "
+                         f"has {vae.latent_dim}")
     if (Path(args.run) / "lstm_prior.pt").exists():
         models["lstm"] = load_prior(args.run, "lstm_prior", expect_latent_dim=vae.latent_dim)
     if getattr(args, "data", None) or getattr(args, "store", None):
@@ -101,19 +111,41 @@ def _load(args) -> dict:
     return models
 
 
+def _load_lowlevel(args):
+    """(frozen pi_lo, its latent size) for --low-level physics, else None."""
+    if getattr(args, "low_level", "kinematic") != "physics":
+        return None
+    if not args.lowlevel_run:
+        raise SystemExit("--low-level physics needs --lowlevel-run (a `lsp train lowlevel` / `lsp up --algo vmpo` run)")
+    from lsp_core.envs import PROPRIO_SIZE
+    from lsp_core.lowlevel_policy import load_frozen_lowlevel
+
+    policy, version = load_frozen_lowlevel(args.lowlevel_run)
+    print(f"physics low level: pi_lo version {version} from {args.lowlevel_run}")
+    return policy, policy.trunk.in_dim - PROPRIO_SIZE - 2
+
+
 def _makers(args, models):
+    """(make_cfg(method), make_task(num_envs, method)) for the chosen task and low level."""
     from lsp_core.highlevel import harness
     from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.highlevel.physics_tasks import make_physics_task
 
     overrides = {"total_samples": args.samples} if args.samples else {}
+    if getattr(args, "eval_episodes", None):
+        overrides["eval_episodes"] = args.eval_episodes
 
     def make_cfg(method):
         return harness.preset(args.preset, method=method, **overrides)
 
     base = make_cfg("none")
     task_over = {k: v for k, v in base.task_overrides.items() if _task_has(args.task, k)}
+    if getattr(args, "episode_steps", None):
+        task_over["max_steps"] = args.episode_steps
 
-    def make_task(n):
+    def make_task(n, method="none"):
+        if getattr(args, "low_level", "kinematic") == "physics":
+            return make_physics_task(args.task, n, None if method == "raw" else models["lowlevel"][0], **task_over)
         return make_kinematic_task(args.task, models["vae"], n, **task_over)
 
     return make_cfg, make_task
@@ -124,7 +156,8 @@ def _task_has(task: str, field: str) -> bool:
 
     from lsp_core.envs import config
 
-    return field in {f.name for f in dataclasses.fields(config.CONFIGS[task])}
+    cls = config.CONFIGS.get(task)  # an unknown task is named by the task factory
+    return cls is not None and field in {f.name for f in dataclasses.fields(cls)}
 
 
 def cmd_compare(args) -> int:
@@ -135,7 +168,7 @@ def cmd_compare(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     make_cfg, make_task = _makers(args, models)
     summary, curves = compare(methods, list(range(args.seeds)), make_cfg, make_task, models)
-    out = Path(args.out or Path(args.run) / "compare")
+    out = Path(args.out or Path(args.run or args.lowlevel_run) / "compare")
     png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
     write_json(out / "curves.json", {"summary": summary, "curves": curves})
     summary_out = {**summary, "_plot": str(png)}
@@ -159,8 +192,8 @@ def cmd_train_highlevel(args) -> int:
     write_json(out / "config.json", {"highlevel": config_to_dict(cfg), "task": args.task, "seed": args.seed,
                                      "low_level": args.low_level, "models_run": str(args.run)})
     writer = MetricsWriter(out / "metrics.jsonl")
-    trainer = harness.HighLevelTrainer(cfg, make_task, args.seed, prior_sources_for(args.method, models, args.seed),
-                                       log=lambda m: (print(m, flush=True)))
+    trainer = harness.HighLevelTrainer(cfg, lambda n: make_task(n, args.method), args.seed,
+                                       prior_sources_for(args.method, models, args.seed), log=lambda m: (print(m, flush=True)))
     ckpt = out / "highlevel.pt"
     if ckpt.exists():
         trainer.load_state_dict(load_torch(ckpt))
@@ -225,8 +258,9 @@ PLAN_PRESETS = {"paper": {"goals": 50, "candidates": 1024, "horizon": 64},
 
 
 def run_plan(args, models, out: Path, log=print) -> dict:
-    """MPC on kinematic GoToSphere over fixed goals; writes plan.json and a rollout PNG."""
+    """MPC on (kinematic or physics) GoToSphere over fixed goals; writes plan.json and a rollout PNG."""
     from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.highlevel.physics_tasks import make_physics_task
     from lsp_core.rl.integrations import LocalPrior
     from lsp_core.rl.planning import MPCPlanner, PlanConfig, plot_planning, run_planning
     from lsp_core.runio import write_json
@@ -234,124 +268,21 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     if args.task != "gotosphere":
         raise SystemExit(f"lsp plan: task {args.task!r} is not supported; planning is defined on gotosphere")
     sizes = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in PLAN_PRESETS[args.preset].items()}
+    if models["vae"] is None:
+        raise SystemExit("lsp plan needs --run (the VAE and prior)")
     cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps)
-    task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
+    low_level = getattr(args, "low_level", "kinematic")
+    if low_level == "physics":
+        task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
+    else:
+        task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
     planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], 0), cfg)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
-    result.update({"low_level": "kinematic", "seconds": round(time.time() - start, 1), **sizes})
+    result.update({"low_level": low_level, "seconds": round(time.time() - start, 1), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
     return result
-
-
-def _bench_models(args, tmp: Path):
-    """The run's models, or paper-sized untrained ones saved to ``tmp`` (timing does not need training)."""
-    from lsp_core.highlevel.pretrained import load_models
-    from lsp_core.models.prior import TransformerPrior, prior_checkpoint
-    from lsp_core.models.vae import VAE, vae_checkpoint
-    from lsp_core.runio import save_torch
-
-    if args.run:
-        return Path(args.run), *load_models(args.run)
-    save_torch(tmp / "vae.pt", vae_checkpoint(VAE()))
-    save_torch(tmp / "prior.pt", prior_checkpoint(TransformerPrior(), "transformer"))
-    return tmp, *load_models(tmp)
-
-
-def _wait_for_service(client, ctx, timeout_s: float = 120.0) -> None:
-    from lsp_core.rl.integrations import PriorUnavailable
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            client.explore(ctx, 1, 4)
-            return
-        except PriorUnavailable:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.3)
-
-
-def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
-    """Router + `lsp serve prior` subprocesses; ``clients`` threads with one session each send explore queries."""
-    import socket
-    import subprocess
-    import sys
-    import threading
-    import uuid
-
-    import numpy as np
-
-    from lsp_core.highlevel.bench import latency_stats
-    from lsp_core.prior_client import PriorClient
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    endpoint, name = f"tcp/127.0.0.1:{port}", f"bench{uuid.uuid4().hex[:6]}"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    procs = [subprocess.Popen([sys.executable, "-m", "services.cli", *argv], **quiet)
-             for argv in (["router", "--listen", endpoint],
-                          ["serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name])]
-    sessions = []
-    try:
-        sessions = [PriorClient(connect=endpoint, run=name, timeout_s=5.0) for _ in range(clients)]
-        ctx = np.zeros((1, 1, 32), np.float32)
-        _wait_for_service(sessions[0], ctx)
-        solo = []
-        for _ in range(50):
-            start = time.perf_counter()
-            sessions[0].explore(ctx, 1, 4)
-            solo.append(time.perf_counter() - start)
-        latencies: list[float] = []
-        stop_at = time.monotonic() + seconds
-
-        def work(client):
-            while time.monotonic() < stop_at:
-                start = time.perf_counter()
-                client.explore(ctx, 1, 4)
-                latencies.append(time.perf_counter() - start)
-
-        threads = [threading.Thread(target=work, args=(c,)) for c in sessions]
-        begin = time.perf_counter()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        elapsed = time.perf_counter() - begin
-        return {"solo": latency_stats(solo), "concurrent": {**latency_stats(latencies), "clients": clients,
-                                                            "queries_per_s": len(latencies) / elapsed}}
-    finally:
-        for client in sessions:
-            client.close()
-        for proc in reversed(procs):
-            proc.terminate()
-            proc.wait(15)
-
-
-def cmd_bench_prior(args) -> int:
-    import tempfile
-
-    import torch
-
-    from lsp_core.highlevel.bench import matmul_flops_per_s, plan_query
-
-    with tempfile.TemporaryDirectory() as tmp:
-        run_dir, vae, prior = _bench_models(args, Path(tmp))
-        peak = matmul_flops_per_s()
-        plan = plan_query(vae, prior, args.candidates, args.horizon)
-        explore = _explore_clients(run_dir, args.clients, args.seconds)
-    result = {"device": "cpu", "torch_threads": torch.get_num_threads(), "matmul_gflop_per_s": peak / 1e9,
-              "plan": {"candidates": args.candidates, "horizon": args.horizon, "gflop": plan["flops"] / 1e9,
-                       "seconds": plan["seconds"], "gflop_per_s": plan["flops_per_s"] / 1e9,
-                       "ratio_to_matmul": plan["flops_per_s"] / peak, "mflop_per_latent": plan["mflop_per_latent"],
-                       "sample_seconds": plan["sample_seconds"]},
-              "explore": explore, "models": "run " + str(args.run) if args.run else "paper-sized, untrained"}
-    print(json.dumps(result, indent=1))
-    if args.json:
-        print_json(result)
-    return 0
 
 
 def cmd_plan(args) -> int:
