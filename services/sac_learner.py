@@ -202,7 +202,6 @@ class SACAlgorithm:
 
     def step(self, batch) -> dict:
         metrics = self.learner.step(batch)
-        metrics["learner/samples"] = self.feeder.samples
         if self.feeder.regularize is not None:
             metrics["regularize/delta"] = self.feeder.regularize.delta(self.feeder.samples)
         return metrics
