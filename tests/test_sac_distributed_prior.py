@@ -171,6 +171,25 @@ def test_options_learner_killed_resumes_samples_replay_and_schedule(tiny_models,
         c.close()
 
 
+def test_regularize_learner_queries_the_prior_service_and_trains_on_without_it(tiny_models, tmp_path):
+    c = _Cluster(tmp_path, tiny_models[0], "sacregularize")
+    try:
+        c.start_prior()
+        c.start_learner("regularize", "--prior-timeout-s", "0.5")       # prior: the bus endpoint, same run
+        c.start_actor(1, "regularize", "--context", "2")
+        procs = list(c.procs.values())
+        _wait(lambda: np.isfinite(c.get("learner/0", "loss/regularize_nll", np.nan))
+              and c.get("learner/0", "policy_version") >= 8, 45, procs, "regularized updates")
+        learner = dict(c.watch.latest["learner/0"])
+        assert 0 < learner["regularize/delta"] <= 0.01 and learner.get("learner/dropped_context", 0) == 0, learner
+        c.kill("prior")
+        version = c.get("learner/0", "policy_version")
+        _wait(lambda: c.get("learner/0", "learner/regularize_prior_failures") >= 3
+              and c.get("learner/0", "policy_version") >= version + 8, 30, [c.procs["learner"]], "updates without prior")
+    finally:
+        c.close()
+
+
 def _message(n: int, obs_dim: int, act_dim: int, seed: int, context: int | None = 1) -> dict:
     rng = np.random.default_rng(seed)
     msg = dict(kind="transitions", actor_id=1, policy_version=0, seq=seed,
