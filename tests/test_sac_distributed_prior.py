@@ -190,6 +190,39 @@ def test_regularize_learner_queries_the_prior_service_and_trains_on_without_it(t
         c.close()
 
 
+def test_repeat_actor_rows_are_step_conditioned_against_a_hand_rollout(tiny_models):
+    """Sec. 3.3 by hand: an option of k = 2 executes its latent twice; row i holds the reward discounted to
+    the option's end, discount gamma^(k-i) and the observation after the option."""
+    import torch
+
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from services.highlevel_actor import HighLevelActorConfig, HighLevelStepper
+
+    vae, gamma = tiny_models[1], 0.5
+    cfg = HighLevelActorConfig(envs=2, batch_steps=4, method="repeat", seed=3)
+    stepper = HighLevelStepper(cfg, make_kinematic_task("gototargets", vae, 2), None, option_length=2, gamma=gamma)
+    fields, steps = stepper.collect(None, torch.Generator(), samples=0)
+    msg = wire.decode(wire.encode("transitions", **fields, actor_id=1, policy_version=0, seq=0), expect="transitions")
+    assert steps == 8 and len(msg["obs"]) == 8
+    ref = make_kinematic_task("gototargets", vae, 2)
+    obs = ref.reset([cfg.seed * 100_003 + i for i in range(2)])
+    rows = iter(range(8))
+    for _ in range(2):                                                    # two options of two steps each
+        order = [next(rows) for _ in range(4)]                            # per env: row i=1, then row i=0
+        z = np.stack([msg["actions"][order[1 + 2 * e]] for e in range(2)])
+        start = obs
+        obs, r_a, *_ = ref.step(z)
+        obs, r_b, *_ = ref.step(z)
+        for e in range(2):
+            last, first = order[2 * e], order[2 * e + 1]
+            assert (msg["step_index"][last], msg["step_index"][first]) == (1, 0)
+            np.testing.assert_allclose(msg["rewards"][[last, first]], [r_b[e], r_a[e] + gamma * r_b[e]], rtol=1e-5)
+            np.testing.assert_allclose(msg["discount"][[last, first]], [gamma, gamma ** 2])
+            np.testing.assert_allclose(msg["next_obs"][[last, first]], [obs[e], obs[e]], rtol=1e-5)
+            np.testing.assert_allclose(msg["obs"][first], start[e], rtol=1e-5)
+            np.testing.assert_array_equal(msg["actions"][last], msg["actions"][first])
+
+
 def _message(n: int, obs_dim: int, act_dim: int, seed: int, context: int | None = 1) -> dict:
     rng = np.random.default_rng(seed)
     msg = dict(kind="transitions", actor_id=1, policy_version=0, seq=seed,
