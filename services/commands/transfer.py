@@ -32,6 +32,7 @@ def register(cli) -> None:
     p.add_argument("--candidates", type=int, default=None, help="candidate sequences per re-plan (paper 1024; tiny 128)")
     p.add_argument("--horizon", type=int, default=None, help="latents per candidate (paper 64; tiny 32)")
     p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
+    p.add_argument("--latent-offset", type=int, default=0, help="step t follows plan latent t + offset (Alg. 1: 0)")
     p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
 
 
@@ -270,7 +271,8 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     sizes = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in PLAN_PRESETS[args.preset].items()}
     if models["vae"] is None:
         raise SystemExit("lsp plan needs --run (the VAE and prior)")
-    cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps)
+    cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps,
+                     latent_offset=getattr(args, "latent_offset", 0))
     low_level = getattr(args, "low_level", "kinematic")
     if low_level == "physics":
         task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
@@ -279,7 +281,8 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], 0), cfg)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
-    result.update({"low_level": low_level, "seconds": round(time.time() - start, 1), **sizes})
+    result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
+                   **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
     return result
