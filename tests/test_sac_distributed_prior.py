@@ -200,11 +200,11 @@ def test_repeat_actor_rows_are_step_conditioned_against_a_hand_rollout(tiny_mode
 
     vae, gamma = tiny_models[1], 0.5
     cfg = HighLevelActorConfig(envs=2, batch_steps=4, method="repeat", seed=3)
-    stepper = HighLevelStepper(cfg, make_kinematic_task("gototargets", vae, 2), None, option_length=2, gamma=gamma)
+    stepper = HighLevelStepper(cfg, make_kinematic_task("gotosphere", vae, 2), None, option_length=2, gamma=gamma)
     fields, steps = stepper.collect(None, torch.Generator(), samples=0)
     msg = wire.decode(wire.encode("transitions", **fields, actor_id=1, policy_version=0, seq=0), expect="transitions")
-    assert steps == 8 and len(msg["obs"]) == 8
-    ref = make_kinematic_task("gototargets", vae, 2)
+    assert steps == 8 and len(msg["obs"]) == 8 and (msg["rewards"] != 0).all()    # dense: -distance
+    ref = make_kinematic_task("gotosphere", vae, 2)
     obs = ref.reset([cfg.seed * 100_003 + i for i in range(2)])
     rows = iter(range(8))
     for _ in range(2):                                                    # two options of two steps each
