@@ -107,7 +107,8 @@ class HighLevelStepper:
         opts = integ.OptionsConfig(option_length, "prior" if cfg.method == "options" else "repeat")
         self.ctrl = integ.OptionController(opts, n, dim, self.continuation)
         explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
-        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, cfg.seed) if cfg.method == "explore" else None
+        explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
+        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if cfg.method == "explore" else None
         self.pending = _Pending(n)
         self.history = np.zeros((n, cfg.context, dim), np.float32)
         self.obs = task.reset([cfg.seed * 100_003 + i for i in range(n)])

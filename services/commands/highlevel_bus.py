@@ -18,6 +18,11 @@ learner sends weights back on ``weights/highlevel``.
 - ``--eps-start E``, ``--eps-anneal-samples N``, ``--poisson-lambda L``: Explore (Sec. 3.1); defaults
   from ``--preset`` (paper: 0.1 annealed over 10M samples, lambda 5). eps follows the learner's
   global sample count.
+
+``lsp learner --algo sac`` adds ``--method`` (the same choices), ``--prior-checkpoint RUN_DIR`` or
+``--prior-connect ENDPOINT`` (regularize's prior; default the bus endpoint, same run),
+``--prior-timeout-s`` and ``--checkpoint-replay/--no-checkpoint-replay``; ``--set context=C``,
+``--set delta_start=D``, ``--set delta_anneal_samples=N`` tune Regularize (Sec. 3.2).
 """
 from __future__ import annotations
 
