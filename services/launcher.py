@@ -2,8 +2,10 @@
 
 :class:`Supervisor` starts child processes in their own sessions (so Ctrl-C reaches only the
 parent), restarts a child that dies with exponential backoff, and stops everything with SIGTERM
-then SIGKILL. :class:`StatusMonitor` reads ``alive/**`` liveliness and ``metrics/**`` on the bus
-and aggregates per-actor and total env steps/s, learner updates/s, version lag and losses.
+then SIGKILL (actors first, then the prior service, the learner, the router). :class:`StatusMonitor`
+reads ``alive/**`` liveliness and ``metrics/**`` on the bus and aggregates per-actor and total env
+steps/s, learner updates/s, version lag, losses, the mean return of recent episodes and the prior
+service's queries/s. ``lsp up --algo sac`` builds its children in :mod:`services.highlevel_launch`.
 """
 from __future__ import annotations
 
@@ -91,7 +93,7 @@ class Supervisor:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every child (actors first, router last), wait, then SIGKILL what is left."""
-        order = sorted(self.children.values(), key=lambda c: (c.name.startswith("router"), c.name.startswith("learner")))
+        order = sorted(self.children.values(), key=_stop_rank)
         for child in order:
             if child.proc is not None and child.proc.poll() is None:
                 _signal_group(child.proc, signal.SIGTERM)
@@ -105,6 +107,13 @@ class Supervisor:
                 log.warning("%s did not stop in %.0fs; killing it", child.name, timeout_s)
                 _signal_group(child.proc, signal.SIGKILL)
                 child.proc.wait(5)
+
+
+STOP_ORDER = ("prior", "learner", "router")    # after the actors (any other name), in this order
+
+
+def _stop_rank(child: ChildSpec) -> int:
+    return next((i + 1 for i, prefix in enumerate(STOP_ORDER) if child.name.startswith(prefix)), 0)
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -134,9 +143,13 @@ class StatusMonitor:
         except wire.WireError as exc:
             log.debug("ignored bad metrics on %s: %s", sample.key_expr, exc)
             return
+        key, now, values = (msg["role"], msg["id"]), time.monotonic(), dict(msg["values"])
         with self._lock:
-            self.metrics[(msg["role"], msg["id"])] = msg["values"]
-            self.seen_at[(msg["role"], msg["id"])] = time.monotonic()
+            if msg["role"] == "prior" and key in self.metrics and now > self.seen_at[key]:
+                done = values.get("prior/queries", 0) - self.metrics[key].get("prior/queries", 0)
+                values["prior/queries_per_s"] = max(0.0, done) / (now - self.seen_at[key])
+            self.metrics[key] = values
+            self.seen_at[key] = now
 
     def snapshot(self) -> dict:
         """The ``lsp status --json`` object."""
@@ -155,13 +168,18 @@ class StatusMonitor:
         versions = [s["policy_version"] for s in actors if "policy_version" in s]
         version = learner.get("policy_version")
         lags = [max(0, version - v) for v in versions] if version is not None else []   # metrics are ~1 s apart
+        prior = next((s for s in services if s["role"] == "prior"), None)
         return {"services": services, "num_actors_alive": len(actors),
                 "env_steps_per_s": float(sum(s.get("env_steps_per_s", 0.0) for s in actors)),
                 "learner_updates": learner.get("learner/updates", 0),
                 "learner_updates_per_s": learner.get("updates_per_s", 0.0),
                 "policy_version": version,
                 "version_lag": {"min": min(lags), "max": max(lags), "avg": sum(lags) / len(lags)} if lags else None,
-                "losses": {k: v for k, v in learner.items() if k.startswith("loss/")}}
+                "losses": {k: v for k, v in learner.items() if k.startswith("loss/")},
+                "episode_return": learner.get("rollout/episode_return"),
+                "prior": None if prior is None else {"alive": prior["alive"], "queries": prior.get("prior/queries", 0),
+                                                     "errors": prior.get("prior/errors", 0),
+                                                     "queries_per_s": prior.get("prior/queries_per_s", 0.0)}}
 
 
 def status_line(snap: dict) -> str:
@@ -171,7 +189,10 @@ def status_line(snap: dict) -> str:
     return (f"[{time.strftime('%H:%M:%S')}] alive {alive} (actors {snap['num_actors_alive']}) "
             f"env_steps/s {snap['env_steps_per_s']:.0f} updates {snap['learner_updates']} "
             f"({snap['learner_updates_per_s']:.2f}/s) version {snap['policy_version']} lag {lag_text} "
-            f"loss/policy {snap['losses'].get('loss/policy', float('nan')):.3f}")
+            f"loss/policy {snap['losses'].get('loss/policy', float('nan')):.3f}"
+            + (f" return {snap['episode_return']:.2f}" if snap.get("episode_return") is not None else "")
+            + (f" prior {'up' if snap['prior']['alive'] else 'DOWN'} {snap['prior']['queries_per_s']:.0f} q/s"
+               if snap.get("prior") else ""))
 
 
 def env_argv(args) -> list[str]:
@@ -227,14 +248,30 @@ def supervise(sup: Supervisor, bus_cfg, seconds: float | None, stop: threading.E
     return snap
 
 
+def _up_children(args, run_dir: Path) -> list[ChildSpec]:
+    if args.algo == "sac":
+        from services import highlevel_launch
+
+        return highlevel_launch.up_children(args, run_dir)
+    args.task = args.task or "tracking"
+    learner_args = ["--algo", args.algo, "--preset", args.preset, *args.learner_arg]
+    return make_children(args.run, args.listen, run_dir, args.actors, args.envs_per_actor, env_argv(args),
+                         learner_args, router=not args.no_router)
+
+
 def run_up(args) -> int:
-    """``lsp up``: everything on this machine until Ctrl-C (or ``--seconds``); children stopped cleanly."""
+    """``lsp up``: everything on this machine until Ctrl-C (or ``--seconds``); children stopped cleanly.
+
+    ``--algo vmpo``: router, V-MPO learner, low-level actors. ``--algo sac``: router, the prior service
+    (when the method needs it or ``--prior-run`` is given), the SAC learner and high-level actors
+    (:mod:`services.highlevel_launch`)."""
     from services.bus import BusConfig
 
     run_dir = Path(args.run_dir or Path("runs") / args.run)
-    learner_args = ["--algo", args.algo, "--preset", args.preset, *args.learner_arg]
-    children = make_children(args.run, args.listen, run_dir, args.actors, args.envs_per_actor, env_argv(args),
-                             learner_args, router=not args.no_router)
+    try:
+        children = _up_children(args, run_dir)
+    except ValueError as exc:
+        raise SystemExit(f"lsp up: {exc}") from None
     sup = Supervisor(children)
     sup.start()
     try:
@@ -246,13 +283,23 @@ def run_up(args) -> int:
 
 
 def run_actor_pool(args) -> int:
-    """``lsp actors --count N``: N local actor processes, restarted when they die."""
+    """``lsp actors --count N``: N local actor processes (``--kind highlevel``: high-level ones), restarted when they die."""
     from services.bus import bus_config_from_args
 
     bus_cfg = bus_config_from_args(args)
-    extra = ["--seed", str(args.seed), "--unroll-len", str(args.unroll_len), "--policy", args.policy]
-    children = make_children(bus_cfg.run, bus_cfg.connect[0], Path("runs") / bus_cfg.run, args.count, args.envs_per_actor,
-                             env_argv(args) + extra, None, router=False, first_actor=args.start_id)
+    run_dir = Path("runs") / bus_cfg.run
+    if getattr(args, "kind", "lowlevel") == "highlevel":
+        from services import highlevel_launch
+
+        try:
+            children = highlevel_launch.pool_children(args, bus_cfg, run_dir)
+        except ValueError as exc:
+            raise SystemExit(f"lsp actors --kind highlevel: {exc}") from None
+    else:
+        args.task, args.policy = args.task or "tracking", args.policy or "lowlevel"
+        extra = ["--seed", str(args.seed or 0), "--unroll-len", str(args.unroll_len), "--policy", args.policy]
+        children = make_children(bus_cfg.run, bus_cfg.connect[0], run_dir, args.count, args.envs_per_actor,
+                                 env_argv(args) + extra, None, router=False, first_actor=args.start_id)
     sup = Supervisor(children)
     sup.start()
     try:

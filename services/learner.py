@@ -213,6 +213,7 @@ class LearnerCore:
         self.counts = collections.Counter()
         self.last_metrics: dict = {}
         self.episode_lengths: collections.deque = collections.deque(maxlen=200)
+        self.episode_returns: collections.deque = collections.deque(maxlen=200)
         self.step_rewards: collections.deque = collections.deque(maxlen=200)
         self.resumed_from: Path | None = None
 
@@ -231,6 +232,7 @@ class LearnerCore:
             self.counts["env_steps"] += len(msg["actions"]) if transitions else int(np.prod(msg["actions"].shape[:2]))
             self.step_rewards.append(float(msg["rewards"].mean() if transitions else msg["rewards"].sum(-1).mean()))
             self.episode_lengths.extend(msg["episode_lengths"])
+            self.episode_returns.extend(msg["episode_returns"])
             if self.cfg.train:
                 self.feeder.add(msg)
 
@@ -258,6 +260,8 @@ class LearnerCore:
             out["rollout/reward_per_step"] = float(np.mean(self.step_rewards))
         if self.episode_lengths:
             out["rollout/episode_length"] = float(np.mean(self.episode_lengths))
+        if self.episode_returns:
+            out["rollout/episode_return"] = float(np.mean(self.episode_returns))
         out.update({k: v for k, v in self.last_metrics.items() if isinstance(v, (int, float))})
         return out
 

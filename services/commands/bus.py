@@ -58,6 +58,10 @@ def register(cli) -> None:
     _actor_flags(p)
     p.add_argument("--count", type=int, required=True)
     p.add_argument("--start-id", type=int, default=0)
+    p.add_argument("--kind", default="lowlevel", choices=["lowlevel", "highlevel"],
+                   help="lowlevel: `lsp actor` (V-MPO); highlevel: `lsp highlevel actor` for `lsp up --algo sac`")
+    _highlevel_flags(p)
+    p.set_defaults(task=None, policy=None, seed=None)   # per kind: tracking/lowlevel/0 or gototargets/highlevel/actor id
 
     p = cli.top("learner", cmd_learner, help="learner service: V-MPO on unrolls from traj/*, weights on weights/<policy>")
     _learner_flags(p)
@@ -119,6 +123,7 @@ def _learner_flags(p) -> None:
     p.add_argument("--publish-every", type=int, default=None)
     p.add_argument("--max-version-lag", type=int, default=None)
     p.add_argument("--checkpoint-every-s", type=float, default=None)
+    p.add_argument("--keep-checkpoints", type=int, default=None, help="newest N kept (version 0 always; default 3)")
     p.add_argument("--max-updates", type=int, default=None)
     p.add_argument("--no-train", dest="train", action="store_false", default=None,
                    help="ingest and validate only (bench pool)")
@@ -131,18 +136,32 @@ def _learner_flags(p) -> None:
     add_sac_learner_flags(p)
 
 
+def _highlevel_flags(p) -> None:
+    g = p.add_argument_group("high level (--algo sac / --kind highlevel)")
+    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
+    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--preset", default="paper", choices=["paper", "tiny"], help="SAC and task preset (App. C.4; tiny: CI)")
+
+
 def _up_flags(p) -> None:
     p.add_argument("--run", default="default")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="router endpoint")
     p.add_argument("--no-router", action="store_true", help="connect to an existing router at --listen")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--envs-per-actor", type=int, default=16)
-    p.add_argument("--algo", default="vmpo")
+    p.add_argument("--algo", default="vmpo",
+                   help="vmpo: low-level actors; sac: high-level actors on a transfer task (needs --vae-run)")
     p.add_argument("--preset", default="paper")
     p.add_argument("--run-dir", default=None)
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--learner-arg", action="append", default=[], help="extra flag for the learner (repeatable)")
     _env_flags(p)
+    p.set_defaults(task=None)              # tracking for vmpo, gototargets for sac
+    g = p.add_argument_group("high level (--algo sac)")
+    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
+    g.add_argument("--prior-run", default=None, help="run dir with prior.pt to serve (default: --vae-run, when the "
+                   "method queries the prior); given, `lsp serve prior` always starts")
+    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
 
 
 def cmd_router(args) -> int:
