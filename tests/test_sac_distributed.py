@@ -181,7 +181,7 @@ def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):
                     and all(watch.get(f"actor/{i}", "policy_version") >= 4 for i in (1, 2))
                     and watch.get("learner/0", "learner/dropped_bad") >= 3)
 
-        deadline, injected = time.monotonic() + 30, False
+        deadline, injected = time.monotonic() + 60, False      # returns as soon as done(); slack for a loaded CI box
         while time.monotonic() < deadline and not done():
             assert all(p.poll() is None for p in procs), [(p.args[1:3], p.returncode) for p in procs]
             if not injected and "learner/0" in watch.latest:
