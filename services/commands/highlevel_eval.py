@@ -1,10 +1,11 @@
-"""``lsp eval highlevel``: evaluate every checkpoint of a distributed high-level SAC run (App. C.4 protocol).
+"""``lsp eval highlevel``: evaluate every checkpoint of distributed high-level SAC runs (App. C.4 protocol).
 
 The learner of ``lsp up --algo sac`` writes ``checkpoints/learner_<version>.pt`` (version 0 is the untrained
 policy and is always kept) and ``metrics.jsonl``. Each checkpoint's policy is rebuilt from its state and run
 deterministically on ``episodes`` task instances with the fixed seeds ``EVAL_SEED_BASE + i``
-(:func:`lsp_core.highlevel.harness.evaluate`), one episode each; the learner's metrics map a version to
-the environment samples it had received. The last line is one JSON object; ``--out`` draws the curve.
+(:func:`lsp_core.highlevel.harness.evaluate`), one episode each; the checkpoint's sample count (or the
+learner's metrics) places it on the curve. The last line is one JSON object (``{"runs": [...]}`` for several
+``--run-dir``); ``--out`` draws the curves, one panel per task.
 """
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ from services.common import print_json
 def register(cli) -> None:
     p = cli.command("eval", "highlevel", cmd_eval_highlevel, help="evaluate each checkpoint of a high-level SAC run on "
                     "fixed seeds; learning-curve PNG")
-    p.add_argument("--run-dir", required=True, help="run dir of `lsp up --algo sac` (checkpoints/, metrics.jsonl)")
+    p.add_argument("--run-dir", action="append", required=True,
+                   help="run dir of `lsp up --algo sac` (checkpoints/, metrics.jsonl); repeat to draw several runs")
     p.add_argument("--vae-run", default=None, help="frozen low level (default: from highlevel_launch.json)")
     p.add_argument("--task", default=None, help="transfer task (default: from highlevel_launch.json, else gototargets)")
     p.add_argument("--preset", default=None, choices=["paper", "tiny"], help="task settings (default: the launch's)")
@@ -119,8 +121,8 @@ def _prior_source(settings: dict):
     return LocalPrior(prior.eval(), seed=0)
 
 
-def plot_curve(rows: list[dict], path, title: str, episodes: int) -> Path:
-    """Mean return of each checkpoint with +- one standard error over the evaluation instances."""
+def plot_curves(runs: list[dict], path, title: str | None) -> Path:
+    """One panel per task; per run the mean return of each checkpoint, +- one standard error over instances."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -129,38 +131,47 @@ def plot_curve(rows: list[dict], path, title: str, episodes: int) -> Path:
 
     from lsp_core.runio import save_png
 
-    use_samples = all(r["samples"] is not None for r in rows)
-    x = np.array([r["samples"] if use_samples else r["version"] for r in rows], float)
-    mean = np.array([r["mean_return"] for r in rows])
-    err = np.array([r["std_return"] for r in rows]) / np.sqrt(episodes)
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot(x, mean, marker="o", label=f"deterministic policy, {episodes} fixed seeds")
-    ax.fill_between(x, mean - err, mean + err, alpha=0.25, label="+- 1 s.e. over instances")
-    ax.axhline(rows[0]["mean_return"], color="grey", linestyle="--", linewidth=1, label="version 0 (untrained)")
-    ax.set_xlabel("environment samples received by the learner" if use_samples else "learner updates (version)")
-    ax.set_ylabel("mean episode return")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
+    tasks = sorted({r["task"] for r in runs})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for run in (r for r in runs if r["task"] == task):
+            rows = run["checkpoints"]
+            use_samples = all(r["samples"] is not None for r in rows)
+            x = np.array([r["samples"] if use_samples else r["version"] for r in rows], float)
+            mean = np.array([r["mean_return"] for r in rows])
+            err = np.array([r["std_return"] for r in rows]) / np.sqrt(run["episodes"])
+            line, = ax.plot(x, mean, marker="o", markersize=3, label=f"method {run['method']} ({Path(run['run_dir']).name})")
+            ax.fill_between(x, mean - err, mean + err, alpha=0.2, color=line.get_color())
+            ax.axhline(rows[0]["mean_return"], color=line.get_color(), linestyle=":", linewidth=1)
+        ax.set_xlabel("environment samples received by the learner")
+        ax.set_ylabel(f"mean return, {runs[0]['episodes']} fixed seeds (dotted: version 0)")
+        ax.set_title(title or f"{task} ({runs[0]['preset']}): distributed SAC, deterministic policy")
+        ax.legend(fontsize=8)
     fig.tight_layout()
     return save_png(fig, path)
+
+
+def _run_result(run_dir: str, args) -> dict:
+    settings = launch_settings(argparse.Namespace(**{**vars(args), "run_dir": run_dir}))
+    rows = evaluate_run(run_dir, settings, args.episodes, args.every)
+    for row in rows:
+        print(f"{run_dir}: version {row['version']:>7d} samples {row['samples']}: mean return {row['mean_return']:.3f} "
+              f"(std {row['std_return']:.3f}, success {row['success_rate']:.2f})", flush=True)
+    result = {"run_dir": str(run_dir), **settings, "episodes": args.episodes, "checkpoints": rows,
+              "baseline_return": rows[0]["mean_return"], "final_return": rows[-1]["mean_return"],
+              "final_version": rows[-1]["version"], "improvement": rows[-1]["mean_return"] - rows[0]["mean_return"]}
+    if rows[0]["version"] != 0:
+        result["warning"] = "no version-0 checkpoint: the baseline is the oldest checkpoint kept"
+    return result
 
 
 def cmd_eval_highlevel(args) -> int:
     if args.episodes < 1 or args.every < 1:
         raise SystemExit(f"lsp eval highlevel: --episodes and --every must be >= 1, got {args.episodes}, {args.every}")
-    settings = launch_settings(args)
-    rows = evaluate_run(args.run_dir, settings, args.episodes, args.every)
-    for row in rows:
-        print(f"version {row['version']:>7d} samples {row['samples']}: mean return {row['mean_return']:.3f} "
-              f"(std {row['std_return']:.3f}, success {row['success_rate']:.2f})", flush=True)
-    result = {"run_dir": str(args.run_dir), **settings, "episodes": args.episodes, "checkpoints": rows,
-              "baseline_return": rows[0]["mean_return"], "final_return": rows[-1]["mean_return"],
-              "final_version": rows[-1]["version"], "improvement": rows[-1]["mean_return"] - rows[0]["mean_return"]}
-    if rows[0]["version"] != 0:
-        result["warning"] = "no version-0 checkpoint: the baseline is the oldest checkpoint kept"
+    runs = [_run_result(run_dir, args) for run_dir in args.run_dir]
+    result = runs[0] if len(runs) == 1 else {"runs": runs}
     if args.out:
-        title = args.title or f"{settings['task']} ({settings['preset']}, method {settings['method']}): distributed SAC"
-        result["png"] = str(plot_curve(rows, args.out, title, args.episodes))
+        result["png"] = str(plot_curves(runs, args.out, args.title))
     if args.json:
         print_json(result)
     return 0
