@@ -22,11 +22,12 @@ SMALL_SAC = ["--preset", "tiny", "--policy", "highlevel", "--publish-every", "2"
 
 
 def _wait(predicate, timeout_s: float, procs=(), what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
     while not predicate():
         assert all(p.poll() is None for p in procs), [(p.args[1:3], p.returncode) for p in procs]
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        assert time.monotonic() < start + timeout_s, f"timed out after {timeout_s}s waiting for {what}"
         time.sleep(0.2)
+    print(f"{what}: {time.monotonic() - start:.1f}s")          # phase timings, shown when a test fails
 
 
 class _Cluster:
