@@ -68,6 +68,8 @@ class SACPluginConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"SACPluginConfig.method {self.method!r} is not one of {METHODS}")
+        if self.method == "regularize" and self.regularize.context < 1:
+            raise ValueError("SACPluginConfig.regularize.context must be >= 1 on the bus (actors send the last c latents)")
 
 
 PLUGIN_KEYS = ("method", "checkpoint_replay", "prior_checkpoint", "prior_connect", "prior_run", "prior_timeout_s",
@@ -79,7 +81,8 @@ def plugin_config(preset: str, options: dict) -> SACPluginConfig:
     from lsp_core.highlevel.harness import preset as harness_preset
 
     reg = {k: options[k] for k in ("delta_start", "delta_anneal_samples", "context") if k in options}
-    prior = {"connect": tuple(options.get("prior_connect") or ()), "run": options.get("prior_run", "default")}
+    connect = options.get("prior_connect") or ()
+    prior = {"connect": (connect,) if isinstance(connect, str) else tuple(connect), "run": options.get("prior_run", "default")}
     if "prior_timeout_s" in options:
         prior["timeout_s"] = float(options["prior_timeout_s"])
     return SACPluginConfig(method=options.get("method", "none"), checkpoint_replay=options.get("checkpoint_replay"),

@@ -300,3 +300,24 @@ def test_prior_sources_back_off_and_options_repeat_without_a_service():
     np.testing.assert_array_equal(z, np.repeat(first[:, None], 3, axis=1))    # the option repeats its first latent
     assert ctrl.prior.failures == 3
     assert nowhere.counts == {"prior/queries": 2, "prior/failures": 2, "prior/skipped": 1, "prior/refused": 0}
+
+
+def test_mismatched_methods_are_refused_with_named_errors(tmp_path):
+    from services.highlevel_actor import learner_schedule
+    from services.learner import LearnerConfig, LearnerCore, ObsSpec
+    from services.sac_learner import make_sac
+
+    spec = ObsSpec(3, 3, 2, ("task",))
+    with pytest.raises(ValueError, match="option_length 1"):
+        make_sac(spec, "tiny", {"method": "options", "option_length": 1}, 0)
+    with pytest.raises(ValueError, match="--prior-checkpoint RUN_DIR or --prior-connect"):
+        make_sac(spec, "tiny", {"method": "regularize"}, 0)
+    with pytest.raises(ValueError, match="regularize.context"):
+        make_sac(spec, "tiny", {"method": "regularize", "context": 0, "prior_connect": "tcp/127.0.0.1:1"}, 0)
+    LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path, {"method": "options", "hidden": 8}).save()
+    plain = LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path, {"hidden": 8})
+    with pytest.raises(ValueError, match="option_length 2, this learner 1"):
+        plain.resume()
+    assert learner_schedule({"samples": 5, "gamma": 0.9, "option_length": 2}, "options") == (5, 0.9, 2)
+    with pytest.raises(ValueError, match="does not match the learner's option_length 1"):
+        learner_schedule({"option_length": 1}, "repeat")
