@@ -166,19 +166,39 @@ def test_up_sac_trains_restarts_and_scales(sac_up, tiny_models, tmp_path):
     assert result["task"] == "gototargets" and (tmp_path / "curve.png").stat().st_size > 1000
 
 
-def _learning_run(tiny_models, tmp_path, task: str, seconds: int, port_run: str) -> dict:
-    run, endpoint, run_dir = f"{port_run}{os.getpid()}", f"tcp/127.0.0.1:{free_port()}", tmp_path / task
-    argv = _up_argv(tiny_models[0], run, endpoint, run_dir, "--task", task, "--envs-per-actor", "4", "--seconds",
-                    str(seconds), "--learner-arg=--no-checkpoint-replay")
-    out = subprocess.run(argv, capture_output=True, text=True, timeout=seconds + 120, env=ENV)
-    assert out.returncode == 0, out.stdout[-2000:]
-    return _eval(run_dir, 20)
+def _learning_run(tiny_models, tmp_path, task: str, updates: int, timeout_s: float) -> dict:
+    """``lsp up --algo sac --preset tiny`` (2 actors x 4 envs) until the learner has made ``updates`` updates
+    (a budget in updates, not seconds, so a loaded machine is slower but not worse), then evaluate."""
+    run, endpoint, run_dir = f"learn{os.getpid()}", f"tcp/127.0.0.1:{free_port()}", tmp_path / task
+    argv = _up_argv(tiny_models[0], run, endpoint, run_dir, "--task", task, "--envs-per-actor", "4",
+                    "--learner-arg=--no-checkpoint-replay")
+    proc = subprocess.Popen(argv, stdout=open(tmp_path / "up.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
+                            env=ENV)
+    try:
+        with Bus(BusConfig(connect=[endpoint], run=run, open_timeout_s=60), "status", "learn") as bus:
+            monitor = StatusMonitor(bus)
+            reached = _until(lambda: (monitor.snapshot()["policy_version"] or 0) >= updates, timeout_s)
+        assert reached, (monitor.snapshot(), (run_dir / "logs" / "learner.log").read_text()[-2000:])
+        assert _stop(proc) == 0
+    finally:
+        _stop(proc)
+        for child in psutil.Process().children(recursive=True):
+            child.kill()
+    result = _eval(run_dir, 20)
+    assert result["checkpoints"][0]["version"] == 0 and result["final_version"] >= updates, result
+    return result
+
+
+def test_up_sac_learns_gotosphere_short(tiny_models, tmp_path):
+    """Distributed learning check (CI size): after 3000 SAC updates of ``lsp up --algo sac --preset tiny`` on the
+    dense-reward kinematic GoToSphere, the final checkpoint's deterministic policy beats version 0 on the 20 fixed
+    seeds (version 0 scores about -990; measured about -575 at 2700 updates)."""
+    result = _learning_run(tiny_models, tmp_path, "gotosphere", 3000, 240)
+    assert result["final_return"] > result["baseline_return"] + 100.0, result
 
 
 @pytest.mark.slow
-def test_up_sac_learns_gotosphere_over_the_untrained_policy(tiny_models, tmp_path):
-    """Distributed learning check: after a few minutes of ``lsp up --algo sac --preset tiny`` (2 actors), the
-    final checkpoint's deterministic policy scores a higher mean return than version 0 on the 20 fixed seeds."""
-    result = _learning_run(tiny_models, tmp_path, "gotosphere", 300, "learnsphere")
-    assert result["final_version"] > 1000, result
-    assert result["final_return"] > result["baseline_return"] + 100.0, result
+def test_up_sac_learns_gotosphere(tiny_models, tmp_path):
+    """The longer learning check: 8000 updates (about 5 minutes on the 2-core machine): a large improvement."""
+    result = _learning_run(tiny_models, tmp_path, "gotosphere", 8000, 900)
+    assert result["final_return"] > result["baseline_return"] + 300.0, result
