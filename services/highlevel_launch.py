@@ -101,8 +101,8 @@ def make_children(run: str, endpoint: str, run_dir: Path, launch: HighLevelLaunc
     if router:
         children.append(ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run), logs / "router.log"))
     if launch.serves_prior:
-        children.append(ChildSpec("prior", lsp_argv("serve", "prior", "--checkpoint", launch.prior_checkpoint, *bus),
-                                  logs / "prior.log"))
+        children.append(ChildSpec("prior", lsp_argv("serve", "prior", "--checkpoint", launch.prior_checkpoint,
+                                                    "--metrics-every-s", "1", *bus), logs / "prior.log"))
     learner = ["learner", *bus, "--run-dir", str(run_dir), "--algo", "sac", "--policy", "highlevel", "--preset",
                launch.preset, "--obs-spec", obs_spec_json(launch), *launch.method_argv(), *learner_args]
     children.append(ChildSpec("learner", lsp_argv(*learner), logs / "learner.log"))

@@ -240,7 +240,8 @@ def cmd_status(args) -> int:
         from services.launcher import status_line
 
         for s in snap["services"]:
-            extra = {k: v for k, v in s.items() if k in ("env_steps_per_s", "policy_version", "updates_per_s")}
+            extra = {k: v for k, v in s.items() if k in ("env_steps_per_s", "policy_version", "updates_per_s",
+                                                         "rollout/episode_return", "prior/queries", "prior/queries_per_s")}
             print(f"{s['role']:8s} {s['id']:>4s} {'alive' if s['alive'] else 'gone '} {extra}")
         print(status_line(snap))
     return 0
