@@ -112,12 +112,13 @@ def test_raw_method_needs_the_physics_task_without_pi_lo(pi_lo):
 
 def test_compare_physics_none_and_raw_end_to_end(lowlevel_run, tmp_path, capsys):
     code = cli.main(["compare", "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--task", "gototargets",
-                     "--methods", "none,raw", "--seeds", "1", "--samples", "2100", "--eval-episodes", "3",
+                     "--methods", "none,raw", "--seeds", "1", "--samples", "2150", "--eval-episodes", "3",
                      "--episode-steps", "40", "--out", str(tmp_path), "--json"])
     assert code == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) >= {"none", "raw"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "raw"))
-    assert last["none"]["samples"] >= 2100 and (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
+    # the last curve point is the final policy even when the budget is not a multiple of eval_every (358)
+    assert last["none"]["samples"] == last["raw"]["samples"] == 2150 and (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="--lowlevel-run"):
         cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--out", str(tmp_path)])
 

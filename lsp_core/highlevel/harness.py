@@ -232,7 +232,8 @@ class HighLevelTrainer:
             self._update()
             if progress is not None:
                 progress(self.samples)
-        if self.samples >= self.next_eval:
+        finished = self.samples >= self.cfg.total_samples and (not self.curve or self.curve[-1]["samples"] < self.samples)
+        if self.samples >= self.next_eval or finished:  # the curve's last point is the final policy
             self._evaluate(start)
         return self.curve
 
