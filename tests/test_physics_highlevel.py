@@ -118,7 +118,8 @@ def test_compare_physics_none_and_raw_end_to_end(lowlevel_run, tmp_path, capsys)
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) >= {"none", "raw"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "raw"))
     # the last curve point is the final policy even when the budget is not a multiple of eval_every (358)
-    assert last["none"]["samples"] == last["raw"]["samples"] == 2150 and (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
+    assert last["none"]["samples"] == last["raw"]["samples"] == 2150
+    assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="--lowlevel-run"):
         cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--out", str(tmp_path)])
 
