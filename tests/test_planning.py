@@ -51,3 +51,18 @@ def test_planning_gets_closer_than_random_latents(tiny_models):
         task.step(rng.uniform(-1, 1, size=(4, 32)).astype(np.float32))
         best_random = np.minimum(best_random, np.linalg.norm(task.low.xy - task.goals[:, 0], axis=1))
     assert best_mpc.mean() < best_random.mean() and (best_mpc <= best_random + 0.01).sum() >= 3, (best_mpc, best_random)
+
+
+def test_run_planning_reports_successes_and_closest_distance(tiny_models):
+    """run_planning on the kinematic task: goals reached count as successes (closer than reach_m), and the
+    closest distance over each episode never exceeds the start distance (the circle's radius)."""
+    from lsp_core.rl.planning import run_planning
+
+    _, vae, prior = tiny_models
+    task = make_kinematic_task("gotosphere", vae, 3, radius_m=1.0, max_steps=40)
+    planner = MPCPlanner(vae, LocalPrior(prior, 0), PlanConfig(candidates=32, horizon=16, max_steps=40))
+    result = run_planning(task, planner, [21, 22, 23])
+    assert result["goals"] == 3 and 0 <= result["success_40"] <= 1 and result["success_500"] == result["success_40"]
+    assert 0 <= result["mean_closest_distance_m"] <= 1.0 + 1e-6
+    if result["success_40"] == 1.0:
+        assert result["mean_closest_distance_m"] < task.cfg.reach_m

@@ -109,12 +109,14 @@ class MPCPlanner:
 
 
 def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = False) -> dict:
-    """One episode per env (fixed seeds): success within 500 and within ``max_steps`` steps, mean steps to success."""
+    """One episode per env (fixed seeds): success within 500 and within ``max_steps`` steps, mean steps to success,
+    mean closest distance to the goal reached (m; GoToSphere tasks report ``distance_m``)."""
     cfg = planner.cfg
     task.reset(seeds)
     n = task.n
     success_step = np.full(n, -1)
     alive = np.ones(n, bool)
+    closest = np.linalg.norm(character_xy(task) - task.goals[:, 0], axis=1)  # m, over the episode
     trace = {"xy": [character_xy(task).copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
     plan = None
     for step in range(cfg.max_steps):
@@ -126,6 +128,7 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
         _, _, term, trunc, info = task.step(z)
         newly = term & alive
         success_step[newly] = step + 1
+        closest = np.where(alive, np.minimum(closest, info["distance_m"]), closest)
         alive &= ~(term | trunc)
         trace["xy"].append(np.where(alive[:, None], character_xy(task), np.nan))
         if log is not None and (step + 1) % 100 == 0:
@@ -135,7 +138,8 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
     reached = success_step > 0
     result = {"goals": n, "success_500": float((reached & (success_step <= 500)).mean()),
               f"success_{cfg.max_steps}": float(reached.mean()),
-              "mean_steps_to_success": float(success_step[reached].mean()) if reached.any() else None}
+              "mean_steps_to_success": float(success_step[reached].mean()) if reached.any() else None,
+              "mean_closest_distance_m": float(closest.mean())}
     return (result, trace) if keep_paths else result
 
 
