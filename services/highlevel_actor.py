@@ -5,6 +5,8 @@ latent; nothing of the low level trains), acts with the newest ``weights/<policy
 publishes every ``batch_steps`` env steps one ``transitions`` message on ``traj/<actor>``. While it
 holds version 0 (the learner has not updated yet: SAC warm-up, App. C.4) it acts with uniform random
 latents in [-1, 1]^D. Newer weights are applied between batches; their version goes with the data.
+The learner's ``arch["samples_budget"]`` keeps the App. C.4 ratio of samples to gradient steps across
+processes: at that global sample count the actor waits (``throttled_waits``) for newer weights.
 
 Methods (``--method``; the in-process twin is :mod:`lsp_core.highlevel.harness`):
 
@@ -191,13 +193,14 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(cfg.seed)
     stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
-    base_samples, own_steps, steps = 0, 0, 0
+    base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
         if newest is not None and newest["version"] > version:
             version = int(newest["version"])
             policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
             base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
+            budget = newest["arch"].get("samples_budget")       # None: the learner sets no limit
             own_steps, applied = 0, applied + 1
             if stepper is None:
                 stepper = HighLevelStepper(cfg, task, prior_source, k, gamma)
@@ -207,6 +210,10 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
             stop.wait(0.05)
             continue
         samples = base_samples + own_steps
+        if budget is not None and samples >= budget:    # App. C.4 ratio: wait for the learner's gradient steps
+            throttled += 1
+            stop.wait(0.005)
+            continue
         fields, taken = stepper.collect(policy, gen, samples)
         own_steps, steps = own_steps + taken, steps + taken
         if fields is not None:
@@ -214,7 +221,8 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
             sent += 1
         if report is not None:
             stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
-                     "policy_version": version, "weights_applied": applied, **stepper.counts(base_samples + own_steps)}
+                     "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
+                     **stepper.counts(base_samples + own_steps)}
             report({**stats, **getattr(prior_source, "counts", {})})
     return sent
 

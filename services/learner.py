@@ -318,7 +318,8 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
         while not stop.is_set() and (cfg.max_updates is None or core.counts["updates"] < cfg.max_updates):
             core.ingest(inbox.pop_all(timeout_s=0.0 if trained else 0.1))
             trained = core.train_once() is not None
-            if trained and core.algo.version - server.version >= cfg.publish_every:
+            if (trained and core.algo.version - server.version >= cfg.publish_every) or \
+                    (not trained and core.algo.version > server.version):   # idle: actors get the newest weights
                 server.publish(core.algo.version, *core.algo.policy_weights())
             now = time.monotonic()
             if now - last_metrics >= cfg.metrics_every_s:

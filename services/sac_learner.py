@@ -64,8 +64,13 @@ class SACPluginConfig:
     prior_checkpoint: str | None = None      # regularize: a run dir with prior.pt (local prior) ...
     prior: PriorSourceConfig = field(default_factory=PriorSourceConfig)   # ... else the prior service
     regularize: integ.RegularizeConfig = field(default_factory=integ.RegularizeConfig)
+    # App. C.4 schedule across processes: actors pause once the samples received run this far ahead of
+    # what the learner's gradient steps have used (None: 4 x samples_per_update; 0: no limit)
+    samples_ahead: int | None = None
 
     def __post_init__(self) -> None:
+        if self.samples_ahead is not None and self.samples_ahead < 0:
+            raise ValueError(f"SACPluginConfig.samples_ahead must be >= 0 (0: no limit), got {self.samples_ahead}")
         if self.method not in METHODS:
             raise ValueError(f"SACPluginConfig.method {self.method!r} is not one of {METHODS}")
         if self.method == "regularize" and self.regularize.context < 1:
@@ -73,7 +78,7 @@ class SACPluginConfig:
 
 
 PLUGIN_KEYS = ("method", "checkpoint_replay", "prior_checkpoint", "prior_connect", "prior_run", "prior_timeout_s",
-               "delta_start", "delta_anneal_samples", "context")
+               "delta_start", "delta_anneal_samples", "context", "samples_ahead")
 
 
 def plugin_config(preset: str, options: dict) -> SACPluginConfig:
@@ -87,7 +92,8 @@ def plugin_config(preset: str, options: dict) -> SACPluginConfig:
         prior["timeout_s"] = float(options["prior_timeout_s"])
     return SACPluginConfig(method=options.get("method", "none"), checkpoint_replay=options.get("checkpoint_replay"),
                            prior_checkpoint=options.get("prior_checkpoint"), prior=PriorSourceConfig(**prior),
-                           regularize=dataclasses.replace(harness_preset(preset).regularize, **reg))
+                           regularize=dataclasses.replace(harness_preset(preset).regularize, **reg),
+                           samples_ahead=options.get("samples_ahead"))
 
 
 class ReplayFeeder:
@@ -162,6 +168,12 @@ class ReplayFeeder:
         after = self.replay.num_added - self.cfg.warmup_samples
         return 0 if after < 0 else (after // self.cfg.samples_per_update) * self.cfg.grad_steps
 
+    def samples_used(self) -> int:
+        """Samples the gradient steps taken so far account for: warm-up plus samples_per_update per block
+        of grad_steps (a started block counts whole)."""
+        blocks = -(-self.given // self.cfg.grad_steps)
+        return self.cfg.warmup_samples + blocks * self.cfg.samples_per_update
+
     def next_batch(self, version: int):
         self.latest_version = version
         if self.given >= self.allowed_steps() or len(self.replay) < self.cfg.batch_size:
@@ -213,6 +225,10 @@ class SACAlgorithm:
         arch, params = self.learner.policy_weights()
         arch.update(samples=int(self.feeder.samples), gamma=float(self.learner.cfg.gamma),
                     option_length=int(self.learner.cfg.option_length))
+        ahead = self.plugin.samples_ahead
+        ahead = 4 * self.learner.cfg.samples_per_update if ahead is None else ahead
+        if ahead > 0:      # actors stop at this global sample count until newer weights raise it (App. C.4 ratio)
+            arch["samples_budget"] = int(self.feeder.samples_used() + ahead)
         return arch, params
 
     def state_dict(self) -> dict:

@@ -198,6 +198,11 @@ def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):
             actor = watch.latest.get(f"actor/{i}", {})
             assert actor.get("policy_version", 0) >= 4 and actor.get("weights_applied", 0) >= 2, actor
         assert np.isfinite(learner["loss/critic"]) and np.isfinite(learner["loss/policy"]), learner
+        # App. C.4's ratio across processes: actors pause at the learner's sample budget (4 x samples_per_update
+        # ahead of what its gradient steps used); unthrottled, 2 actors outrun the learner by thousands of samples
+        used = 64 + -(-learner["learner/updates"] // 4) * 16
+        assert learner["learner/samples"] - used <= 64 + 4 * 16, learner
+        assert sum(watch.get(f"actor/{i}", "throttled_waits") for i in (1, 2)) > 0, watch.latest
     finally:
         if session is not None:
             session.close()
