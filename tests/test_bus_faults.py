@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import msgpack
 import psutil
@@ -19,29 +18,7 @@ from lsp_core import wire
 from services.bus import Bus, BusConfig
 from services.launcher import StatusMonitor, free_port
 
-
-def _until(predicate, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    return None
-
-
-def _child(up: subprocess.Popen, pattern: str):
-    for proc in psutil.Process(up.pid).children():
-        try:
-            if re.search(pattern, " ".join(proc.cmdline())):
-                return proc
-        except psutil.NoSuchProcess:
-            continue
-    return None
-
-
-def _service(snap, role, ident="0"):
-    return next((s for s in snap["services"] if s["role"] == role and s["id"] == ident), {})
+from proc_helpers import child as _child, service as _service, stop_group, until as _until
 
 
 @pytest.fixture
@@ -56,13 +33,7 @@ def up(small_store, tmp_path):
         with Bus(BusConfig(connect=[endpoint], run=run, open_timeout_s=60), "status", "test") as bus:
             yield proc, bus, StatusMonitor(bus), tmp_path / "run", (run, endpoint)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
+        stop_group(proc)
         for child in psutil.Process().children(recursive=True):   # nothing may outlive the test
             child.kill()
 

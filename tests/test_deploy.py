@@ -12,21 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from proc_helpers import stop_group, until as _until
+
 from services.bus import Bus, BusConfig
 from services.launcher import StatusMonitor, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 BIN = Path(sys.executable).parent
-
-
-def _until(predicate, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.2)
-    return False
 
 
 def _ctl(env, *args, conf: Path = DEPLOY / "supervisord.conf") -> str:
@@ -65,12 +58,7 @@ def test_deploy_supervisord_runs_scales_and_restarts_the_pool(small_store, tmp_p
         _ctl(env, "shutdown")
         assert sup.wait(60) == 0
     finally:
-        if sup.poll() is None:
-            os.killpg(sup.pid, signal.SIGTERM)
-            try:
-                sup.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(sup.pid, signal.SIGKILL)
+        stop_group(sup)
 
 
 @pytest.mark.skipif(not (BIN / "supervisord").exists(), reason="supervisor is not installed in this environment")
@@ -105,12 +93,7 @@ def test_deploy_supervisord_runs_highlevel_training(tiny_models, tmp_path):
         assert sup.wait(60) == 0
         assert list((tmp_path / "run" / "checkpoints").glob("learner_*.pt"))
     finally:
-        if sup.poll() is None:
-            os.killpg(sup.pid, signal.SIGTERM)
-            try:
-                sup.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(sup.pid, signal.SIGKILL)
+        stop_group(sup)
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")

@@ -5,11 +5,8 @@ learner's checkpoints on fixed seeds, and (slow) the trained policy beats the ve
 import dataclasses
 import json
 import os
-import re
-import signal
 import subprocess
 import sys
-import time
 
 import psutil
 import pytest
@@ -18,44 +15,11 @@ from services import cli
 from services.bus import Bus, BusConfig
 from services.launcher import ChildSpec, StatusMonitor, _stop_rank, free_port
 
+from proc_helpers import child as _child, service as _service, stop_group as _stop, until as _until
+
 zenoh = pytest.importorskip("zenoh")
 LSP = [sys.executable, "-m", "services.cli"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
-
-
-def _until(predicate, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    return None
-
-
-def _service(snap, role, ident="0"):
-    return next((s for s in snap["services"] if s["role"] == role and s["id"] == ident), {})
-
-
-def _child(parent: subprocess.Popen, pattern: str):
-    for proc in psutil.Process(parent.pid).children():
-        try:
-            if re.search(pattern, " ".join(proc.cmdline())):
-                return proc
-        except psutil.NoSuchProcess:
-            continue
-    return None
-
-
-def _stop(proc: subprocess.Popen, timeout_s: float = 40.0) -> int:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            return proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-    return proc.returncode
 
 
 def _up_argv(vae_run, run, endpoint, run_dir, *extra):
