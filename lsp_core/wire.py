@@ -112,6 +112,7 @@ FIELDS: dict[str, dict[str, Any]] = {
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {
     "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
+    "weights": {"incarnation": _scalar(str)},   # one id per learner process: actors follow a restarted learner
 }
 
 

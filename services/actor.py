@@ -45,7 +45,8 @@ class ActorConfig:
 
 class WeightsSource(abc.ABC):
     """Where an actor gets parameters. ``latest()`` never blocks: the newest weights message
-    (``{"version", "arch", "params"}``) or None."""
+    (``{"version", "arch", "params"}``) or None; the same object until weights that supersede it arrive
+    (:func:`services.bus.replaces`), so actors apply a message once."""
 
     @abc.abstractmethod
     def latest(self) -> dict | None: ...
@@ -150,11 +151,11 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
     gen = torch.Generator().manual_seed(cfg.env_seed)
     obs = envs.reset()
     episodes = EpisodeStats(cfg.envs_per_actor)
-    policy, version, sent, env_steps, start, waiting = None, -1, 0, 0, time.monotonic(), False
+    policy, version, sent, env_steps, start, waiting, held = None, -1, 0, 0, time.monotonic(), False, None
     while not stop.is_set() and (cfg.max_unrolls is None or sent < cfg.max_unrolls):
         newest = weights.latest()
-        if newest is not None and newest["version"] > version:
-            policy, version = load_policy(newest, reuse=policy), int(newest["version"])
+        if newest is not None and newest is not held:      # the source keeps only weights that supersede
+            policy, version, held = load_policy(newest, reuse=policy), int(newest["version"]), newest
         if policy is None or not sink.ready():
             if policy is not None and not waiting:
                 log.info("actor %d: no learner alive; waiting (unrolls paused)", cfg.actor_id)

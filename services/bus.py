@@ -18,6 +18,7 @@ import logging
 import signal
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 
 from lsp_core import wire
@@ -202,6 +203,14 @@ class AliveSet:
         bus.declare(bus.session.liveliness().declare_subscriber(pattern, on_change, history=True))
 
 
+def replaces(current: dict | None, offered: dict) -> bool:
+    """Whether weights ``offered`` supersede ``current``: a higher version of the same learner process, or any
+    version of another one (a learner restarted from its checkpoint resumes at a lower version than it had
+    published; its actors follow it instead of waiting for it to pass their old version)."""
+    return (current is None or offered.get("incarnation") != current.get("incarnation")
+            or offered["version"] > current["version"])
+
+
 class ZenohWeightsSource:
     """WeightsSource on the bus: a subscriber on ``weights/<policy>`` plus a query to the learner's
     queryable for late joiners. ``latest()`` never blocks; ``fetch(timeout_s)`` asks the queryable."""
@@ -222,7 +231,10 @@ class ZenohWeightsSource:
             self._log.warning(origin, "refused weights from %s (%s): %s", self.key, origin, exc)
             return
         with self._lock:
-            if self._latest is None or msg["version"] > self._latest["version"]:
+            if replaces(self._latest, msg):
+                if self._latest is not None and msg["version"] <= self._latest["version"]:
+                    log.info("%s: a new learner process (resumed at version %d, held %d); following it", self.key,
+                             msg["version"], self._latest["version"])
                 self._latest = msg
 
     def fetch(self, timeout_s: float = 2.0) -> bool:
@@ -270,6 +282,7 @@ class WeightsServer:
         self.key = f"weights/{policy}"
         self._latest: bytes | None = None
         self.version = -1
+        self.incarnation = uuid.uuid4().hex         # this learner process (see :func:`replaces`)
         self.pub = bus.declare(bus.session.declare_publisher(self.key))
         bus.declare(bus.session.declare_queryable(self.key, self._answer))
 
@@ -280,7 +293,8 @@ class WeightsServer:
 
     def publish(self, version: int, arch: dict, params: dict) -> int:
         """Encode and broadcast; returns the message size in bytes."""
-        data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params)
+        data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params,
+                           incarnation=self.incarnation)
         self._latest, self.version = data, int(version)
         self.pub.put(data)
         return len(data)

@@ -194,10 +194,11 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
     gen = torch.Generator().manual_seed(cfg.seed)
     stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
     base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
+    held = None
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
-        if newest is not None and newest["version"] > version:
-            version = int(newest["version"])
+        if newest is not None and newest is not held:      # the source keeps only weights that supersede
+            version, held = int(newest["version"]), newest
             policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
             base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
             budget = newest["arch"].get("samples_budget")       # None: the learner sets no limit

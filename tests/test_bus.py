@@ -103,6 +103,26 @@ def test_bus_weights_queryable_serves_late_joiners_newest_version(router):
             assert source.latest()["version"] == 7 and source.latest()["params"]["w"][0] == 1.0
 
 
+def test_bus_actors_follow_a_restarted_learner_at_a_lower_version(router):
+    """A learner resumed from its checkpoint publishes a lower version than the one it died with; a new
+    incarnation's weights supersede the old ones at once, so actors do not wait for it to catch up."""
+    params = {"w": np.zeros(2, dtype=np.float32)}
+    with _bus(router, role="actor", ident="1") as actor:
+        source = ZenohWeightsSource(actor, "lowlevel")
+        with _bus(router) as first_learner:
+            WeightsServer(first_learner, "lowlevel").publish(40, {"net": "x"}, params)
+            assert _until(lambda: (source.latest() or {}).get("version") == 40)
+        held = source.latest()
+        with _bus(router, ident="0") as restarted:
+            server = WeightsServer(restarted, "lowlevel")
+            server.publish(31, {"net": "x"}, {"w": params["w"] + 1})        # resumed from the checkpoint at 31
+            assert _until(lambda: source.latest()["version"] == 31)
+            assert source.latest()["incarnation"] == server.incarnation != held["incarnation"]
+            server.publish(30, {"net": "x"}, params)                        # within one process: newer only
+            time.sleep(0.3)
+            assert source.latest()["version"] == 31 and source.latest()["params"]["w"][0] == 1.0
+
+
 def test_bus_liveliness_shows_services_coming_and_going(router):
     with _bus(router, role="launcher") as watcher:
         alive = AliveSet(watcher, "alive/**")
