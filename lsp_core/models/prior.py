@@ -132,12 +132,12 @@ class _Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.norm2 = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, kv_buffer: torch.Tensor | None = None, index: int = 0):
-        """Without a buffer: causal attention over x [B,T,E]; returns (output, keys and values [B,T,2E]).
+    def forward(self, x: torch.Tensor, kv_buffer: tuple[torch.Tensor, torch.Tensor] | None = None, index: int = 0):
+        """Without buffers: causal attention over x [B,T,E]; returns (output, keys and values [B,T,2E]).
 
-        With a preallocated buffer (keys and values side by side, [B,L,2E]) and one new token x [B,1,E]
-        at ``index``: its key and value are written in place with one copy and it attends to positions
-        0..index; returns (output, buffer). The 1/sqrt(E) scale is applied to the [B,1,index+1] scores.
+        With preallocated buffers (keys, values [B,L,E], separate so each is read contiguously) and one new
+        token x [B,1,E] at ``index``: its key and value are written in place and it attends to positions
+        0..index; returns (output, buffers). The 1/sqrt(E) scale is applied to the [B,1,index+1] scores.
         """
         qkv = self.qkv(x)
         dim = x.shape[-1]
@@ -149,8 +149,10 @@ class _Block(nn.Module):
         else:
             if x.shape[1] != 1:
                 raise ValueError("cached attention takes one new token at a time")
-            kv_buffer[:, index] = qkv[:, 0, dim:]
-            keys, values = kv_buffer[:, :index + 1, :dim], kv_buffer[:, :index + 1, dim:]
+            kb, vb = kv_buffer
+            kb[:, index] = qkv[:, 0, dim:2 * dim]
+            vb[:, index] = qkv[:, 0, 2 * dim:]
+            keys, values = kb[:, :index + 1], vb[:, :index + 1]
             scores = torch.bmm(q, keys.transpose(1, 2))  # [B,1,index+1]
             attn = torch.bmm(torch.softmax(scores * dim ** -0.5, dim=-1), values)
             kv = kv_buffer
@@ -203,7 +205,7 @@ class TransformerPrior(SequencePrior):
         return gmm.split_raw(torch.cat(raws, dim=1), self.head_cfg)
 
     def _start(self, context: torch.Tensor):
-        """KV-cached sampling state: per-block key/value buffers [B,L,2E], a latent history buffer [B,L,D]
+        """KV-cached sampling state: per-block key and value buffers [B,L,E], a latent history buffer [B,L,D]
         and the number of latents in it (preallocated once, so each step copies one token, not the past)."""
         length = self.cfg.max_len
         context = context[:, -(length - 1):] if context.shape[1] >= length else context
@@ -212,9 +214,12 @@ class TransformerPrior(SequencePrior):
         h, kvs = self._forward_tokens(self._tokens(padded))
         buffers = []
         for kv in kvs:
-            buffer = kv.new_empty(kv.shape[0], length, kv.shape[2])
-            buffer[:, :kv.shape[1]] = kv
-            buffers.append(buffer)
+            e = kv.shape[2] // 2
+            kb = kv.new_empty(kv.shape[0], length, e)
+            vb = kv.new_empty(kv.shape[0], length, e)
+            kb[:, :kv.shape[1]] = kv[..., :e]
+            vb[:, :kv.shape[1]] = kv[..., e:]
+            buffers.append((kb, vb))
         history = context.new_empty(context.shape[0], length, context.shape[2])
         history[:, :context.shape[1]] = context
         return gmm.split_raw(self.out(h[:, -1]), self.head_cfg), (buffers, history, context.shape[1])
