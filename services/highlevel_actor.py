@@ -100,7 +100,7 @@ class HighLevelStepper:
     """
 
     def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float) -> None:
-        from lsp_core.highlevel.harness import _Pending
+        from lsp_core.highlevel.harness import OptionSteps
         from services.prior_sources import RepeatOnFailure
 
         n, dim = task.n, task.latent_dim
@@ -111,7 +111,7 @@ class HighLevelStepper:
         explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
         explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
         self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if cfg.method == "explore" else None
-        self.pending = _Pending(n)
+        self.pending = OptionSteps(n)
         self.history = np.zeros((n, cfg.context, dim), np.float32)
         self.obs = task.reset([cfg.seed * 100_003 + i for i in range(n)])
         self.episodes = EpisodeStats(n)

@@ -53,7 +53,7 @@ def test_explore_follows_prior_segments_of_poisson_length():
 def test_step_conditioned_transitions_worked_example():
     """k = 3, rewards 1, 0, 2, gamma 0.5 (Sec. 3.3): i=0: R = 1 + 0.5*0 + 0.25*2 = 1.5, discount 0.125;
     i=1: R = 0 + 0.5*2 = 1, discount 0.25; i=2: R = 2, discount 0.5; all bootstrap from s_3."""
-    pending = harness._Pending(1)
+    pending = harness.OptionSteps(1)
     for i, r in enumerate([1.0, 0.0, 2.0]):
         pending.add(0, np.array([i], np.float32), np.array([9.0]), i, r, np.zeros((1, 1)))
     rows = {int(r["step_index"]): r for r in pending.flush(0, np.array([3.0]), False, 0.5)}

@@ -80,8 +80,9 @@ def preset(name: str, **overrides) -> HighLevelConfig:
     return HighLevelConfig(**base)
 
 
-class _Pending:
-    """Per-env steps of the current option, emitted as step-conditioned transitions when it ends."""
+class OptionSteps:
+    """Per-env steps of the current option, emitted as step-conditioned transitions when it ends (Sec. 3.3);
+    shared by the in-process trainer and the distributed high-level actor."""
 
     def __init__(self, n: int) -> None:
         self.rows: list[list[tuple]] = [[] for _ in range(n)]
@@ -165,7 +166,7 @@ class HighLevelTrainer:
         self.regularize = integ.Regularize(cfg.regularize, prior_source) if cfg.method == "regularize" else None
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
-        self.pending = _Pending(n)
+        self.pending = OptionSteps(n)
         self.history = np.zeros((n, cfg.max_context, dim), np.float32)
         self.obs = self.task.reset([seed * 100_003 + i for i in range(n)])
         self.samples, self.last_update, self.next_eval = 0, 0, 0
