@@ -93,65 +93,40 @@ def learner_schedule(arch: dict, method: str) -> tuple[int, float, int]:
 
 
 class HighLevelStepper:
-    """One actor's envs with their option, Explore and history state (the harness's step, Sec. 3).
+    """One actor's envs: the harness's :class:`~lsp_core.highlevel.harness.TransferStepper` (options,
+    Explore, history; Sec. 3) plus episode statistics and the packing of transitions messages.
 
-    ``collect(policy, samples, steps)`` -> (transitions fields, env steps taken); ``policy`` None acts
+    ``collect(policy, gen, samples)`` -> (transitions fields or None, env steps taken); ``policy`` None acts
     with uniform random latents (warm-up). Rows are emitted when an option (k = 1: every step) ends.
     """
 
     def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float) -> None:
-        from lsp_core.highlevel.harness import OptionSteps
+        from lsp_core.highlevel.harness import TransferStepper
         from services.prior_sources import RepeatOnFailure
 
         n, dim = task.n, task.latent_dim
         self.cfg, self.task, self.k, self.gamma = cfg, task, option_length, gamma
         self.continuation = RepeatOnFailure(prior_source) if cfg.method == "options" else None
         opts = integ.OptionsConfig(option_length, "prior" if cfg.method == "options" else "repeat")
-        self.ctrl = integ.OptionController(opts, n, dim, self.continuation)
         explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
         explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
         self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if cfg.method == "explore" else None
-        self.pending = OptionSteps(n)
-        self.history = np.zeros((n, cfg.context, dim), np.float32)
-        self.obs = task.reset([cfg.seed * 100_003 + i for i in range(n)])
+        self.stepper = TransferStepper(task, integ.OptionController(opts, n, dim, self.continuation), self.explore,
+                                       cfg.context, gamma, [cfg.seed * 100_003 + i for i in range(n)])
         self.episodes = EpisodeStats(n)
         self.rng = np.random.default_rng(cfg.seed)
 
-    def _decide(self, policy, gen) -> None:
-        import torch
-
-        rows = np.flatnonzero(self.ctrl.needs_decision)
-        if not len(rows):
-            return
-        if policy is None:
-            first = self.rng.uniform(-1.0, 1.0, (len(rows), self.task.latent_dim)).astype(np.float32)
-        else:
-            first = policy.act(torch.as_tensor(self.obs[rows]), deterministic=False, generator=gen).numpy()
-        self.ctrl.begin(rows, first, self.history[rows])
-
     def step(self, policy, gen, samples: int) -> list[dict]:
         """One env step of every instance; returns the transitions whose option ended."""
-        self._decide(policy, gen)
-        decision = self.ctrl.plan[:, 0].copy()
-        z, step_index = self.ctrl.next()
-        if self.explore is not None:
-            z, _ = self.explore.select(z, self.history, samples)
-        stored = z if self.k == 1 else decision
-        nxt, reward, term, trunc, info = self.task.step(z)
-        ended = term | trunc
-        for i in range(self.task.n):
-            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
-        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
-        rows = []
-        for i in np.flatnonzero(ended | (self.ctrl.index >= self.k)):
-            rows += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.gamma)
-        ended_rows = np.flatnonzero(ended)
-        self.ctrl.end(ended_rows)
-        self.history[ended_rows] = 0.0
-        if self.explore is not None:
-            self.explore.reset(ended_rows)
+        import torch
+
+        def choose(obs):
+            if policy is None:
+                return self.rng.uniform(-1.0, 1.0, (len(obs), self.task.latent_dim)).astype(np.float32)
+            return policy.act(torch.as_tensor(obs), deterministic=False, generator=gen).numpy()
+
+        rows, reward, ended = self.stepper.step(choose, samples)
         self.episodes.step(reward, ended)
-        self.obs = nxt
         return rows
 
     def collect(self, policy, gen, samples: int) -> tuple[dict | None, int]:

@@ -145,6 +145,50 @@ def check_task_fits_method(task, method: str) -> None:
         raise ValueError(f"a raw-action task (no pi_lo) takes only method 'raw', not {method!r}")
 
 
+class TransferStepper:
+    """One step of every env of a transfer task with options, Explore and the latent history (Sec. 3),
+    shared by :class:`HighLevelTrainer` and the distributed high-level actor.
+
+    ``step(choose, samples)``: envs whose option ended get a first latent ``choose(obs [m,O]) -> [m,D]``,
+    the option controller executes, Explore may substitute prior latents (eps at ``samples``), the task
+    steps; returns (step-conditioned transitions of the options that ended, reward [n], ended [n]).
+    """
+
+    def __init__(self, task, controller: integ.OptionController, explore: integ.Explore | None, context: int,
+                 gamma: float, seeds) -> None:
+        n, dim = task.n, task.latent_dim
+        self.task, self.ctrl, self.explore, self.gamma = task, controller, explore, gamma
+        self.k = controller.cfg.length
+        self.pending = OptionSteps(n)
+        self.history = np.zeros((n, context, dim), np.float32)
+        self.obs = task.reset(seeds)
+
+    def step(self, choose, samples: int) -> tuple[list[dict], np.ndarray, np.ndarray]:
+        rows = np.flatnonzero(self.ctrl.needs_decision)
+        if len(rows):
+            self.ctrl.begin(rows, choose(self.obs[rows]), self.history[rows])
+        decision = self.ctrl.plan[:, 0].copy()
+        z, step_index = self.ctrl.next()
+        if self.explore is not None:
+            z, _ = self.explore.select(z, self.history, samples)
+        stored = z if self.k == 1 else decision
+        obs2, reward, term, trunc, info = self.task.step(z)
+        ended = term | trunc
+        for i in range(self.task.n):
+            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
+        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
+        transitions = []
+        for i in np.flatnonzero(ended | (self.ctrl.index >= self.k)):
+            transitions += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.gamma)
+        ended_rows = np.flatnonzero(ended)
+        self.ctrl.end(ended_rows)
+        self.history[ended_rows] = 0.0
+        if self.explore is not None:
+            self.explore.reset(ended_rows)
+        self.obs = obs2
+        return transitions, reward, ended
+
+
 class HighLevelTrainer:
     """Holds the learner, replay, integrations and counters; ``run(until_samples)`` trains and evaluates."""
 
@@ -161,52 +205,26 @@ class HighLevelTrainer:
         sac_cfg = dataclasses.replace(cfg.sac, option_length=cfg.option_length)
         self.learner = SACLearner(sac_cfg, self.task.obs_dim, dim, seed)
         self.replay = make_replay(cfg, self.task.obs_dim, dim)
-        self.ctrl = make_controller(cfg, n, dim, prior_source)
         self.explore = integ.Explore(cfg.explore, prior_source, n, dim, seed) if cfg.method.startswith("explore") else None
         self.regularize = integ.Regularize(cfg.regularize, prior_source) if cfg.method == "regularize" else None
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
-        self.pending = OptionSteps(n)
-        self.history = np.zeros((n, cfg.max_context, dim), np.float32)
-        self.obs = self.task.reset([seed * 100_003 + i for i in range(n)])
+        self.stepper = TransferStepper(self.task, make_controller(cfg, n, dim, prior_source), self.explore,
+                                       cfg.max_context, cfg.sac.gamma, [seed * 100_003 + i for i in range(n)])
         self.samples, self.last_update, self.next_eval = 0, 0, 0
         self.curve: list[dict] = []
         self.metrics: dict = {}
 
-    def _decide(self) -> None:
-        rows = np.flatnonzero(self.ctrl.needs_decision)
-        if not len(rows):
-            return
+    def _choose(self, obs: np.ndarray) -> np.ndarray:
+        """First latents of new options: uniform random during warm-up (App. C.4), else the policy's sample."""
         if self.samples < self.cfg.sac.warmup_samples:
-            first = self.rng.uniform(-1, 1, size=(len(rows), self.task.latent_dim)).astype(np.float32)
-        else:
-            first = self.learner.policy.act(torch.as_tensor(self.obs[rows]), False, self.generator).numpy()
-        self.ctrl.begin(rows, first, self.history[rows])
+            return self.rng.uniform(-1, 1, size=(len(obs), self.task.latent_dim)).astype(np.float32)
+        return self.learner.policy.act(torch.as_tensor(obs), False, self.generator).numpy()
 
     def _env_step(self) -> None:
-        self._decide()
-        decision = self.ctrl.plan[:, 0].copy()
-        z, step_index = self.ctrl.next()
-        if self.explore is not None:
-            z, _ = self.explore.select(z, self.history, self.samples)
-        stored = z if self.cfg.option_length == 1 else decision
-        obs2, reward, term, trunc, info = self.task.step(z)
-        ended = term | trunc
-        for i in range(self.task.n):
-            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
-        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
-        finished = ended | (self.ctrl.index >= self.cfg.option_length)
-        rows = []
-        for i in np.flatnonzero(finished):
-            rows += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.cfg.sac.gamma)
+        rows, _, _ = self.stepper.step(self._choose, self.samples)
         if rows:
             self.replay.add(**{k: np.stack([r[k] for r in rows]) for k in rows[0]})
-        ended_rows = np.flatnonzero(ended)
-        self.ctrl.end(ended_rows)
-        self.history[ended_rows] = 0.0
-        if self.explore is not None:
-            self.explore.reset(ended_rows)
-        self.obs = obs2
         self.samples += self.task.n
 
     def _update(self) -> None:
