@@ -67,6 +67,16 @@ class KinematicTask(abc.ABC):
     def _evaluate(self) -> tuple[np.ndarray, np.ndarray, dict]:
         """-> reward [n], terminated [n] bool, info."""
 
+    @property
+    def xy(self) -> np.ndarray:
+        """Root X/Y [n, 2] of the characters (the same view as PhysicsTask.xy)."""
+        return self.low.xy
+
+    @property
+    def yaw(self) -> np.ndarray:
+        """Heading [n] of the characters (rad from +X)."""
+        return self.low.yaw
+
     def observe(self) -> np.ndarray:
         last = self.low.history[:, -1].numpy()
         return np.concatenate([self._task_obs(), self.low.velocity, last], axis=1).astype(np.float32)

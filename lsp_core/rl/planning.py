@@ -76,13 +76,7 @@ def planning_state(task, vae, context: int) -> tuple[torch.Tensor, np.ndarray, n
         frames = min(task.history_frames, window + vae.cfg.encoder_half_width)
         latents = encode_recent_states(vae, task.recent_qpos(frames))
         return latents[:, -min(window, frames):], task.xy, task.yaw
-    low = task.low
-    return low.history, low.xy, low.yaw
-
-
-def character_xy(task) -> np.ndarray:
-    """Root X/Y [n,2] of a physics or kinematic task's characters."""
-    return task.xy if hasattr(task, "recent_qpos") else task.low.xy
+    return task.low.history, task.xy, task.yaw
 
 
 class MPCPlanner:
@@ -116,8 +110,8 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
     n = task.n
     success_step = np.full(n, -1)
     alive = np.ones(n, bool)
-    closest = np.linalg.norm(character_xy(task) - task.goals[:, 0], axis=1)  # m, over the episode
-    trace = {"xy": [character_xy(task).copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
+    closest = np.linalg.norm(task.xy - task.goals[:, 0], axis=1)  # m, over the episode
+    trace = {"xy": [task.xy.copy()], "goals": task.goals[:, 0].copy(), "first_paths": None, "first_choice": None}
     plan = None
     for step in range(cfg.max_steps):
         if step % cfg.interval == 0:
@@ -130,7 +124,7 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
         success_step[newly] = step + 1
         closest = np.where(alive, np.minimum(closest, info["distance_m"]), closest)
         alive &= ~(term | trunc)
-        trace["xy"].append(np.where(alive[:, None], character_xy(task), np.nan))
+        trace["xy"].append(np.where(alive[:, None], task.xy, np.nan))
         if log is not None and (step + 1) % 100 == 0:
             log(f"planning step {step + 1}: {int((success_step > 0).sum())}/{n} goals reached")
         if not alive.any():
