@@ -58,6 +58,15 @@ class HighLevelConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"HighLevelConfig.{name} must be >= 1, got {getattr(self, name)}")
 
+    def task_settings(self, task: str) -> dict:
+        """The ``task_overrides`` that ``task``'s config has (e.g. GoToSphere has no ``area_m``); an unknown
+        task gets none here and is named by the task factory."""
+        from lsp_core.envs import config as task_config
+
+        cls = task_config.CONFIGS.get(task)
+        names = {f.name for f in dataclasses.fields(cls)} if cls is not None else set()
+        return {k: v for k, v in self.task_overrides.items() if k in names}
+
     @property
     def option_length(self) -> int:
         return {"options": self.options.length, "repeat": self.repeat}.get(self.method, 1)

@@ -67,15 +67,12 @@ def register(cli) -> None:
 
 def _task_overrides(args) -> dict:
     """The preset's task settings that this task's config has (as ``lsp train highlevel`` applies them)."""
-    import dataclasses
-
     from lsp_core.envs import config
     from lsp_core.highlevel.harness import preset
 
     if args.task not in config.CONFIGS:
         raise SystemExit(f"lsp highlevel: unknown task {args.task!r}; choose from {sorted(config.CONFIGS)}")
-    names = {f.name for f in dataclasses.fields(config.CONFIGS[args.task])}
-    return {k: v for k, v in preset(args.preset).task_overrides.items() if k in names}
+    return preset(args.preset).task_settings(args.task)
 
 
 def _explore_config(args):

@@ -89,7 +89,6 @@ def evaluate_run(run_dir, settings: dict, episodes: int = 20, every: int = 1) ->
     from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
     from lsp_core.models.vae import load_vae
     from lsp_core.runio import load_torch, read_metrics
-    from services.commands.highlevel_bus import _task_overrides
     from services.learner import Checkpoints
 
     torch.set_num_threads(1)
@@ -98,7 +97,7 @@ def evaluate_run(run_dir, settings: dict, episodes: int = 20, every: int = 1) ->
         raise SystemExit(f"lsp eval highlevel: no learner_*.pt under {Path(run_dir) / 'checkpoints'}")
     paths = [p for i, p in enumerate(paths) if i % every == 0 or i == len(paths) - 1]
     vae = load_vae(settings["vae_run"]).requires_grad_(False).eval()
-    overrides = _task_overrides(argparse.Namespace(task=settings["task"], preset=settings["preset"]))
+    overrides = harness.preset(settings["preset"]).task_settings(settings["task"])
     task = make_kinematic_task(settings["task"], vae, episodes, **overrides)
     prior = _prior_source(settings) if settings["method"] == "options" else None
     rows = []

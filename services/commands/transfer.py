@@ -140,7 +140,7 @@ def _makers(args, models):
         return harness.preset(args.preset, method=method, **overrides)
 
     base = make_cfg("none")
-    task_over = {k: v for k, v in base.task_overrides.items() if _task_has(args.task, k)}
+    task_over = base.task_settings(args.task)
     if getattr(args, "episode_steps", None):
         task_over["max_steps"] = args.episode_steps
 
@@ -150,15 +150,6 @@ def _makers(args, models):
         return make_kinematic_task(args.task, models["vae"], n, **task_over)
 
     return make_cfg, make_task
-
-
-def _task_has(task: str, field: str) -> bool:
-    import dataclasses
-
-    from lsp_core.envs import config
-
-    cls = config.CONFIGS.get(task)  # an unknown task is named by the task factory
-    return cls is not None and field in {f.name for f in dataclasses.fields(cls)}
 
 
 def cmd_compare(args) -> int:
