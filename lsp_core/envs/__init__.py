@@ -5,7 +5,7 @@ importing this package registers the Gymnasium ids ``lsp/Tracking-v0``, ``lsp/Go
 ``lsp/Gaps-v0``, ``lsp/Butterflies-v0``, ``lsp/Stairs-v0`` and ``lsp/GoToSphere-v0``.
 Observation layouts: docs/envs.md.
 """
-from lsp_core import humanoid  # noqa: F401,I001  (first: picks MUJOCO_GL before mujoco is imported)
+from lsp_core.body import humanoid  # noqa: F401,I001  (first: picks MUJOCO_GL before mujoco is imported)
 from lsp_core.envs.batch import NUM_ACTIONS, BatchEnv, make_task
 from lsp_core.envs.config import (CONFIGS, ButterfliesConfig, GapsConfig, GoToSphereConfig, GoToTargetsConfig, StairsConfig,
                                   TaskConfig, TrackingConfig, make_config)

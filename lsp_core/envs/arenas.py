@@ -1,6 +1,6 @@
 """Task arenas in MJCF (dm_control's mjcf and arena tools), compiled once per process.
 
-Each arena holds the V2020 walker (``lsp_core.humanoid``) on a free joint, plus task objects
+Each arena holds the V2020 walker (``lsp_core.body.humanoid``) on a free joint, plus task objects
 (paper App. B): gap platforms, stair boxes, butterflies (sites) and the net fixed to the left
 hand, goal markers (sites). Geometry that is randomised per episode (platform and stair
 lengths, sphere and goal positions) is written into a per-environment copy of the compiled
@@ -14,7 +14,7 @@ import functools
 import mujoco
 import numpy as np
 
-from lsp_core import humanoid
+from lsp_core.body import humanoid
 
 PHYSICS_DT_S = 0.005
 CORRIDOR_HALF_WIDTH_M = 4.0  # Gaps / Stairs corridor (Gehring et al. 2021: 8 m wide)

@@ -129,7 +129,7 @@ def bench_composer(seconds: float = 5.0, seed: int = 0) -> dict:
     from dm_control.locomotion.arenas import floors
     from dm_control.locomotion.tasks import go_to_target
 
-    from lsp_core import humanoid
+    from lsp_core.body import humanoid
 
     task = go_to_target.GoToTarget(humanoid.make_walker(), floors.Floor(), physics_timestep=config.PHYSICS_DT_S,
                                    control_timestep=config.CONTROL_DT_S)

@@ -1,7 +1,7 @@
 """Offscreen rendering of an env for people: a PNG strip, an animated GIF or an MP4 (issue 4, item 6).
 
 MuJoCo's offscreen renderer needs OpenGL without a display: EGL (``MUJOCO_GL=egl``, Debian
-``libegl1``) or OSMesa (``MUJOCO_GL=osmesa``, ``libosmesa6``). ``lsp_core.humanoid`` picks EGL
+``libegl1``) or OSMesa (``MUJOCO_GL=osmesa``, ``libosmesa6``). ``lsp_core.body.humanoid`` picks EGL
 when no DISPLAY is set. Without GL, :func:`gl_available` says why and callers skip cleanly.
 MP4 needs an ``ffmpeg`` binary on PATH (Debian ``ffmpeg``); GIF needs only Pillow.
 """
@@ -12,7 +12,7 @@ import os
 import shutil
 from pathlib import Path
 
-from lsp_core import humanoid  # noqa: F401,I001  (sets MUJOCO_GL before mujoco picks its GL backend)
+from lsp_core.body import humanoid  # noqa: F401,I001  (sets MUJOCO_GL before mujoco picks its GL backend)
 import mujoco
 import numpy as np
 

@@ -18,7 +18,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from lsp_core import humanoid
+from lsp_core.body import humanoid
 
 PREFIX = humanoid.WALKER_PREFIX
 TOUCH_THRESHOLD = 1e-3  # dm_control legacy_base: touch sensors are thresholded to {0, 1}

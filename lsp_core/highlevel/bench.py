@@ -13,7 +13,7 @@ import time
 import numpy as np
 import torch
 
-from lsp_core.kinematic_lowlevel import rollout_root_paths
+from lsp_core.highlevel.kinematic_lowlevel import rollout_root_paths
 
 
 def matmul_flops_per_s(size: int = 1024, repeats: int = 20) -> float:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from lsp_core.highlevel import harness
-from lsp_core.rl import integrations as integ
+from lsp_core.highlevel import integrations as integ
 from lsp_core.runio import save_png
 
 

@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lsp_core.rl import integrations as integ
-from lsp_core.rl.replay import ReplayBuffer
-from lsp_core.rl.sac import SACConfig, SACLearner
+from lsp_core.highlevel import integrations as integ
+from lsp_core.highlevel.replay import ReplayBuffer
+from lsp_core.highlevel.sac import SACConfig, SACLearner
 
 METHODS = ("none", "explore", "regularize", "options", "repeat", "explore-lstm", "explore-dataset", "raw")
 NO_PRIOR_METHODS = ("none", "repeat", "raw")  # raw: SAC on the 56 actuator commands, no pi_lo (physics tasks only)

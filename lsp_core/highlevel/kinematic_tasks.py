@@ -4,7 +4,7 @@ The rules are those of :mod:`lsp_core.envs.tasks` (same configs): GoToTargets (g
 ``area_m`` square, reward 1 within ``reach_m``, the next goal at once; the agent sees the current and
 next goal relative to the torso, in the heading frame) and GoToSphere (goal on a ``radius_m`` circle,
 reward -distance, success within ``reach_m`` ends the episode). The character is a
-:class:`~lsp_core.kinematic_lowlevel.KinematicLowLevel`, so a step costs one batched VAE decode.
+:class:`~lsp_core.highlevel.kinematic_lowlevel.KinematicLowLevel`, so a step costs one batched VAE decode.
 
 High-level observation per env: task observation, the character's heading-frame velocity (2) and the
 last latent (D), as one float32 vector. ``reset(seeds)`` starts every env from its own seed (the
@@ -17,7 +17,7 @@ import abc
 import numpy as np
 
 from lsp_core.envs import config as task_config
-from lsp_core.kinematic_lowlevel import KinematicLowLevel
+from lsp_core.highlevel.kinematic_lowlevel import KinematicLowLevel
 
 
 def to_heading_frame(vec_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:

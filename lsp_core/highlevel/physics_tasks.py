@@ -8,7 +8,7 @@ truncated, info)`` with ``info["final_obs"]`` and auto-reset, and ``goals`` on t
 
 - **Action.** The high-level action z [n,D] is a tanh-bounded latent (SAC's squashed Gaussian, App. C.4);
   the humanoid executes pi_lo's *mean* action for (proprio, z, ref_offset_xy = 0), the input layout the
-  low level was trained on (:data:`lsp_core.lowlevel_policy.POLICY_KEYS`; App. C: the offset is zero on
+  low level was trained on (:data:`lsp_core.lowlevel.policy.POLICY_KEYS`; App. C: the offset is zero on
   transfer tasks). With ``policy=None`` (the "SAC on raw actions" baseline, App. "SAC and Action Repeat")
   z is the 56-d actuator command itself.
 - **Observation.** The task's own observation (App. B: e.g. the relative current and next goal) followed
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from lsp_core.envs import NUM_ACTIONS, PROPRIO_SIZE, BatchEnv, make_config
-from lsp_core.lowlevel_policy import POLICY_KEYS, flatten_obs
+from lsp_core.lowlevel.policy import POLICY_KEYS, flatten_obs
 
 PHYSICS_TASKS = ("gototargets", "gaps", "butterflies", "stairs", "gotosphere")
 OFFSET_DIM = 2  # ref_offset_xy, zero on transfer tasks
@@ -130,7 +130,7 @@ class PhysicsTask:
 def make_physics_task(name: str, num_envs: int, policy=None, history_frames: int = 32, seed: int = 0,
                       **cfg_overrides) -> PhysicsTask:
     """A physics transfer task by name with the task config's (paper) defaults, overridable per field;
-    ``policy`` is the frozen pi_lo (:func:`lsp_core.lowlevel_policy.load_frozen_lowlevel`) or None for raw actions."""
+    ``policy`` is the frozen pi_lo (:func:`lsp_core.lowlevel.policy.load_frozen_lowlevel`) or None for raw actions."""
     key = name.lower()
     if key not in PHYSICS_TASKS:
         raise ValueError(f"no physics transfer task {name!r}; choose one of {list(PHYSICS_TASKS)}")

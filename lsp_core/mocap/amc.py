@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsp_core import humanoid
+from lsp_core.body import humanoid
 
 CONTROL_DT_S = 0.03
 AMC_FPS = 120.0

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsp_core import humanoid
+from lsp_core.body import humanoid
 from lsp_core.mocap.amc import (CONTROL_DT_S, FLOOR_PERCENTILE, MIN_FRAMES, ClipImportError, clean_qpos,
                                 lowest_foot_height, resample_qpos)
 from lsp_core.mocap.expmap import choose_euler_branch, matrix_to_euler_zyx

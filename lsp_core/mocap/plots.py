@@ -26,7 +26,7 @@ def plot_clip(qpos: np.ndarray, out: str | Path, title: str = "", num_poses: int
     import matplotlib.pyplot as plt
     import torch
 
-    from lsp_core.features import kinematics
+    from lsp_core.body.features import kinematics
 
     kin = kinematics()
     with torch.no_grad():

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsp_core import features as feats
+from lsp_core.body import features as feats
 from lsp_core.runio import atomic_path, read_json, write_json
 
 STORE_VERSION = 1
@@ -95,7 +95,7 @@ class ClipStore:
             return f["qpos"]
 
     def features(self, clip_id: str) -> np.ndarray:
-        """Un-normalised features [T, F] float32 (``lsp_core.features`` layout)."""
+        """Un-normalised features [T, F] float32 (``lsp_core.body.features`` layout)."""
         with self._load(clip_id) as f:
             return f["features"]
 

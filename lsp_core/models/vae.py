@@ -7,7 +7,7 @@ q(u|x) = N(mu, std^2), KL-regularised towards N(0, 1). The latent state is ``z =
 "tanh activations to encoded states"); ``lsp encode`` stores ``mu`` and ``std`` (pre-tanh), so the
 latent of a frame is ``tanh(mu)`` and a posterior sample is ``tanh(mu + std * eps)``.
 The decoder mirrors the encoder, its last layer a transposed convolution, then an output convolution
-back to the F = 177 features of :mod:`lsp_core.features` (normalised by the store's feature stats).
+back to the F = 177 features of :mod:`lsp_core.body.features` (normalised by the store's feature stats).
 
 Shapes: B batch, T frames, F features, D latent dims.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from lsp_core import features as feats
+from lsp_core.body import features as feats
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,7 @@ def load_vae(run_dir: str | Path, name: str = "vae", expect_latent_dim: int | No
              expect_num_features: int | None = None) -> VAE:
     """Load the VAE of a run directory (``<run_dir>/<name>.pt``, weights_only) in eval mode.
 
-    Refuses a checkpoint whose feature layout differs from :mod:`lsp_core.features`, or whose latent
+    Refuses a checkpoint whose feature layout differs from :mod:`lsp_core.body.features`, or whose latent
     size / feature count differs from what the caller expects, naming both values.
     """
     from lsp_core.runio import load_torch
@@ -162,7 +162,7 @@ def check_vae_checkpoint(ckpt: dict, where: str, expect_latent_dim: int | None =
     layout = ckpt.get("feature_layout")
     if layout != feature_layout():
         got = "missing" if layout is None else f"{len(layout)} features starting {layout[:3]}"
-        raise ValueError(f"VAE checkpoint {where} has feature layout {got}, but lsp_core.features has "
+        raise ValueError(f"VAE checkpoint {where} has feature layout {got}, but lsp_core.body.features has "
                          f"{len(feature_layout())} features starting {feature_layout()[:3]}")
     cfg = ckpt["config"]
     if expect_latent_dim is not None and cfg["latent_dim"] != expect_latent_dim:

@@ -20,7 +20,7 @@ import math
 import numpy as np
 import torch
 
-from lsp_core import features as feats
+from lsp_core.body import features as feats
 from lsp_core.training import vae_loss
 
 TEN_SECONDS = int(round(10.0 / feats.DT_S))  # 333 frames at 33.3 Hz

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lsp_core import features as feats
+from lsp_core.body import features as feats
 from lsp_core.runio import read_metrics, save_png
 
 

@@ -1,7 +1,7 @@
 """The VAE's kinematic reconstruction loss (paper Section 2.2, App. C.1).
 
 Decoded and reference features are mapped through the differentiable forward kinematics
-(:func:`lsp_core.features.features_to_pose_torch`, root X/Y integrated from the window start) and
+(:func:`lsp_core.body.features.features_to_pose_torch`, root X/Y integrated from the window start) and
 scored CoMic-style without velocities::
 
     L = -1/2 (1 - (d_jpos + d_jrot) / 0.6 + 0.1 r_root + 0.15 r_app + 0.65 r_bq)
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from lsp_core import features as feats
+from lsp_core.body import features as feats
 
 APPENDAGES = ("head", "lwrist", "rwrist", "ltoes", "rtoes")  # App. C.1: head, wrists, toes
 

@@ -1,0 +1,239 @@
+"""Soft Actor-Critic for the high-level policy (Haarnoja et al. 2018; paper Section 3, App. C.4).
+
+pi_hi(z | s) is a tanh-squashed diagonal Gaussian over latents (the high-level action space), on a
+D2RL trunk (4 hidden layers of 256 with input skips, App. C.4); twin critics of the same shape.
+Automatic entropy tuning with target entropy -D, initial temperature 1 (App. C.4 table).
+
+Two extensions, both from Section 3, enter through the batch (compose, don't subclass):
+
+- Regularize (Sec. 3.2): with ``batch["prior_z0"]`` [B,D] and ``batch["reg_weight"]`` (delta), the
+  policy loss gains delta * -log pi_hi(z0 | s) (forward KL to the prior up to its constant).
+- Step-conditioned critic (Sec. 3.3, Whitney et al. 2020): with ``option_length`` k > 1 the critics
+  take (s_t, z_{t-i}, i) (i one-hot); ``batch["discount"]`` holds gamma^(k-i) and ``batch["reward"]``
+  the discounted reward sum to the option's end, so the target is R + gamma^(k-i) V(s_{t+k-i}); the
+  policy is scored with Q(s, z, 0).
+
+Batch keys (float32 tensors): obs [B,O], action [B,D], reward [B], next_obs [B,O], done [B] (1 = no
+bootstrap), optional discount [B], step_index [B], prior_z0 [B,D], reg_weight [] or [B].
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lsp_core.models.d2rl import D2RLMLP
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def make_d2rl(in_dim: int, out_dim: int, hidden: int, layers: int) -> D2RLMLP:
+    """A D2RL trunk (input skips, App. C.4) without the per-sample input LayerNorm.
+
+    LayerNorm over one input vector removes its mean and scale; for a critic's [s, z] input that
+    discards how far the goal is and how large the action is (a contextual bandit is not learnable),
+    so the high level feeds raw inputs (the paper asks layer norm of the low-level networks only).
+    """
+    net = D2RLMLP(in_dim, out_dim, hidden, layers)
+    net.input_norm = nn.Identity()
+    return net
+ATANH_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """High-level SAC (App. C.4 table; others as Haarnoja et al. 2018)."""
+
+    lr: float = 1e-4  # App. C.4: learning rate 0.0001
+    batch_size: int = 256  # App. C.4
+    replay_size: int = 5_000_000  # App. C.4: replay buffer 5M
+    samples_per_update: int = 300  # App. C.4: samples between gradient steps
+    grad_steps: int = 50  # App. C.4: gradient steps
+    warmup_samples: int = 10_000  # App. C.4: uniform random latents, no updates
+    init_temperature: float = 1.0  # App. C.4: initial temperature coefficient
+    num_actors: int = 5  # App. C.4
+    hidden: int = 256  # App. C.4: 4 hidden layers of 256 with input skips
+    layers: int = 4
+    gamma: float = 0.99  # Haarnoja et al. 2018
+    tau: float = 0.005  # Haarnoja et al. 2018 target smoothing
+    option_length: int = 1  # k of the step-conditioned critic (Sec. 3.3); 1 = plain SAC
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "replay_size", "samples_per_update", "grad_steps", "num_actors", "hidden", "layers",
+                     "option_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.init_temperature <= 0:
+            raise ValueError(f"SACConfig.lr and init_temperature must be > 0, got {self.lr}, {self.init_temperature}")
+        if not 0 < self.gamma <= 1 or not 0 < self.tau <= 1:
+            raise ValueError(f"SACConfig.gamma and tau must be in (0, 1], got {self.gamma}, {self.tau}")
+        if self.warmup_samples < 0:
+            raise ValueError(f"SACConfig.warmup_samples must be >= 0, got {self.warmup_samples}")
+
+
+class TanhGaussianPolicy(nn.Module):
+    """pi(z | s): z = tanh(u), u ~ N(mu(s), sigma(s)^2); ``forward(obs [B,O]) -> (mean, log_std) [B,D]``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layers: int = 4) -> None:
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.trunk = make_d2rl(obs_dim, 2 * act_dim, hidden, layers)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.trunk(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised z [B,D] and log pi(z|s) [B]."""
+        mean, log_std = self(obs)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        u = mean + log_std.exp() * eps
+        return torch.tanh(u), tanh_gaussian_log_prob(mean, log_std, u)
+
+    def act(self, obs: torch.Tensor, deterministic: bool, generator: torch.Generator | None = None) -> torch.Tensor:
+        with torch.no_grad():
+            if deterministic:
+                return torch.tanh(self(obs)[0])
+            return self.sample(obs, generator)[0]
+
+    def log_prob(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """log pi(z | s) [B] of given squashed actions z [B,D] (clamped inside (-1, 1))."""
+        mean, log_std = self(obs)
+        u = torch.atanh(z.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
+        return tanh_gaussian_log_prob(mean, log_std, u)
+
+
+def tanh_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log density of z = tanh(u) for u ~ N(mean, exp(log_std)^2): [B,D] -> [B] (change of variables)."""
+    normal = -0.5 * ((u - mean) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))  # log(1 - tanh(u)^2), stable
+    return (normal - log_det).sum(-1)
+
+
+class TwinCritic(nn.Module):
+    """Q_1, Q_2 (s, z[, i]) -> [B] each; i one-hot over the option length when k > 1."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layers: int = 4, option_length: int = 1) -> None:
+        super().__init__()
+        self.option_length = option_length
+        in_dim = obs_dim + act_dim + (option_length if option_length > 1 else 0)
+        self.q1 = make_d2rl(in_dim, 1, hidden, layers)
+        self.q2 = make_d2rl(in_dim, 1, hidden, layers)
+
+    def forward(self, obs, action, step_index=None) -> tuple[torch.Tensor, torch.Tensor]:
+        parts = [obs, action]
+        if self.option_length > 1:
+            index = torch.zeros(obs.shape[0], dtype=torch.long) if step_index is None else step_index.long()
+            parts.append(F.one_hot(index.clamp(0, self.option_length - 1), self.option_length).to(obs.dtype))
+        x = torch.cat(parts, dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+class SACLearner:
+    """``step(batch) -> metrics``; ``state_dict`` / ``load_state_dict`` cover nets, optimisers, alpha and counters.
+
+    Call sequence: build, then ``step`` per gradient step; ``policy`` is what actors run
+    (``export_weights()`` gives its version and parameters).
+    """
+
+    def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int, seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
+        self.policy = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.layers)
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.option_length)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.version = 0
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
+        alpha = self.log_alpha.exp().detach()
+        discount = batch.get("discount")
+        discount = torch.full_like(batch["reward"], self.cfg.gamma) if discount is None else discount
+        with torch.no_grad():
+            next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
+            tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
+            value = torch.min(tq1, tq2) - alpha * next_logp
+            target = batch["reward"] + (1.0 - batch["done"]) * discount * value
+        q1, q2 = self.critic(batch["obs"], batch["action"], batch.get("step_index"))
+        loss = 0.5 * ((q1 - target).square().mean() + (q2 - target).square().mean())
+        return loss, {"loss/critic": loss.item(), "sac/q_mean": q1.mean().item(), "sac/target_mean": target.mean().item()}
+
+    def _policy_loss(self, batch) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        z, logp = self.policy.sample(batch["obs"], self.generator)
+        q1, q2 = self.critic(batch["obs"], z, None)  # Q(s, z, 0) (Sec. 3.3)
+        alpha = self.log_alpha.exp().detach()
+        loss = (alpha * logp - torch.min(q1, q2)).mean()
+        metrics = {"sac/entropy": -logp.mean().item()}
+        if "prior_z0" in batch:  # Sec. 3.2: + delta * -log pi(z0 | s)
+            reg = -self.policy.log_prob(batch["obs"], batch["prior_z0"])
+            delta = torch.as_tensor(batch.get("reg_weight", 0.0), dtype=reg.dtype)
+            loss = loss + (delta * reg).mean()
+            metrics["loss/regularize_nll"] = reg.mean().item()
+        return loss, logp.detach(), metrics
+
+    def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One gradient step on critics, policy and temperature; returns flat metrics."""
+        critic_loss, metrics = self._critic_loss(batch)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.critic.requires_grad_(False)
+        policy_loss, logp, pol_metrics = self._policy_loss(batch)
+        self.policy_opt.zero_grad(set_to_none=True)
+        policy_loss.backward()
+        self.policy_opt.step()
+        self.critic.requires_grad_(True)
+        alpha_loss = -(self.log_alpha * (logp + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        with torch.no_grad():
+            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+                tp.lerp_(p, self.cfg.tau)
+        self.version += 1
+        return {**metrics, **pol_metrics, "loss/policy": policy_loss.item(), "loss/alpha": alpha_loss.item(),
+                "sac/alpha": self.alpha, "sac/version": float(self.version)}
+
+    def export_weights(self) -> tuple[int, dict]:
+        return self.version, {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+
+    def policy_weights(self) -> tuple[dict, dict]:
+        """(arch, params as numpy) for the learner service's weights messages (services.learner.service.Algorithm)."""
+        arch = {"net": "sac_tanh_gaussian_d2rl", "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "hidden": self.cfg.hidden, "layers": self.cfg.layers}
+        return arch, {k: v.detach().cpu().numpy() for k, v in self.policy.state_dict().items()}
+
+    def state_dict(self) -> dict:
+        return {"config": asdict(self.cfg), "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+                "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict(), "version": self.version, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if (state.get("obs_dim"), state.get("act_dim")) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"SAC checkpoint has obs/act dims {(state.get('obs_dim'), state.get('act_dim'))}, "
+                             f"this learner has {(self.obs_dim, self.act_dim)}")
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.policy_opt.load_state_dict(state["policy_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.version = int(state["version"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,249 @@
+"""A high-level SAC actor on the bus (``lsp highlevel actor``; paper Section 3, App. C.4).
+
+It runs ``envs`` instances of a transfer task on the frozen kinematic low level (the VAE decodes each
+latent; nothing of the low level trains), acts with the newest ``weights/<policy>`` it holds, and
+publishes every ``batch_steps`` env steps one ``transitions`` message on ``traj/<actor>``. While it
+holds version 0 (the learner has not updated yet: SAC warm-up, App. C.4) it acts with uniform random
+latents in [-1, 1]^D. Newer weights are applied between batches; their version goes with the data.
+The learner's ``arch["samples_budget"]`` keeps the App. C.4 ratio of samples to gradient steps across
+processes: at that global sample count the actor waits (``throttled_waits``) for newer weights.
+
+Methods (``--method``; the in-process twin is :mod:`lsp_core.highlevel.harness`):
+
+- ``none``: plain SAC; ``explore`` (Sec. 3.1): :class:`~lsp_core.highlevel.integrations.Explore` with the
+  prior service as its source; eps is annealed over the *global* sample count, the learner's count
+  broadcast in the weights (``arch["samples"]``) plus this actor's steps since those weights.
+- ``options`` (Sec. 3.3) / ``repeat`` (action-repeat baseline): an
+  :class:`~lsp_core.highlevel.integrations.OptionController` of length k (the learner's
+  ``SACConfig.option_length``, broadcast as ``arch["option_length"]``) continues the first latent with
+  the prior at temperature 0 (or repeats it); transitions are step-conditioned: ``step_index`` i, the
+  reward discounted to the option's end and ``discount`` gamma^(k-i), gamma from ``arch["gamma"]``.
+- ``regularize`` (Sec. 3.2): plain acting; each transition carries ``context``, the last c executed
+  latents before its observation, for the learner's prior regularizer.
+
+A prior service that is down makes Explore follow the policy and Options repeat the first latent;
+both are counted (``explore/prior_failures``, ``options/prior_failures``) and the prior is asked
+again after a short back-off (:mod:`services.prior.sources`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lsp_core.highlevel import integrations as integ
+from services.actors.lowlevel import EpisodeStats
+
+log = logging.getLogger("lsp.highlevel_actor")
+SAC_ARCH = "sac_tanh_gaussian_d2rl"
+METHODS = ("none", "explore", "options", "repeat", "regularize")
+
+
+@dataclass(frozen=True)
+class HighLevelActorConfig:
+    actor_id: int = 0
+    task: str = "gototargets"           # App. B transfer task, kinematic version
+    envs: int = 2                        # App. C.4: 5 actors in total; each may step several instances
+    batch_steps: int = 16                # env steps per transitions message
+    seed: int = 0
+    max_batches: int | None = None
+    method: str = "none"                 # one of METHODS (Section 3)
+    context: int = 1                     # c: latents conditioning Explore / sent for Regularize (c in {1, 4, 8})
+    explore: integ.ExploreConfig = field(default_factory=integ.ExploreConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("envs", "batch_steps", "context"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"HighLevelActorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.method not in METHODS:
+            raise ValueError(f"HighLevelActorConfig.method {self.method!r} is not one of {METHODS}")
+
+    @property
+    def needs_prior(self) -> bool:
+        return self.method in ("explore", "options")
+
+
+def policy_from_weights(msg: dict, reuse=None):
+    """The TanhGaussianPolicy a SAC weights message describes (``reuse`` when its shape matches)."""
+    import torch
+
+    from lsp_core.highlevel.sac import TanhGaussianPolicy
+
+    arch = dict(msg["arch"])
+    if arch.get("net") != SAC_ARCH:
+        raise ValueError(f"weights arch net {arch.get('net')!r} is not {SAC_ARCH!r} (is the learner running --algo sac?)")
+    shape = (arch["obs_dim"], arch["act_dim"], arch["hidden"], arch["layers"])
+    policy = reuse if reuse is not None and reuse.shape == shape else TanhGaussianPolicy(*shape)
+    policy.shape = shape
+    policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in msg["params"].items()})
+    return policy.eval()
+
+
+def learner_schedule(arch: dict, method: str) -> tuple[int, float, int]:
+    """(samples, gamma, option_length) a learner broadcasts; an options/repeat actor needs k > 1 and vice versa."""
+    samples, gamma, k = int(arch.get("samples", 0)), float(arch.get("gamma", 0.99)), int(arch.get("option_length", 1))
+    if (method in ("options", "repeat")) != (k > 1):
+        raise ValueError(f"actor method {method!r} does not match the learner's option_length {k} "
+                         "(run the learner with --method options/repeat for k > 1)")
+    return samples, gamma, k
+
+
+class HighLevelStepper:
+    """One actor's envs: the harness's :class:`~lsp_core.highlevel.harness.TransferStepper` (options,
+    Explore, history; Sec. 3) plus episode statistics and the packing of transitions messages.
+
+    ``collect(policy, gen, samples)`` -> (transitions fields or None, env steps taken); ``policy`` None acts
+    with uniform random latents (warm-up). Rows are emitted when an option (k = 1: every step) ends.
+    """
+
+    def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float) -> None:
+        from lsp_core.highlevel.harness import TransferStepper
+        from services.prior.sources import RepeatOnFailure
+
+        n, dim = task.n, task.latent_dim
+        self.cfg, self.task, self.k, self.gamma = cfg, task, option_length, gamma
+        self.continuation = RepeatOnFailure(prior_source) if cfg.method == "options" else None
+        opts = integ.OptionsConfig(option_length, "prior" if cfg.method == "options" else "repeat")
+        explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
+        explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
+        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if cfg.method == "explore" else None
+        self.stepper = TransferStepper(task, integ.OptionController(opts, n, dim, self.continuation), self.explore,
+                                       cfg.context, gamma, [cfg.seed * 100_003 + i for i in range(n)])
+        self.episodes = EpisodeStats(n)
+        self.rng = np.random.default_rng(cfg.seed)
+
+    def step(self, policy, gen, samples: int) -> list[dict]:
+        """One env step of every instance; returns the transitions whose option ended."""
+        import torch
+
+        def choose(obs):
+            if policy is None:
+                return self.rng.uniform(-1.0, 1.0, (len(obs), self.task.latent_dim)).astype(np.float32)
+            return policy.act(torch.as_tensor(obs), deterministic=False, generator=gen).numpy()
+
+        rows, reward, ended = self.stepper.step(choose, samples)
+        self.episodes.step(reward, ended)
+        return rows
+
+    def collect(self, policy, gen, samples: int) -> tuple[dict | None, int]:
+        rows, steps = [], 0
+        for _ in range(self.cfg.batch_steps):
+            rows += self.step(policy, gen, samples + steps)
+            steps += self.task.n
+        if not rows:
+            return None, steps
+        out = {"obs": np.stack([r["obs"] for r in rows]), "actions": np.stack([r["action"] for r in rows]),
+               "rewards": np.array([r["reward"] for r in rows]), "next_obs": np.stack([r["next_obs"] for r in rows]),
+               "terminated": np.array([r["done"] for r in rows]) > 0.5}
+        out = {k: v if k == "terminated" else v.astype(np.float32) for k, v in out.items()}
+        if self.k > 1:
+            out["step_index"] = np.array([r["step_index"] for r in rows], np.int32)
+            out["discount"] = np.array([r["discount"] for r in rows], np.float32)
+        if self.cfg.method == "regularize":
+            out["context"] = np.stack([r["context"] for r in rows]).astype(np.float32)
+        out["episode_lengths"], out["episode_returns"] = self.episodes.drain()
+        return out, steps
+
+    def counts(self, samples: int) -> dict:
+        out = {"samples/global": samples}
+        if self.explore is not None:
+            out.update(self.explore.counts)
+            out["explore/eps"] = self.explore.eps(samples)
+        if self.continuation is not None:
+            out["options/prior_failures"] = self.continuation.failures
+        return out
+
+
+def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: threading.Event, report=None,
+                        prior_source=None) -> int:
+    """Act and publish until ``stop`` or ``cfg.max_batches``; apply newer weights between batches. Returns batches sent."""
+    import torch
+
+    if cfg.needs_prior and prior_source is None:
+        raise ValueError(f"method {cfg.method!r} needs a prior source")
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
+    base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
+    held = None
+    while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
+        newest = weights.latest()
+        if newest is not None and newest is not held:      # the source keeps only weights that supersede
+            version, held = int(newest["version"]), newest
+            policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
+            base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
+            budget = newest["arch"].get("samples_budget")       # None: the learner sets no limit
+            own_steps, applied = 0, applied + 1
+            if stepper is None:
+                stepper = HighLevelStepper(cfg, task, prior_source, k, gamma)
+            elif (stepper.k, stepper.gamma) != (k, gamma):
+                raise ValueError(f"the learner changed option_length/gamma from {(stepper.k, stepper.gamma)} to {(k, gamma)}")
+        if version < 0 or not sink.ready():
+            stop.wait(0.05)
+            continue
+        samples = base_samples + own_steps
+        if budget is not None and samples >= budget:    # App. C.4 ratio: wait for the learner's gradient steps
+            throttled += 1
+            stop.wait(0.005)
+            continue
+        fields, taken = stepper.collect(policy, gen, samples)
+        own_steps, steps = own_steps + taken, steps + taken
+        if fields is not None:
+            sink.put({**fields, "actor_id": cfg.actor_id, "policy_version": version, "seq": sent})
+            sent += 1
+        if report is not None:
+            stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
+                     "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
+                     **stepper.counts(base_samples + own_steps)}
+            report({**stats, **getattr(prior_source, "counts", {})})
+    return sent
+
+
+def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "highlevel", task_overrides=None,
+          prior_cfg=None) -> int:
+    """``lsp highlevel actor`` (STYLE.md shape C): join the bus, load the frozen VAE, act until stopped.
+
+    ``prior_cfg`` (:class:`~services.prior.sources.PriorSourceConfig`; None or no endpoints): query the
+    prior service through this actor's own bus session (same router, same run)."""
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.models.vae import load_vae
+    from services.bus.session import Bus, StopOnSignal, ZenohTrajectorySink, ZenohWeightsSource
+    from services.prior.sources import PriorSourceConfig, ResilientPrior
+
+    vae = load_vae(vae_run).requires_grad_(False).eval()
+    task = make_kinematic_task(cfg.task, vae, cfg.envs, **(task_overrides or {}))
+    with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:
+        source = ZenohWeightsSource(bus, policy_name)
+        sink = ZenohTrajectorySink(bus, cfg.actor_id, kind="transitions")
+        prior = ResilientPrior(prior_cfg or PriorSourceConfig(run=bus_cfg.run), bus.session) if cfg.needs_prior else None
+        while not stop.is_set() and source.latest() is None:
+            if not source.fetch(timeout_s=2.0):
+                log.info("actor %d: waiting for weights on weights/%s", cfg.actor_id, policy_name)
+                stop.wait(0.5)
+        last = [0.0]
+
+        def report(stats: dict) -> None:
+            if time.monotonic() - last[0] >= 0.5:
+                last[0] = time.monotonic()
+                bus.publish_metrics(stats)
+        try:
+            sent = run_highlevel_actor(cfg, task, source, sink, stop, report, prior)
+        finally:
+            if prior is not None:
+                prior.close()
+        log.info("actor %d: stopped after %d transition batches (%d bytes)", cfg.actor_id, sent, sink.bytes_sent)
+    return 0
+
+
+def obs_spec(vae_run: str, task: str = "gototargets", task_overrides=None):
+    """The learner's ObsSpec for ``task`` on this VAE: policy input = task obs, action = latent."""
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.models.vae import load_vae
+    from services.learner.service import ObsSpec
+
+    env = make_kinematic_task(task, load_vae(vae_run).requires_grad_(False).eval(), 1, **(task_overrides or {}))
+    return ObsSpec(env.obs_dim, env.obs_dim, env.latent_dim, ("task",))

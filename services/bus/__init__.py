@@ -1,0 +1,1 @@
+"""Bus plumbing: Zenoh sessions and adapters (session), the router process, and the prior client."""

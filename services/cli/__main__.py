@@ -1,0 +1,6 @@
+"""``python -m services.cli`` is ``lsp``."""
+import sys
+
+from services.cli.main import main
+
+sys.exit(main())

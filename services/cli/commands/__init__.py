@@ -1,0 +1,1 @@
+"""Command modules of the ``lsp`` CLI (see services/cli/main.py)."""

@@ -1,0 +1,87 @@
+"""``lsp data import|stats|show`` and the demo's data step."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.cli.common import DATA_ENV, add_data_flag, print_json, resolve_data
+
+
+def register(cli) -> None:
+    p = cli.command("data", "import", cmd_import, help="import CMU AMC / exp-map / DeepMimic clips into a clip store",
+                    group_help="mocap clip store: import, inspect")
+    p.add_argument("sources", nargs="*", help=f"files or folders (default: ${DATA_ENV})")
+    p.add_argument("--out", required=True, help="clip store directory (created or merged into)")
+    p.add_argument("--json", action="store_true", help="print a JSON report on the last line")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = cli.command("data", "stats", cmd_stats, help="summarise a clip store (or import raw clips first)")
+    add_data_flag(p)
+    p.add_argument("--json", action="store_true")
+
+    p = cli.command("data", "show", cmd_show, help="draw a clip: root path from above and stick figures")
+    p.add_argument("clip_id")
+    add_data_flag(p)
+    p.add_argument("--out", required=True, help="PNG file")
+
+
+def open_store(data: str | None, cache_dir: Path | None = None):
+    """A ClipStore from ``--data``/``$LSP_DATA``: a store directory, or raw clips imported once
+    into ``cache_dir`` (default ``runs/data/<name>``)."""
+    from lsp_core.mocap import ClipStore
+    from lsp_core.mocap.importer import import_clips
+
+    path = resolve_data(data)
+    if (path / "index.json").exists():
+        return ClipStore(path)
+    cache_dir = cache_dir or Path("runs") / "data" / path.name
+    if not (cache_dir / "index.json").exists():
+        print(f"{path} holds raw clips: importing them into {cache_dir} (once)", flush=True)
+        import_clips([path], cache_dir, log=lambda msg: print(msg, flush=True))
+    return ClipStore(cache_dir)
+
+
+def cmd_import(args) -> int:
+    from lsp_core.mocap.importer import import_clips
+
+    sources = args.sources or [str(resolve_data(None))]
+    report = import_clips(sources, args.out, progress=not args.no_progress)
+    print(f"imported {len(report.imported)} clips into {args.out}; skipped {len(report.skipped)}")
+    if args.json:
+        print_json(report.to_dict())
+    return 0
+
+
+def cmd_stats(args) -> int:
+    store = open_store(args.data)
+    stats = store.stats()
+    if args.json:
+        print_json(stats)
+    else:
+        print(f"{store.path}: {stats['clips']} clips, {stats['minutes']:.1f} min "
+              f"({stats['train_clips']} train / {stats['valid_clips']} valid), by tag {stats['by_tag']}")
+    return 0
+
+
+def cmd_show(args) -> int:
+    from lsp_core.mocap.plots import plot_clip
+
+    store = open_store(args.data)
+    info = store.info(args.clip_id)
+    out = plot_clip(store.qpos(args.clip_id), args.out, title=f"{info['id']} ({info['tag']}, {info['seconds']} s)")
+    print(f"wrote {out}")
+    return 0
+
+
+def demo_data(args, out_dir: Path) -> dict:
+    """Import the mocap data (once), print its stats, draw one clip."""
+    from lsp_core.mocap.plots import plot_clip
+
+    store = open_store(getattr(args, "data", None), cache_dir=out_dir / "store")
+    stats = store.stats()
+    clip_id = store.ids(split="train")[0]
+    png = plot_clip(store.qpos(clip_id), out_dir / "plots" / f"clip_{clip_id}.png", title=clip_id)
+    args.store = str(store.path)
+    return {"store": str(store.path), "stats": stats, "clip_plot": str(png)}
+
+
+DEMO_STEPS = [(10, "mocap clip store", demo_data)]

@@ -1,0 +1,85 @@
+"""The ``lsp`` command line: ``lsp <group> <command> [flags]``.
+
+Each module in ``services/cli/commands/`` owns some commands and exposes
+``register(cli: CommandLine) -> None``. Modules are discovered at start-up, so adding a
+command never means editing a central list. A module may also expose
+``DEMO_STEPS = [(order, title, function(args, out_dir) -> dict)]`` that ``lsp demo`` runs in
+ascending ``order``. Heavy imports (torch, mujoco) belong inside the handlers so that
+``lsp --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from typing import Callable
+
+import services.cli.commands as commands_pkg
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("lsp")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+class CommandLine:
+    """Builds the argparse tree; ``command('train', 'vae', ...)`` adds ``lsp train vae``."""
+
+    def __init__(self) -> None:
+        self.parser = argparse.ArgumentParser(
+            prog="lsp", description="Latent space priors for a simulated humanoid (Gehring et al., TMLR 2023).")
+        self.parser.add_argument("--version", action="version", version=f"lsp {_version()}")
+        self._top = self.parser.add_subparsers(dest="group", metavar="<group>")
+        self._groups: dict[str, argparse._SubParsersAction] = {}
+        self._group_parsers: dict[str, argparse.ArgumentParser] = {}
+        self.demo_steps: list[tuple[int, str, Callable]] = []
+
+    def group(self, name: str, help: str = "") -> argparse._SubParsersAction:
+        if name not in self._groups:
+            gp = self._top.add_parser(name, help=help, description=help)
+            gp.set_defaults(func=lambda args, gp=gp: (gp.print_help(), 2)[1])
+            self._group_parsers[name] = gp
+            self._groups[name] = gp.add_subparsers(dest="command", metavar="<command>")
+        return self._groups[name]
+
+    def command(self, group: str, name: str, func: Callable, help: str = "", group_help: str = ""):
+        """Add ``lsp <group> <name>``; ``func(args) -> int`` runs it. Returns its parser."""
+        parser = self.group(group, group_help).add_parser(name, help=help, description=help)
+        parser.set_defaults(func=func)
+        return parser
+
+    def top(self, name: str, func: Callable, help: str = ""):
+        """Add a top-level command ``lsp <name>``."""
+        parser = self._top.add_parser(name, help=help, description=help)
+        parser.set_defaults(func=func)
+        return parser
+
+
+def build() -> CommandLine:
+    cli = CommandLine()
+    for info in sorted(pkgutil.iter_modules(commands_pkg.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands_pkg.__name__}.{info.name}")
+        if hasattr(module, "register"):
+            module.register(cli)
+        cli.demo_steps.extend(getattr(module, "DEMO_STEPS", []))
+    cli.demo_steps.sort(key=lambda step: step[0])
+    return cli
+
+
+def main(argv: list[str] | None = None) -> int:
+    cli = build()
+    args = cli.parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        cli.parser.print_help()
+        return 2
+    args._cli = cli
+    result = args.func(args)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

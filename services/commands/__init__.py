@@ -1,1 +1,0 @@
-"""Command modules of the ``lsp`` CLI (see services/cli.py)."""

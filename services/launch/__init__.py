@@ -1,0 +1,1 @@
+"""Orchestration: the supervisor of ``lsp up``, what the high-level launch starts, measured low-level runs."""

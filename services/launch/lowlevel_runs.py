@@ -1,0 +1,366 @@
+"""Measured runs of the distributed low-level setup (issue 5 items 8-10): ``lsp bench bus``,
+``lsp bench pool``, ``lsp train lowlevel`` (and its evaluation on fixed seeds), ``lsp demo``'s step.
+
+Every figure is measured in the same run as its baseline and reported as a ratio to it.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lsp_core.lowlevel.policy import weights_from_checkpoint
+from lsp_core.runio import save_png
+from services.launch.supervisor import Supervisor, free_port, lsp_argv, make_children, supervise
+
+log = logging.getLogger("lsp.lowlevel")
+TRACKING_DIMS = {"obs_policy_dim": 252, "extra_dim": 15, "act_dim": 56, "terms": 5}   # proprio 218 + z 32 + xy 2
+
+
+def synthetic_unroll(envs: int, steps: int = 32, seed: int = 0) -> dict:
+    """An unroll with the tracking task's sizes (random contents) for bus benchmarks."""
+    rng = np.random.default_rng(seed)
+    d = TRACKING_DIMS
+    return dict(obs_policy=rng.standard_normal((steps + 1, envs, d["obs_policy_dim"]), dtype=np.float32),
+                obs_value_extra=rng.standard_normal((steps + 1, envs, d["extra_dim"]), dtype=np.float32),
+                actions=rng.standard_normal((steps, envs, d["act_dim"]), dtype=np.float32),
+                rewards=rng.random((steps, envs, d["terms"]), dtype=np.float32),
+                terminated=np.zeros((steps, envs), bool), truncated=np.zeros((steps, envs), bool),
+                reward_names=[f"r{i}" for i in range(d["terms"])], episode_lengths=[], episode_returns=[])
+
+
+def _bench_publisher(endpoint: str, run: str, actor_id: int, envs: int, seconds: float, done) -> None:
+    """Child process of :func:`bench_bus`: publish unrolls for ``seconds``; ack every weights message it decodes."""
+    import msgpack
+
+    from lsp_core import wire
+    from services.bus.session import Bus, BusConfig, ZenohTrajectorySink
+
+    with Bus(BusConfig(connect=[endpoint], run=run), "actor", str(actor_id)) as bus:
+        ack = bus.declare(bus.session.declare_publisher("bench/ack"))
+
+        def on_weights(sample) -> None:
+            msg = wire.decode(sample.payload.to_bytes(), expect="weights")
+            ack.put(msgpack.packb({"actor": actor_id, "version": msg["version"], "t": time.monotonic()}))
+        bus.declare(bus.session.declare_subscriber("weights/bench", on_weights))
+        sink = ZenohTrajectorySink(bus, actor_id)
+        unroll = {**synthetic_unroll(envs, seed=actor_id), "actor_id": actor_id, "policy_version": 0}
+        end, seq = time.monotonic() + seconds, 0
+        while time.monotonic() < end:
+            sink.put({**unroll, "seq": seq})
+            seq += 1
+        done.wait(60)
+
+
+def bench_bus(num_actors: int, envs_per_actor: int, seconds: float, hidden: int) -> dict:
+    """Unroll messages/s and MB/s from actor processes through a router to a validating learner,
+    then the weight broadcast latency (publish -> decoded in every actor) of the hidden x 4 D2RL policy."""
+    import msgpack
+
+    from lsp_core.models.d2rl import GaussianPolicy
+    from services.bus.session import Bus, BusConfig, TrajectoryInbox, WeightsServer
+
+    endpoint, run = f"tcp/127.0.0.1:{free_port()}", "benchbus"
+    router = Supervisor([_router_child(endpoint, run)])
+    router.start()
+    ctx = mp.get_context("spawn")
+    done = ctx.Event()
+    warmup_s = 1.5
+    procs = [ctx.Process(target=_bench_publisher, args=(endpoint, run, i, envs_per_actor, seconds + warmup_s, done))
+             for i in range(num_actors)]
+    try:
+        with Bus(BusConfig(connect=[endpoint], run=run), "learner", "bench") as bus:
+            inbox, acks = TrajectoryInbox(bus, capacity=16), []     # validated and counted; old ones dropped
+            on_ack = lambda sample: acks.append(msgpack.unpackb(sample.payload.to_bytes()))  # noqa: E731
+            bus.declare(bus.session.declare_subscriber("bench/ack", on_ack))
+            server = WeightsServer(bus, "bench")
+            for p in procs:
+                p.start()
+            _wait_for(lambda: inbox.counts["received"] > 0, 60)
+            time.sleep(warmup_s)
+            c0, t0 = dict(inbox.counts), time.monotonic()
+            time.sleep(seconds)
+            c1, t1 = dict(inbox.counts), time.monotonic()
+            policy = GaussianPolicy(TRACKING_DIMS["obs_policy_dim"], TRACKING_DIMS["act_dim"], hidden, 4)
+            params = {k: v.detach().numpy() for k, v in policy.state_dict().items()}
+            latencies, size = [], 0
+            for version in range(1, 6):
+                start = time.monotonic()
+                size = server.publish(version, policy.arch(), params)
+                _wait_for(lambda: sum(a["version"] == version for a in acks) >= num_actors, 30)
+                latencies += [a["t"] - start for a in acks if a["version"] == version]
+            encode_s = _time(lambda: server.publish(99, policy.arch(), params), repeat=3)
+            torch_params = sum(v.numel() for v in policy.state_dict().values())
+    finally:
+        done.set()
+        for p in procs:
+            p.join(10)
+        router.stop()
+    dt = t1 - t0
+    msgs = c1.get("received", 0) - c0.get("received", 0)
+    mbytes = (c1.get("bytes", 0) - c0.get("bytes", 0)) / 1e6
+    return {"actors": num_actors, "envs_per_actor": envs_per_actor, "unroll_msgs_per_s": msgs / dt,
+            "unroll_mb_per_s": mbytes / dt,
+            "unroll_kb": 1e3 * mbytes / max(msgs, 1), "dropped_bad": c1.get("dropped_bad", 0),
+            "weights_mb": size / 1e6, "policy_params": torch_params, "weights_encode_publish_ms": 1e3 * encode_s,
+            "weights_latency_ms_median": 1e3 * float(np.median(latencies)) if latencies else None,
+            "weights_latency_ms_max": 1e3 * float(np.max(latencies)) if latencies else None,
+            "load_avg_1min": os.getloadavg()[0]}
+
+
+def _router_child(endpoint: str, run: str):
+    from services.launch.supervisor import ChildSpec
+
+    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run))
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _time(fn, repeat: int) -> float:
+    start = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - start) / repeat
+
+
+class _CountingSink:
+    """TrajectorySink that encodes each unroll (as the bus sink does) and counts it, publishing nothing."""
+
+    def __init__(self) -> None:
+        self.messages = 0
+
+    def ready(self) -> bool:
+        return True
+
+    def put(self, unroll: dict) -> None:
+        from lsp_core import wire
+
+        wire.encode("unroll", **unroll)
+        self.messages += 1
+
+
+def _policy_weights(spec, preset: str) -> dict:
+    from services.learner.service import make_vmpo
+
+    learner, _ = make_vmpo(spec, preset, {}, 0)
+    arch, params = learner.policy_weights()
+    return {"version": 0, "arch": arch, "params": params}
+
+
+def measure_env_and_actor(store, task_kwargs: dict, task: str, envs_per_actor: int, preset: str, seconds: float) -> dict:
+    """Same-run baselines on one core: the ``lsp bench env`` figure (BatchEnv steps/s with random
+    actions, and raw mj_step) and one actor loop (policy inference, unroll assembly, encoding) without the bus."""
+    import threading
+
+    import torch
+
+    from lsp_core.envs.bench import bench_env
+    from services.actors.lowlevel import ActorConfig, InMemoryWeights, make_envs, obs_spec_from_env, run_actor
+
+    torch.set_num_threads(1)
+    env_kwargs = {**task_kwargs, **({"store": str(store)} if store is not None else {})}
+    env_bench = bench_env(task, n=envs_per_actor, seconds=seconds, **env_kwargs)
+    envs = make_envs(task, envs_per_actor, 0, store, **task_kwargs)
+    source, stop, sink = InMemoryWeights(), threading.Event(), _CountingSink()
+    source.set(**_policy_weights(obs_spec_from_env(envs), preset))
+    cfg = ActorConfig(actor_id=0, envs_per_actor=envs_per_actor)
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if allowed:
+        os.sched_setaffinity(0, {min(allowed)})          # one core, as bench env measures
+    timer = threading.Timer(seconds, stop.set)
+    try:
+        start = time.perf_counter()
+        timer.start()
+        run_actor(cfg, envs, source, sink, stop)
+        actor_sps = sink.messages * cfg.unroll_len * envs_per_actor / (time.perf_counter() - start)
+    finally:
+        if allowed:
+            os.sched_setaffinity(0, allowed)
+    return {"env_steps_per_s_single_core": env_bench["env_steps_per_s"],
+            "raw_control_steps_per_s_single_core": env_bench["raw_control_steps_per_s"], "actor_steps_per_s_no_bus": actor_sps}
+
+
+def _learner_counters(monitor) -> dict:
+    snap = monitor.snapshot()
+    learner = next((s for s in snap["services"] if s["role"] == "learner" and s["alive"]), {})
+    return {"t": time.monotonic(), "env_steps": learner.get("learner/env_steps", 0),
+            "updates": learner.get("learner/updates", 0),
+            "actors": snap["num_actors_alive"], "dropped_overflow": learner.get("learner/dropped_overflow", 0),
+            "dropped_bad": learner.get("learner/dropped_bad", 0), "dropped_stale": learner.get("learner/dropped_stale", 0),
+            "dropped_buffer_full": learner.get("learner/dropped_buffer_full", 0)}
+
+
+def bench_pool(args, store, task_kwargs: dict) -> dict:
+    """``lsp bench pool``: the pool's total env steps/s as ingested and validated by the learner
+    (``--train``: while V-MPO trains), against same-run single-core baselines; learner memory growth."""
+    import psutil
+
+    from services.bus.session import Bus, BusConfig
+    from services.launch.supervisor import StatusMonitor, env_argv
+
+    baseline = measure_env_and_actor(store, task_kwargs, args.task, args.envs_per_actor, args.preset,
+                                     min(5.0, args.seconds / 3))
+    endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"benchpool{os.getpid()}"
+    run_dir = Path("runs") / run
+    learner_args = ["--preset", args.preset] + ([] if args.train else ["--no-train"])
+    env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
+                                                     "yes" if task_kwargs.get("use_latents") else "no"]
+    sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, args.envs_per_actor, env_args, learner_args))
+    sup.start()
+    try:
+        with Bus(BusConfig(connect=[endpoint], run=run), "status", "benchpool") as bus:
+            monitor = StatusMonitor(bus)
+            def flowing() -> bool:
+                return _learner_counters(monitor)["env_steps"] > 0 and monitor.snapshot()["num_actors_alive"] == args.actors
+            _wait_for(flowing, 120)
+            time.sleep(3.0)
+            learner_proc = psutil.Process(sup.children["learner"].proc.pid)
+            first, rss = _learner_counters(monitor), [learner_proc.memory_info().rss]
+            end = time.monotonic() + args.seconds
+            while time.monotonic() < end:
+                time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                rss.append(learner_proc.memory_info().rss)
+            last = _learner_counters(monitor)
+    finally:
+        sup.stop()
+    dt = max(last["t"] - first["t"], 1e-9)
+    pool_sps = (last["env_steps"] - first["env_steps"]) / dt
+    env1 = baseline["env_steps_per_s_single_core"]
+    return {"actors": args.actors, "envs_per_actor": args.envs_per_actor, "total_envs": args.actors * args.envs_per_actor,
+            "train": bool(args.train), "preset": args.preset, "env_steps_per_s": pool_sps, **baseline,
+            "ratio_vs_n_x_single_core_env": pool_sps / (args.actors * env1),
+            "bus_overhead_per_actor": 1.0 - (pool_sps / args.actors) / baseline["actor_steps_per_s_no_bus"],
+            "learner_updates_per_s": (last["updates"] - first["updates"]) / dt,
+            "learner_rss_mb_start": rss[0] / 1e6, "learner_rss_mb_end": rss[-1] / 1e6, "learner_rss_mb_max": max(rss) / 1e6,
+            "learner_rss_growth_mb_second_half": (rss[-1] - rss[len(rss) // 2]) / 1e6,
+            "learner_dropped_buffer_full": last["dropped_buffer_full"],
+            "dropped_overflow": last["dropped_overflow"], "dropped_bad": last["dropped_bad"],
+            "dropped_stale": last["dropped_stale"], "measured_s": dt, "cpu_count": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
+
+
+LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
+                     "paper": {"envs_per_actor": 160, "seconds": None}}
+EVAL_SEED = 12345
+
+
+def rollout_rewards(weights: dict, store, task_kwargs: dict, task: str = "tracking", num_envs: int = 16,
+                    max_steps: int = 200, seed: int = EVAL_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic (mean-action) rollouts on fixed seeds, each env's first episode only (until early
+    termination, its end, or ``max_steps``). Returns rewards [T, n] and alive [T, n] (step t was taken)."""
+    import torch
+
+    from services.actors.lowlevel import POLICY_KEYS, flatten_obs, load_policy, make_envs
+
+    torch.set_num_threads(1)
+    policy = load_policy(weights)
+    envs = make_envs(task, num_envs, seed, store, **task_kwargs)
+    obs = envs.reset()
+    running = np.ones(num_envs, bool)
+    rewards, alive = np.zeros((max_steps, num_envs)), np.zeros((max_steps, num_envs), bool)
+    for t in range(max_steps):
+        with torch.no_grad():
+            mean, _ = policy(torch.from_numpy(flatten_obs(obs, POLICY_KEYS)))
+        obs, reward, terminated, truncated, _ = envs.step(np.clip(mean.numpy(), -1, 1))
+        rewards[t], alive[t] = reward, running
+        running = running & ~(terminated | truncated)
+        if not running.any():
+            break
+    return rewards, alive
+
+
+def compare_policies(before: dict, after: dict, store, task_kwargs: dict, task: str = "tracking", max_steps: int = 200,
+                     num_envs: int = 16) -> dict:
+    """The learning check on fixed evaluation seeds (same clips and start frames for both policies):
+    mean episode length before early termination, mean per-step reward over each policy's own
+    episodes, and the per-step reward on the steps both policies were alive (a paired comparison:
+    later steps of an episode are harder to track, so longer episodes lower the unpaired mean)."""
+    r0, a0 = rollout_rewards(before, store, task_kwargs, task, num_envs, max_steps)
+    r1, a1 = rollout_rewards(after, store, task_kwargs, task, num_envs, max_steps)
+    both = a0 & a1
+    out = {"before": {"episode_length": float(a0.sum(0).mean()), "reward_per_step": float((r0 * a0).sum() / a0.sum()),
+                      "reward_per_step_paired": float((r0 * both).sum() / both.sum()), "version": before["version"]},
+           "after": {"episode_length": float(a1.sum(0).mean()), "reward_per_step": float((r1 * a1).sum() / a1.sum()),
+                     "reward_per_step_paired": float((r1 * both).sum() / both.sum()), "version": after["version"]},
+           "eval": {"seed": EVAL_SEED, "episodes": num_envs, "max_steps": max_steps}}
+    b, a = out["before"], out["after"]
+    out["improved"] = bool(a["episode_length"] >= 1.3 * b["episode_length"]
+                           and a["reward_per_step_paired"] >= b["reward_per_step_paired"] + 0.03)
+    return out
+
+
+def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
+    """PNG of rollout reward per step and episode length against learner updates (from metrics.jsonl)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lsp_core.runio import read_metrics
+
+    rows = [r for r in read_metrics(metrics_path) if "rollout/reward_per_step" in r and "learner/updates" in r]
+    if not rows:
+        return None
+    x = [r["learner/updates"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    axes[0].plot(x, [r["rollout/reward_per_step"] for r in rows])
+    axes[0].set(xlabel="learner updates", ylabel="reward per step (actors)", title="CoMic reward (max 1.45)")
+    axes[1].plot(x, [r.get("rollout/episode_length", float("nan")) for r in rows])
+    axes[1].set(xlabel="learner updates", ylabel="episode length (steps)", title="episode length before termination")
+    fig.tight_layout()
+    return save_png(fig, out_png)
+
+
+def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
+    """``lsp train lowlevel``: router, V-MPO learner and ``--actors`` actor processes through the router for
+    ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds."""
+    from services.bus.session import BusConfig
+    from services.launch.supervisor import env_argv
+
+    defaults = LOWLEVEL_DEFAULTS[args.preset]
+    envs_per_actor = args.envs_per_actor or defaults["envs_per_actor"]
+    seconds = args.seconds if args.seconds is not None else (None if args.updates else defaults["seconds"])
+    run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
+    endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
+    learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
+    env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
+                                                     "yes" if task_kwargs.get("use_latents") else "no"]
+    sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
+    sup.start()
+    start = time.monotonic()
+    try:
+        until = (lambda snap: snap["learner_updates"] >= args.updates) if args.updates else None
+        snap = supervise(sup, BusConfig(connect=[endpoint], run=run), seconds, until=until, every_s=5.0)
+    finally:
+        sup.stop()
+    wall_s = time.monotonic() - start
+    from services.learner.service import Checkpoints
+
+    paths = Checkpoints(run_dir / "checkpoints", 1 << 30).paths()
+    if not paths:
+        raise RuntimeError(f"the learner wrote no checkpoint under {run_dir / 'checkpoints'}; see {run_dir / 'logs'}")
+    final = weights_from_checkpoint(paths[0])
+    baseline = weights_from_checkpoint(paths[-1]) if paths[-1].name.endswith("_000000000.pt") else None
+    result = {"run_dir": str(run_dir), "preset": args.preset, "actors": args.actors, "envs_per_actor": envs_per_actor,
+              "wall_s": round(wall_s, 1), "final_version": final["version"], "final_checkpoint": str(paths[0]),
+              "env_steps_per_s": snap.get("env_steps_per_s"), "learner_updates": snap.get("learner_updates")}
+    if baseline is None:
+        raise RuntimeError(f"no version-0 checkpoint in {run_dir / 'checkpoints'} (the run resumed from an older one?)")
+    result.update(compare_policies(baseline, final, store, task_kwargs, args.task, max_steps=evaluate_steps))
+    png = plot_learning_curve(run_dir / "metrics.jsonl", run_dir / "plots" / "lowlevel_learning_curve.png")
+    result["learning_curve_png"] = str(png) if png else None
+    from lsp_core.runio import write_json
+
+    write_json(run_dir / "lowlevel_result.json", result)
+    return result

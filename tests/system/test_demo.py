@@ -1,0 +1,21 @@
+"""The README's main job: `lsp demo` runs every stage end to end on real mocap (a few minutes)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_demo_runs_every_stage_and_writes_its_outputs(mocap_dir, tmp_path):
+    out = tmp_path / "demo"
+    env = dict(os.environ, LSP_DATA=str(mocap_dir))
+    result = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--out", str(out), "--json"],
+                            capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).resolve().parents[2])
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert (out / "summary.json").exists()
+    steps = summary["steps"]
+    assert len(steps) >= 7 and not any("error" in s for s in steps.values())
+    pngs = sorted(p.name for p in out.rglob("*.png"))
+    assert {"prior_samples.png", "vae_reconstruction.png", "lowlevel_learning_curve.png"} <= set(pngs)
+    assert (out / "store" / "index.json").exists() and any((out / "store" / "latents").glob("*.npz"))

@@ -1,0 +1,100 @@
+"""Kinematic low level (issue 6 item 5): hand-computed heading-frame motion, replaying a real clip's
+latents reproduces the clip's own displacement, batched path rollouts agree with stepping, task rules."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lsp_core.body import features as feats
+from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+from lsp_core.highlevel.pretrained import encode_clips
+from lsp_core.highlevel.kinematic_lowlevel import KinematicLowLevel, heading_relative_motion, rollout_root_paths
+
+torch.set_num_threads(1)
+
+
+def _features_with(yaw: float, vel_xy) -> torch.Tensor:
+    """One frame's features: root rotated by yaw about Z (forward axis = body z-axis pointing along +X at yaw 0)."""
+    f = torch.zeros(feats.NUM_FEATURES)
+    # walker forward axis is the root's z column; at yaw 0 it points along world +X: R = [[0,0,1],[0,1,0],[-1,0,0]] ...
+    c, s = math.cos(yaw), math.sin(yaw)
+    rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    base = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    rot = rz @ base
+    f[feats.ROOT_ROT] = feats.rot_to_6d(rot)
+    f[feats.ROOT_VEL] = torch.tensor(vel_xy, dtype=torch.float32)
+    return f
+
+
+def test_heading_relative_motion_hand_computed():
+    """Decoded heading 90 deg, world velocity (0, 1): 1 m/s straight ahead; previous heading 60 deg: +30 deg turn."""
+    window = torch.stack([_features_with(math.radians(60), [0.0, 0.0]), _features_with(math.radians(90), [0.0, 1.0])])
+    local, dyaw = heading_relative_motion(window[None])
+    assert torch.allclose(local[0], torch.tensor([1.0, 0.0]), atol=1e-5)
+    assert math.isclose(float(dyaw[0]), math.radians(30), abs_tol=1e-5)
+    window = torch.stack([_features_with(0.0, [0.0, 0.0]), _features_with(0.0, [0.0, 2.0])])  # sideways to the left
+    local, _ = heading_relative_motion(window[None])
+    assert torch.allclose(local[0], torch.tensor([0.0, 2.0]), atol=1e-5)
+
+
+def test_replaying_a_clips_latents_moves_like_the_clip(tiny_models, small_store):
+    """The character driven by a real clip's encoded latents travels about as far as the mocap root did."""
+    _, vae, _ = tiny_models
+    clip_ids = small_store.ids(split="train")
+    latents = encode_clips(vae, small_store)
+    for clip_id, z in zip(clip_ids, latents):
+        qpos = small_store.qpos(clip_id)
+        low = KinematicLowLevel(vae, 1)
+        for t in range(len(z)):
+            low.step(z[t][None])
+        clip_dist = float(np.linalg.norm(qpos[-1, :2] - qpos[0, :2]))
+        if clip_dist < 1.0:
+            continue
+        kin_dist = float(np.linalg.norm(low.xy[0]))
+        assert abs(kin_dist - clip_dist) < 0.35 * clip_dist + 0.3, (clip_id, clip_dist, kin_dist)
+
+
+def test_rollout_paths_agree_with_stepping(tiny_models):
+    _, vae, prior = tiny_models
+    z = prior.sample(torch.zeros(4, 1, 32), 20, generator=torch.Generator().manual_seed(0))
+    low = KinematicLowLevel(vae, 4)
+    start_xy, start_yaw = np.array([[1.0, 2.0]] * 4), np.array([0.3, -1.0, 2.0, 0.0])
+    low.reset(np.arange(4), start_xy, start_yaw)
+    paths = rollout_root_paths(vae, low.history.clone(), z, low.xy.copy(), low.yaw.copy()).numpy()
+    travelled = np.zeros(4)
+    for t in range(20):
+        before = low.xy.copy()
+        low.step(z[:, t].numpy())
+        travelled += np.linalg.norm(low.xy - before, axis=1)
+        err = np.linalg.norm(paths[:, t] - low.xy, axis=1)
+        assert (err < 0.05 + 0.3 * travelled).all(), (t, err, travelled)  # only the decoder's look-ahead differs
+    assert travelled.min() > 0.3  # the comparison is not between characters standing still
+
+
+def test_kinematic_step_rejects_bad_latents(tiny_models):
+    _, vae, _ = tiny_models
+    low = KinematicLowLevel(vae, 2)
+    with pytest.raises(ValueError, match="shape \\(2, 32\\)"):
+        low.step(np.zeros((2, 16)))
+    bad = np.zeros((2, 32))
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        low.step(bad)
+
+
+def test_kinematic_gototargets_reward_and_heading_frame_observation(tiny_models):
+    _, vae, _ = tiny_models
+    task = make_kinematic_task("gototargets", vae, 2)
+    task.reset([0, 1])
+    task.goals[0] = [[2.0, 0.0], [0.0, 3.0]]
+    task.low.yaw[0] = math.pi / 2  # facing +Y: a goal at +X is to the right (y = -2)
+    obs = task.observe()
+    assert np.allclose(obs[0, :4], [0.0, -2.0, 3.0, 0.0], atol=1e-6)
+    task.low.xy[1] = task.goals[1, 0] + [0.1, 0.0]  # within 0.5 m before the step; the step moves < 0.1 m
+    old_next = task.goals[1, 1].copy()
+    _, reward, term, trunc, info = task.step(np.zeros((2, 32), np.float32))
+    assert reward[1] == 1.0 and reward[0] == 0.0 and np.allclose(task.goals[1, 0], old_next)
+    assert not term.any() and not trunc.any()

@@ -1,0 +1,190 @@
+"""V-MPO losses against hand-worked 3-sample examples and torch.distributions; learner behaviour."""
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lsp_core.models.d2rl import GaussianPolicy, MultiHeadValue, policy_from_arch
+from lsp_core.lowlevel.vmpo import (Unroll, VMPOConfig, VMPOLearner, diag_gaussian_kl, gaussian_kl_loss, gaussian_log_prob,
+                              nstep_returns, temperature_loss, top_half_weights, weighted_log_prob_loss)
+
+torch.set_num_threads(1)
+
+
+def test_top_half_weights_three_samples():
+    adv = torch.tensor([1.0, 3.0, 2.0])
+    weights, mask = top_half_weights(adv, torch.tensor(0.0))     # eta = 1; ceil(1.5) = 2 samples kept
+    assert mask.tolist() == [False, True, True]
+    e3, e2 = math.exp(3), math.exp(2)
+    assert weights.tolist() == pytest.approx([0.0, e3 / (e3 + e2), e2 / (e3 + e2)], abs=1e-6)
+    weights_hot, _ = top_half_weights(adv, torch.tensor(math.log(2.0)))   # eta = 2 flattens them
+    assert weights_hot[1] == pytest.approx(math.exp(1.5) / (math.exp(1.5) + math.exp(1.0)), abs=1e-6)
+
+
+def test_temperature_loss_value_and_gradient_three_samples():
+    adv = torch.tensor([1.0, 3.0, 2.0])
+    log_eta = torch.tensor(0.0, requires_grad=True)
+    _, mask = top_half_weights(adv, log_eta)
+    loss = temperature_loss(adv, mask, log_eta, eps_eta=0.1)
+    expected = 0.1 + math.log((math.exp(3) + math.exp(2)) / 2)          # eta * eps + eta * log mean exp(A / eta)
+    assert float(loss.detach()) == pytest.approx(expected, abs=1e-6)
+    loss.backward()
+    psi3 = math.exp(3) / (math.exp(3) + math.exp(2))
+    # d/d log(eta) at eta = 1: eps + log mean exp(A) - sum psi * A
+    assert float(log_eta.grad) == pytest.approx(expected - (3 * psi3 + 2 * (1 - psi3)), abs=1e-6)
+
+
+def test_weighted_log_prob_loss_three_samples():
+    loss = weighted_log_prob_loss(torch.tensor([-1.0, -2.0, -4.0]), torch.tensor([0.0, 0.75, 0.25]))
+    assert float(loss) == pytest.approx(0.75 * 2 + 0.25 * 4)
+
+
+def test_nstep_returns_three_steps():
+    rewards = torch.tensor([1.0, 2.0, 3.0]).reshape(3, 1, 1)
+    values = torch.tensor([0.5, 0.5, 0.5, 10.0]).reshape(4, 1, 1)
+    none = torch.zeros(3, 1, dtype=torch.bool)
+    at_one = torch.tensor([[False], [True], [False]])
+    plain = nstep_returns(rewards, values, none, none, 0.5).flatten().tolist()
+    assert plain == pytest.approx([4.0, 6.0, 8.0])                     # 3 + .5*10, 2 + .5*8, 1 + .5*6
+    assert nstep_returns(rewards, values, at_one, none, 0.5).flatten().tolist() == pytest.approx([2.0, 2.0, 8.0])
+    assert nstep_returns(rewards, values, none, at_one, 0.5).flatten().tolist() == pytest.approx([2.125, 2.25, 8.0])
+
+
+def test_nstep_returns_per_reward_term():
+    rewards = torch.tensor([[1.0, 10.0], [2.0, 20.0]]).reshape(2, 1, 2)
+    values = torch.zeros(3, 1, 2)
+    none = torch.zeros(2, 1, dtype=torch.bool)
+    out = nstep_returns(rewards, values, none, none, 1.0)
+    assert out[0, 0].tolist() == pytest.approx([3.0, 30.0])
+
+
+def test_diag_gaussian_kl_matches_torch_distributions():
+    gen = torch.Generator().manual_seed(0)
+    mp, mq = torch.randn(3, 4, generator=gen), torch.randn(3, 4, generator=gen)
+    sp, sq = torch.rand(3, 4, generator=gen) + 0.1, torch.rand(3, 4, generator=gen) + 0.1
+    ref = torch.distributions.kl_divergence(torch.distributions.Independent(torch.distributions.Normal(mp, sp), 1),
+                                            torch.distributions.Independent(torch.distributions.Normal(mq, sq), 1))
+    assert torch.allclose(diag_gaussian_kl(mp, sp, mq, sq), ref, atol=1e-5)
+
+
+def test_gaussian_kl_loss_decoupled_hand_values_and_dual_gradient():
+    old = (torch.zeros(3, 1), torch.ones(3, 1))
+    mean_new = torch.ones(3, 1, requires_grad=True)
+    std_new = torch.full((3, 1), 2.0, requires_grad=True)
+    log_alpha = (torch.tensor(0.0, requires_grad=True), torch.tensor(math.log(2.0), requires_grad=True))
+    loss, stats = gaussian_kl_loss(old, (mean_new, std_new), log_alpha, (0.1, 0.01))
+    kl_mu, kl_sigma = 0.5, math.log(2) + 1 / 8 - 0.5                     # (1-0)^2/2; log2 + 1/(2*4) - 1/2
+    assert stats["kl/mu"] == pytest.approx(kl_mu, abs=1e-6)
+    assert stats["kl/sigma"] == pytest.approx(kl_sigma, abs=1e-6)
+    assert float(loss.detach()) == pytest.approx(1.0 * 0.1 + 2.0 * 0.01, abs=1e-6)   # alpha*(eps - sg KL) + sg(alpha)*KL
+    loss.backward()
+    assert float(log_alpha[0].grad) == pytest.approx(1.0 * (0.1 - kl_mu), abs=1e-6)
+    assert float(log_alpha[1].grad) == pytest.approx(2.0 * (0.01 - kl_sigma), abs=1e-6)
+    assert float(mean_new.grad.sum()) == pytest.approx(1.0 * 1.0, abs=1e-6)   # d/dmu of mean KL_mu = (mu - 0)/3 each
+
+
+def test_gaussian_log_prob_matches_torch():
+    mean, std, act = torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 0.5]]), torch.tensor([[0.3, -0.2]])
+    ref = torch.distributions.Normal(mean, std).log_prob(act).sum(-1)
+    assert torch.allclose(gaussian_log_prob(mean, std, act), ref)
+
+
+def test_config_rejects_bad_values_naming_the_field():
+    with pytest.raises(ValueError, match="eps_eta"):
+        VMPOConfig(eps_eta=0.0)
+    with pytest.raises(ValueError, match="top_fraction"):
+        VMPOConfig(top_fraction=1.5)
+    with pytest.raises(ValueError, match="nonsense"):
+        VMPOConfig.from_dict({"nonsense": 1})
+
+
+def _bandit(batch, gen, w):
+    """One-step tracking problem: reward terms -(a_i - tanh(W x)_i)^2, each step terminal."""
+    x = torch.randn(2, batch, 4, generator=gen)
+    return x, torch.tanh(x[0] @ w)
+
+
+def _learner(seed=0, **overrides):
+    torch.manual_seed(seed)
+    cfg = VMPOConfig(hidden=32, layers=2, lr=3e-3, dual_lr=1e-2, target_update_interval=10, eps_alpha_sigma=1e-3,
+                     **overrides)
+    return VMPOLearner(cfg, GaussianPolicy(4, 2, 32, 2, init_std=0.5), MultiHeadValue(4, 2, 32, 2))
+
+
+def _bandit_batch(learner, gen, w, batch=64):
+    x, target = _bandit(batch, gen, w)
+    with torch.no_grad():
+        mean, std = learner.policy(x[0])
+        actions = mean + std * torch.randn(mean.shape, generator=gen)
+    rewards = -(actions - target) ** 2
+    done = torch.ones(1, batch, dtype=torch.bool)
+    return Unroll(x, x, actions[None], rewards[None], done, torch.zeros_like(done))
+
+
+def _mean_reward(learner, gen, w):
+    x, target = _bandit(512, gen, w)
+    with torch.no_grad():
+        mean, _ = learner.policy(x[0])
+    return float(-((mean - target) ** 2).sum(-1).mean())
+
+
+def test_vmpo_learner_improves_over_its_untrained_policy():
+    gen = torch.Generator().manual_seed(1)
+    w = torch.randn(4, 2, generator=gen)
+    learner = _learner()
+    before = _mean_reward(learner, torch.Generator().manual_seed(7), w)
+    for _ in range(150):
+        metrics = learner.step(_bandit_batch(learner, gen, w))
+    after = _mean_reward(learner, torch.Generator().manual_seed(7), w)
+    assert all(math.isfinite(v) for v in metrics.values())
+    assert after > before + 0.5 * abs(before), (before, after)
+    assert learner.version == 150
+
+
+def test_vmpo_learner_resume_reproduces_the_next_update():
+    gen = torch.Generator().manual_seed(2)
+    w = torch.randn(4, 2, generator=gen)
+    first = _learner(seed=3)
+    for _ in range(12):
+        first.step(_bandit_batch(first, gen, w))
+    state = copy.deepcopy(first.state_dict())          # a checkpoint does not share tensors with the live learner
+    second = _learner(seed=99)
+    second.load_state_dict(state)
+    batch = _bandit_batch(first, gen, w)
+    a, b = first.step(batch), second.step(batch)
+    assert a == pytest.approx(b, rel=1e-5, abs=1e-6)
+    assert second.version == 13
+    for p, q in zip(first.policy.parameters(), second.policy.parameters()):
+        assert torch.allclose(p, q)
+
+
+def test_vmpo_target_policy_refreshes_every_interval():
+    gen = torch.Generator().manual_seed(4)
+    w = torch.randn(4, 2, generator=gen)
+    learner = _learner()
+    for i in range(10):
+        learner.step(_bandit_batch(learner, gen, w))
+        same = all(torch.equal(p, q) for p, q in zip(learner.policy.parameters(), learner.target_policy.parameters()))
+        assert same == (i == 9)
+
+
+def test_vmpo_load_state_dict_rejects_bad_checkpoints():
+    learner = _learner()
+    state = learner.state_dict()
+    with pytest.raises(ValueError, match="log_duals"):
+        learner.load_state_dict({k: v for k, v in state.items() if k != "log_duals"})
+    with pytest.raises(ValueError, match="sac"):
+        learner.load_state_dict({**state, "algo": "sac"})
+
+
+def test_policy_weights_rebuild_the_same_policy():
+    learner = _learner()
+    arch, params = learner.policy_weights()
+    clone = policy_from_arch(arch)
+    clone.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in params.items()})
+    x = torch.randn(5, 4)
+    assert all(torch.allclose(a, b) for a, b in zip(learner.policy(x), clone(x)))
+    with pytest.raises(ValueError, match="in_dim"):
+        policy_from_arch({k: v for k, v in arch.items() if k != "in_dim"})
