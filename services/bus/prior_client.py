@@ -153,9 +153,10 @@ class PriorClient:
             while session is None:
                 try:
                     session = zenoh.open(zc)
-                except zenoh.ZError as exc:  # the router may not be up yet
+                except zenoh.ZError:  # the router may not be up yet
                     if time.monotonic() > deadline:
-                        raise PriorUnavailable(f"no Zenoh router at {connect} within {open_timeout_s}s: {exc}") from None
+                        raise PriorUnavailable(f"no router at {connect} after {open_timeout_s:g}s (is `lsp up` or "
+                                               "`lsp router` running there? check --connect and --run)") from None
                     time.sleep(0.2)
         self.session = session
         self._seed = np.random.SeedSequence().entropy % (2**62)

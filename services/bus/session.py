@@ -25,6 +25,12 @@ from lsp_core import wire
 
 log = logging.getLogger("lsp.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ROUTER_HINT = "is a router up there? start one with `lsp router --listen ENDPOINT` or `lsp up`, or pass --connect"
+
+
+class BusUnavailable(ConnectionError):
+    """No Zenoh session could be opened before the deadline (``BusConfig.open_timeout_s``); ``lsp`` prints
+    the message, which names the endpoints and a hint, on one line and exits 1."""
 
 
 @dataclass
@@ -35,16 +41,19 @@ class BusConfig:
     run: str = "default"                       # Zenoh namespace
     scouting: bool = False                     # multicast scouting
     config_file: str | None = None             # a Zenoh json5 file applied first (TLS, auth)
-    open_timeout_s: float = 60.0
+    open_timeout_s: float = 60.0               # how long to wait for a router before BusUnavailable
 
     def __post_init__(self) -> None:
+        if not self.open_timeout_s >= 0:
+            raise ValueError(f"BusConfig.open_timeout_s (--timeout) must be >= 0, got {self.open_timeout_s}")
         if self.mode not in ("client", "peer", "router"):
             raise ValueError(f"BusConfig.mode must be client, peer or router, got {self.mode!r}")
         if not self.run or any(c in self.run for c in "/*$?# "):
             raise ValueError(f"BusConfig.run {self.run!r} must be a non-empty name without / * $ ? # or spaces")
 
 
-def add_bus_flags(parser, mode: str = "client") -> None:
+def add_bus_flags(parser, mode: str = "client", timeout_s: float = 60.0) -> None:
+    """The bus flags of a command; ``timeout_s`` is its ``--timeout`` default (one-shot commands: a few seconds)."""
     group = parser.add_argument_group("bus")
     group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help=f"Zenoh mode (default {mode})")
     group.add_argument("--connect", action="append", default=None, help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})")
@@ -52,12 +61,15 @@ def add_bus_flags(parser, mode: str = "client") -> None:
     group.add_argument("--run", default="default", help="run name, used as the Zenoh namespace")
     group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
     group.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file applied before the flags")
+    group.add_argument("--timeout", type=float, default=timeout_s, metavar="SECONDS",
+                       help=f"give up when no router answers within this long (default {timeout_s:g})")
 
 
 def bus_config_from_args(args) -> BusConfig:
     connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ENDPOINT])
     return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.run,
-                     scouting=args.scouting, config_file=args.zenoh_config)
+                     scouting=args.scouting, config_file=args.zenoh_config,
+                     open_timeout_s=BusConfig.open_timeout_s if getattr(args, "timeout", None) is None else args.timeout)
 
 
 def bus_flags_to_argv(cfg: BusConfig) -> list[str]:
@@ -125,26 +137,35 @@ class Bus:
     def __enter__(self) -> "Bus":
         self.session = self._open()
         if self.session is None:
-            raise ConnectionError(f"could not open a Zenoh session to {self.cfg.connect} within {self.cfg.open_timeout_s}s")
+            if self.stop.is_set():
+                raise BusUnavailable(f"stopped while waiting for a router at {', '.join(self.cfg.connect)}")
+            raise BusUnavailable(f"no router at {', '.join(self.cfg.connect)} after {self.cfg.open_timeout_s:g}s "
+                                 f"({ROUTER_HINT})")
         token = self.session.liveliness().declare_token(f"alive/{self.role}/{self.ident}")
         self._declared.append(token)
         self._metrics_pub = self.declare(self.session.declare_publisher(f"metrics/{self.role}/{self.ident}"))
         return self
 
     def _open(self):
+        """A session, retrying (logged at debug level; one info line after 10 s) until the deadline; None then."""
         import zenoh
 
-        deadline = time.monotonic() + self.cfg.open_timeout_s
-        delay = 0.1
+        start = time.monotonic()
+        deadline, delay, told = start + self.cfg.open_timeout_s, 0.1, False
         while not self.stop.is_set():
             try:
                 return zenoh.open(make_zenoh_config(self.cfg))
             except zenoh.ZError as exc:
-                if time.monotonic() > deadline:
+                now = time.monotonic()
+                if now >= deadline:
                     return None
-                log.warning("%s %s: no router at %s yet (%s); retrying in %.1fs", self.role, self.ident,
-                            self.cfg.connect, str(exc).split(" at ")[0], delay)
-                self.stop.wait(delay)
+                log.debug("%s %s: no router at %s yet (%s); retrying in %.1fs", self.role, self.ident,
+                          self.cfg.connect, str(exc).split(" at ")[0], delay)
+                if not told and now - start >= 10.0:
+                    told = True
+                    log.info("%s %s: still waiting for a router at %s (up to %.0fs)", self.role, self.ident,
+                             self.cfg.connect, self.cfg.open_timeout_s)
+                self.stop.wait(min(delay, max(0.0, deadline - now)))
                 delay = min(2.0, delay * 2)
         return None
 

@@ -6,6 +6,12 @@ import os
 from pathlib import Path
 
 DATA_ENV = "LSP_DATA"
+EXIT_CONFIG = 78          # sysexits.h EX_CONFIG: the command cannot run as configured; launchers do not restart it
+
+
+class ConfigError(Exception):
+    """Bad flags, names or files: ``lsp`` prints ``lsp <command>: <message>`` on one line and exits
+    :data:`EXIT_CONFIG`, and a launcher (``lsp up``, ``lsp actors``) stops instead of restarting the child."""
 
 
 def add_data_flag(parser, help: str = "clip store or raw mocap folder (default: $LSP_DATA)") -> None:

@@ -77,7 +77,18 @@ def main(argv: list[str] | None = None) -> int:
         cli.parser.print_help()
         return 2
     args._cli = cli
-    result = args.func(args)
+    from services.bus.session import BusUnavailable
+    from services.cli.common import EXIT_CONFIG, ConfigError
+
+    name = " ".join(a for a in (getattr(args, "group", None), getattr(args, "command", None)) if a)
+    try:
+        result = args.func(args)
+    except ConfigError as exc:
+        print(f"lsp {name}: {exc}", file=sys.stderr, flush=True)
+        return EXIT_CONFIG
+    except BusUnavailable as exc:
+        print(f"lsp {name}: {exc}", file=sys.stderr, flush=True)
+        return 1
     return int(result or 0)
 
 

@@ -9,6 +9,9 @@ service's queries/s. ``lsp up --algo sac`` builds its children in :mod:`services
 """
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import functools
 import logging
 import os
 import signal
@@ -34,6 +37,17 @@ class ChildSpec:
     next_start: float = 0.0
     started_at: float = 0.0
     env: dict = field(default_factory=dict)
+    quick_exits: int = 0                      # exits in a row, each within healthy_after_s of its start
+    gave_up: str | None = None                # why the supervisor stopped restarting it
+
+    def log_tail(self, lines: int = 15) -> list[str]:
+        """The last ``lines`` lines of the child's log (empty when it has none)."""
+        if not self.log_path or not Path(self.log_path).is_file():
+            return []
+        with open(self.log_path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 16_384))
+            text = f.read().decode("utf-8", "replace")
+        return text.splitlines()[-lines:]
 
 
 def free_port() -> int:
@@ -50,16 +64,47 @@ def lsp_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", *args]
 
 
-class Supervisor:
-    """Keeps a set of child processes running. ``start()``, then ``poll()`` periodically, ``stop()`` at the end."""
+def _prctl():
+    """libc's ``prctl``, resolved in the parent: the child between fork and exec only calls it."""
+    global _PRCTL
+    if _PRCTL is None and sys.platform.startswith("linux"):
+        import ctypes
 
-    def __init__(self, children: list[ChildSpec], max_backoff_s: float = 30.0, healthy_after_s: float = 30.0) -> None:
+        _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+    return _PRCTL
+
+
+_PRCTL = None
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(prctl, parent_pid: int) -> None:
+    """In the child, before exec: its own session (Ctrl-C reaches only the launcher), and on Linux SIGKILL
+    when the launcher's thread dies, even by SIGKILL (``prctl(PR_SET_PDEATHSIG)``), so no child outlives it."""
+    os.setsid()
+    if prctl is not None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent_pid:                    # the launcher died before prctl took effect
+            os._exit(1)
+
+
+class Supervisor:
+    """Keeps a set of child processes running. ``start()``, then ``poll()`` periodically, ``stop()`` at the end.
+
+    A child that exits with :data:`~services.cli.common.EXIT_CONFIG` (it cannot run as configured), or
+    exits ``max_quick_exits`` times in a row within ``healthy_after_s`` of starting, is not restarted: it
+    lands in :attr:`gave_up` and the launcher stops."""
+
+    def __init__(self, children: list[ChildSpec], max_backoff_s: float = 30.0, healthy_after_s: float = 30.0,
+                 max_quick_exits: int = 5) -> None:
         self.children = {c.name: c for c in children}
-        self.max_backoff_s, self.healthy_after_s = max_backoff_s, healthy_after_s
+        self.max_backoff_s, self.healthy_after_s, self.max_quick_exits = max_backoff_s, healthy_after_s, max_quick_exits
+        self.gave_up: list[ChildSpec] = []
 
     def _spawn(self, child: ChildSpec) -> None:
         out = open(child.log_path, "ab") if child.log_path else subprocess.DEVNULL
-        child.proc = subprocess.Popen(child.argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+        preexec = functools.partial(_die_with_parent, _prctl(), os.getpid())
+        child.proc = subprocess.Popen(child.argv, stdout=out, stderr=subprocess.STDOUT, preexec_fn=preexec,
                                       env={**os.environ, **child.env})
         if out is not subprocess.DEVNULL:
             out.close()
@@ -72,17 +117,34 @@ class Supervisor:
                 Path(child.log_path).parent.mkdir(parents=True, exist_ok=True)
             self._spawn(child)
 
+    def _exited(self, child: ChildSpec, now: float) -> None:
+        from services.cli.common import EXIT_CONFIG
+
+        code = child.proc.returncode
+        if now - child.started_at > self.healthy_after_s:
+            child.backoff_s, child.quick_exits = 0.5, 0       # it ran for a while: restart promptly
+        else:
+            child.quick_exits += 1
+        if code == EXIT_CONFIG:
+            child.gave_up = f"exited with code {code} (a configuration error: restarting cannot help)"
+        elif child.quick_exits >= self.max_quick_exits:
+            child.gave_up = (f"exited {child.quick_exits} times in a row within {self.healthy_after_s:.0f}s of starting "
+                             f"(last code {code})")
+        if child.gave_up:
+            log.error("%s %s; not restarting it", child.name, child.gave_up)
+            self.gave_up.append(child)
+            return
+        child.next_start = now + child.backoff_s
+        log.warning("%s exited with code %s; restarting in %.1fs", child.name, code, child.backoff_s)
+
     def poll(self) -> list[str]:
         """Restart children that exited (after their backoff); returns names restarted now."""
         now, restarted = time.monotonic(), []
         for child in self.children.values():
-            if child.proc is None or child.proc.poll() is None:
+            if child.proc is None or child.proc.poll() is None or child.gave_up:
                 continue
             if child.next_start == 0.0:
-                if now - child.started_at > self.healthy_after_s:
-                    child.backoff_s = 0.5          # it ran for a while: restart promptly
-                child.next_start = now + child.backoff_s
-                log.warning("%s exited with code %s; restarting in %.1fs", child.name, child.proc.returncode, child.backoff_s)
+                self._exited(child, now)
             elif now >= child.next_start:
                 child.restarts += 1
                 child.backoff_s = min(self.max_backoff_s, child.backoff_s * 2)
@@ -90,6 +152,25 @@ class Supervisor:
                 self._spawn(child)
                 restarted.append(child.name)
         return restarted
+
+    def failure_report(self, command: str) -> str:
+        """What the launcher prints when it stops because of :attr:`gave_up`: each child's reason and log tail."""
+        lines = []
+        for child in self.gave_up:
+            lines.append(f"{command}: {child.name} {child.gave_up}; stopped everything.")
+            tail = child.log_tail()
+            if tail:
+                lines.append(f"last lines of {child.log_path}:")
+                lines.extend(f"  {line}" for line in tail)
+        return "\n".join(lines)
+
+    def exit_code(self) -> int:
+        """0, or EXIT_CONFIG when a child gave up on its configuration, else 1."""
+        from services.cli.common import EXIT_CONFIG
+
+        if not self.gave_up:
+            return 0
+        return EXIT_CONFIG if any(c.proc.returncode == EXIT_CONFIG for c in self.gave_up) else 1
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every child (actors first, router last), wait, then SIGKILL what is left."""
@@ -219,31 +300,49 @@ def make_children(run: str, endpoint: str, run_dir: Path, num_actors: int, envs_
     return children
 
 
+def _open_monitor(stack: contextlib.ExitStack, bus_cfg, stop: threading.Event) -> "StatusMonitor | None":
+    """One non-blocking attempt at the launcher's bus session (the router may be a child still starting)."""
+    from services.bus.session import Bus, BusUnavailable
+
+    try:
+        bus = stack.enter_context(Bus(dataclasses.replace(bus_cfg, open_timeout_s=0.0), "launcher", str(os.getpid()), stop))
+    except BusUnavailable:
+        return None
+    return StatusMonitor(bus)
+
+
 def supervise(sup: Supervisor, bus_cfg, seconds: float | None, stop: threading.Event | None = None,
               every_s: float = 2.0, until=None) -> dict:
-    """Poll ``sup`` and print a live status line until ``stop``, ``seconds`` or ``until(snapshot)``.
+    """Poll ``sup`` and print a live status line until ``stop``, ``seconds``, ``until(snapshot)``, or a child
+    the supervisor gave up on. Raises BusUnavailable when no router answers within ``bus_cfg.open_timeout_s``.
 
     Returns the last status snapshot."""
-    from services.bus.session import Bus, StopOnSignal
+    from services.bus.session import ROUTER_HINT, BusUnavailable, StopOnSignal
 
     snap: dict = {}
-    with StopOnSignal() as signalled:
+    with StopOnSignal() as signalled, contextlib.ExitStack() as stack:
         stop = stop or signalled
         start = time.monotonic()
-        with Bus(bus_cfg, "launcher", str(os.getpid()), signalled) as bus:
-            monitor = StatusMonitor(bus)
-            last = 0.0
-            while not (stop.is_set() or signalled.is_set()):
-                sup.poll()
-                now = time.monotonic()
-                if now - last >= every_s:
-                    snap, last = monitor.snapshot(), now
-                    print(status_line(snap), flush=True)
-                    if until is not None and until(snap):
-                        break
-                if seconds is not None and now - start >= seconds:
+        monitor, next_try, last = None, 0.0, 0.0
+        while not (stop.is_set() or signalled.is_set()):
+            sup.poll()
+            if sup.gave_up:
+                break
+            now = time.monotonic()
+            if monitor is None and now >= next_try:
+                monitor, next_try = _open_monitor(stack, bus_cfg, signalled), now + 0.5
+                if monitor is None and now - start >= bus_cfg.open_timeout_s:
+                    raise BusUnavailable(f"no router at {', '.join(bus_cfg.connect)} after {bus_cfg.open_timeout_s:g}s "
+                                         f"({ROUTER_HINT})")
+            if monitor is not None and now - last >= every_s:
+                snap, last = monitor.snapshot(), now
+                print(status_line(snap), flush=True)
+                if until is not None and until(snap):
                     break
-                signalled.wait(0.2)
+            if seconds is not None and now - start >= seconds:
+                break
+            signalled.wait(0.2)
+        if monitor is not None:
             snap = monitor.snapshot()
     return snap
 
@@ -259,34 +358,54 @@ def _up_children(args, run_dir: Path) -> list[ChildSpec]:
                          learner_args, router=not args.no_router)
 
 
+def _run_supervised(children: list[ChildSpec], bus_cfg, seconds: float | None, command: str) -> int:
+    """Start ``children``, supervise them until Ctrl-C / ``seconds`` / a child given up on, stop them all.
+
+    Returns 0, or (after printing :meth:`Supervisor.failure_report`) EXIT_CONFIG or 1."""
+    sup = Supervisor(children)
+    sup.start()
+    try:
+        supervise(sup, bus_cfg, seconds)
+    finally:
+        sup.stop()
+    if sup.gave_up:
+        print(sup.failure_report(command), file=sys.stderr, flush=True)
+    return sup.exit_code()
+
+
 def run_up(args) -> int:
     """``lsp up``: everything on this machine until Ctrl-C (or ``--seconds``); children stopped cleanly.
 
     ``--algo vmpo``: router, V-MPO learner, low-level actors. ``--algo sac``: router, the prior service
     (when the method needs it or ``--prior-run`` is given), the SAC learner and high-level actors
-    (:mod:`services.launch.highlevel`)."""
+    (:mod:`services.launch.highlevel`). Flags and paths are checked first (:mod:`services.launch.checks`)."""
     from services.bus.session import BusConfig
+    from services.cli.common import ConfigError
+    from services.launch.checks import check_up
 
     run_dir = Path(args.run_dir or Path("runs") / args.run)
+    check_up(args, run_dir)
     try:
         children = _up_children(args, run_dir)
     except ValueError as exc:
-        raise SystemExit(f"lsp up: {exc}") from None
-    sup = Supervisor(children)
-    sup.start()
-    try:
-        supervise(sup, BusConfig(connect=[args.listen], run=args.run), args.seconds)
-    finally:
-        sup.stop()
+        raise ConfigError(str(exc)) from None
+    code = _run_supervised(children, BusConfig(connect=[args.listen], run=args.run, open_timeout_s=args.timeout),
+                           args.seconds, "lsp up")
     print(f"stopped; logs in {run_dir / 'logs'}")
-    return 0
+    return code
 
 
 def run_actor_pool(args) -> int:
     """``lsp actors --count N``: N local actor processes (``--kind highlevel``: high-level ones), restarted when they die."""
     from services.bus.session import bus_config_from_args
+    from services.cli.common import ConfigError
+    from services.launch.checks import check_actors
 
-    bus_cfg = bus_config_from_args(args)
+    check_actors(args)
+    try:
+        bus_cfg = bus_config_from_args(args)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     run_dir = Path("runs") / bus_cfg.run
     if getattr(args, "kind", "lowlevel") == "highlevel":
         from services.launch import highlevel as highlevel_launch
@@ -294,19 +413,13 @@ def run_actor_pool(args) -> int:
         try:
             children = highlevel_launch.pool_children(args, bus_cfg, run_dir)
         except ValueError as exc:
-            raise SystemExit(f"lsp actors --kind highlevel: {exc}") from None
+            raise ConfigError(str(exc)) from None
     else:
         args.task, args.policy = args.task or "tracking", args.policy or "lowlevel"
         extra = ["--seed", str(args.seed or 0), "--unroll-len", str(args.unroll_len), "--policy", args.policy]
         children = make_children(bus_cfg.run, bus_cfg.connect[0], run_dir, args.count, args.envs_per_actor,
                                  env_argv(args) + extra, None, router=False, first_actor=args.start_id)
-    sup = Supervisor(children)
-    sup.start()
-    try:
-        supervise(sup, bus_cfg, None)
-    finally:
-        sup.stop()
-    return 0
+    return _run_supervised(children, bus_cfg, None, "lsp actors")
 
 
 def read_status(bus_cfg, wait_s: float) -> dict:

@@ -9,11 +9,12 @@ import time
 from pathlib import Path
 
 from services.bus.session import add_bus_flags
-from services.cli.common import add_data_flag, print_json
+from services.cli.common import ConfigError, add_data_flag, print_json
 
 
 def _logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)      # "no OpenGL_accelerate" at every start
 
 
 def _env_flags(p) -> None:
@@ -72,7 +73,7 @@ def register(cli) -> None:
     _up_flags(p)
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses")
-    add_bus_flags(p)
+    add_bus_flags(p, timeout_s=5.0)
     p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering")
     p.add_argument("--json", action="store_true")
 
@@ -155,6 +156,8 @@ def _up_flags(p) -> None:
     p.add_argument("--run-dir", default=None)
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--learner-arg", action="append", default=[], help="extra flag for the learner (repeatable)")
+    p.add_argument("--timeout", type=float, default=60.0, metavar="SECONDS",
+                   help="stop when the launcher sees no router within this long (default 60)")
     _env_flags(p)
     p.set_defaults(task=None)              # tracking for vmpo, gototargets for sac
     g = p.add_argument_group("high level (--algo sac)")
@@ -167,9 +170,15 @@ def _up_flags(p) -> None:
 def cmd_router(args) -> int:
     from services.bus.router import RouterConfig, serve
 
+    import zenoh
+
     _logging()
-    return serve(RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                              max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.run, ident=args.id))
+    try:
+        cfg = RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
+                           max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.run, ident=args.id)
+        return serve(cfg)
+    except (ValueError, zenoh.ZError) as exc:      # bad flags, or the endpoint cannot be bound (in use, bad address)
+        raise ConfigError(f"cannot serve on {args.listen or ['tcp/127.0.0.1:7447']}: {str(exc).split(' at /')[0]}") from None
 
 
 def cmd_actor(args) -> int:
@@ -177,10 +186,15 @@ def cmd_actor(args) -> int:
     from services.bus.session import bus_config_from_args
 
     _logging()
-    cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
-    store, kwargs = _store_path(args), _task_kwargs(args)
-    return serve(cfg, bus_config_from_args(args),
-                 lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
+    try:
+        cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
+        store, kwargs, bus_cfg = _store_path(args), _task_kwargs(args), bus_config_from_args(args)
+        from lsp_core.envs import make_config
+
+        make_config(args.task, **kwargs, **({"store": store} if store else {}))   # the task name and its fields
+    except (ValueError, SystemExit) as exc:
+        raise ConfigError(str(exc)) from None
+    return serve(cfg, bus_cfg, lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
 
 
 def cmd_actors(args) -> int:
@@ -193,33 +207,50 @@ def cmd_actors(args) -> int:
 def cmd_learner(args) -> int:
     import torch
 
-    from services.bus.session import bus_config_from_args
-    from services.learner.service import ObsSpec, config_from_args, serve
+    from services.learner.service import serve
 
     _logging()
     torch.set_num_threads(args.threads)
     try:
-        cfg = config_from_args(args)
-    except ValueError as exc:
-        raise SystemExit(f"lsp learner: {exc}") from None
+        cfg, spec, overrides, bus_cfg = _learner_setup(args)
+    except (ValueError, KeyError, TypeError, SystemExit) as exc:   # flags, --set, --obs-spec, task or store
+        raise ConfigError(str(exc)) from None
+    run_dir = Path(args.run_dir or Path("runs") / args.run)
+    return serve(cfg, bus_cfg, spec, run_dir, overrides, ident=args.id)
+
+
+def _learner_setup(args):
+    """(LearnerConfig, ObsSpec, algorithm overrides, BusConfig) from the flags; ValueError names a bad one."""
+    from services.bus.session import bus_config_from_args
+    from services.cli.commands.highlevel_bus import sac_learner_overrides
+    from services.learner.service import VMPO_PRESETS, ObsSpec, config_from_args
+
+    cfg = config_from_args(args)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: the value must be JSON (e.g. lr=0.001, name=\"x\")") from None
+    if args.algo == "vmpo":
+        from lsp_core.lowlevel.vmpo import VMPOConfig
+
+        VMPOConfig.from_dict({**VMPO_PRESETS[cfg.preset], **overrides})       # unknown keys, bad values
     if args.algo == "sac" and not args.obs_spec:
-        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run RUN`)")
+        raise ValueError("--algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run RUN`)")
     if args.obs_spec:
-        raw = json.loads(args.obs_spec)
-        spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        try:
+            raw = json.loads(args.obs_spec)
+            spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--obs-spec is not an ObsSpec JSON object ({type(exc).__name__}: {exc})") from None
     else:
         from services.actors.lowlevel import make_envs, obs_spec_from_env
 
         spec = obs_spec_from_env(make_envs(args.task, 1, 0, _store_path(args), **_task_kwargs(args)))
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value)
-    from services.cli.commands.highlevel_bus import sac_learner_overrides
-
     overrides.update(sac_learner_overrides(args))
-    run_dir = Path(args.run_dir or Path("runs") / args.run)
-    return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
+    return cfg, spec, overrides, bus_config_from_args(args)
 
 
 def cmd_up(args) -> int:

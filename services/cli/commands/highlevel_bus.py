@@ -31,6 +31,7 @@ import json
 import logging
 
 from services.bus.session import add_bus_flags
+from services.cli.common import ConfigError
 
 
 def _task_flags(p) -> None:
@@ -71,7 +72,7 @@ def _task_overrides(args) -> dict:
     from lsp_core.highlevel.harness import preset
 
     if args.task not in config.CONFIGS:
-        raise SystemExit(f"lsp highlevel: unknown task {args.task!r}; choose from {sorted(config.CONFIGS)}")
+        raise ConfigError(f"unknown task {args.task!r}; choose from {sorted(config.CONFIGS)}")
     return preset(args.preset).task_settings(args.task)
 
 
@@ -100,7 +101,7 @@ def cmd_actor(args) -> int:
         prior_cfg = PriorSourceConfig(connect=tuple(args.prior_connect or ()), run=bus_cfg.run,
                                       timeout_s=args.prior_timeout_s, retry_s=args.prior_retry_s)
     except ValueError as exc:
-        raise SystemExit(f"lsp highlevel actor: {exc}") from None
+        raise ConfigError(str(exc)) from None
     return serve(cfg, bus_cfg, args.vae_run, args.policy, _task_overrides(args), prior_cfg)
 
 
@@ -136,7 +137,7 @@ def sac_learner_overrides(args) -> dict:
     given = {k: v for k, v in given.items() if v is not None}
     if args.algo != "sac":
         if given:
-            raise SystemExit(f"lsp learner: {sorted(given)} apply to --algo sac only")
+            raise ValueError(f"{sorted(given)} apply to --algo sac only")
         return {}
     bus_cfg = bus_config_from_args(args)
     given.setdefault("prior_connect", list(bus_cfg.connect))

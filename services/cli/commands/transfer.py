@@ -60,7 +60,7 @@ def register(cli) -> None:
     p.add_argument("--timeout-s", type=float, default=10.0)
     p.add_argument("--out", default=None, help="write the arrays to this .npz file")
     p.add_argument("--json", action="store_true")
-    add_bus_flags(p)
+    add_bus_flags(p, timeout_s=5.0)
 
 
 def _add_run_flags(p) -> None:
@@ -209,19 +209,30 @@ def cmd_train_highlevel(args) -> int:
 
 
 def cmd_serve_prior(args) -> int:
+    from services.cli.common import ConfigError
     from services.prior.service import main
 
+    for name in ("vae", args.prior_name):
+        if not (Path(args.checkpoint) / f"{name}.pt").is_file():
+            raise ConfigError(f"--checkpoint {args.checkpoint} holds no {name}.pt (train it with `lsp train "
+                              f"{'vae' if name == 'vae' else 'prior'}`)")
     return main(args)
 
 
 def cmd_prior_sample(args) -> int:
     import numpy as np
 
+    from lsp_core.highlevel.integrations import PriorUnavailable
     from services.bus.prior_client import PriorClient
+    from services.bus.session import BusUnavailable
 
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     ctx = np.zeros((args.batch, args.context, args.latent_dim), np.float32)
-    with PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s) as client:
+    try:
+        client = PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s, open_timeout_s=args.timeout)
+    except PriorUnavailable as exc:
+        raise BusUnavailable(str(exc)) from None
+    with client:
         start = time.perf_counter()
         if args.op == "explore":
             arrays = {"latents": client.explore(ctx, args.n, args.horizon, args.temperature)}
