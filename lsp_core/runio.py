@@ -9,7 +9,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +34,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def new_run_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """``with new_run_dir(path):`` -- when ``path`` did not exist and the block raises before any checkpoint
+    (``*.pt``) was written, the directory is removed again: a run that could not start leaves nothing
+    half-written (no lone config.json). A resumed run, or one with a checkpoint, is never removed."""
+    path = Path(path)
+    fresh = not path.exists()
+    try:
+        yield path
+    except Exception:
+        if fresh and path.is_dir() and not any(path.rglob("*.pt")):
+            shutil.rmtree(path, ignore_errors=True)
+        raise
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
@@ -72,33 +89,141 @@ def config_to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg)
 
 
-class MetricsWriter:
-    """Appends flat metric dicts to ``metrics.jsonl`` (one JSON object per line)."""
+STEP_KEYS = ("step", "samples", "learner/updates")      # the x axis of a metrics row, first one present
+CURVE_WORDS = ("loss", "nll", "return", "reward", "success", "episode_length", "_per_s", "kl")   # drawn at close
+log = logging.getLogger("lsp.runio")
 
-    def __init__(self, path: str | os.PathLike) -> None:
+
+class MetricsWriter:
+    """The one place a run's metric dicts go: ``metrics.jsonl`` (one JSON object per line) and TensorBoard
+    event files in ``<run_dir>/tensorboard/`` (keys are already ``group/name`` tags; ``tensorboard --logdir
+    runs/``). ``close()`` draws ``plots/learning_curve.png`` from metrics.jsonl.
+
+    A file whose last line was cut off by a crash gets a newline first, so the first new row starts a
+    fresh line. Without the ``tensorboard`` package only metrics.jsonl is written (one warning)."""
+
+    def __init__(self, path: str | os.PathLike, tensorboard: bool = True,
+                 curve_png: str | None = "learning_curve.png") -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.exists() and self.path.stat().st_size > 0 and _last_byte(self.path) != b"\n"
         self._file = open(self.path, "a", buffering=1)
+        if partial:
+            self._file.write("\n")                 # the crashed writer's half line stays one bad line, skipped on read
+        self.curve_png = curve_png
+        self._rows = 0
+        self._tb = _summary_writer(self.path.parent / "tensorboard") if tensorboard else None
 
     def write(self, metrics: dict) -> None:
         record = {"time": time.time(), **metrics}
         self._file.write(json.dumps(record, default=_json_default) + "\n")
+        self._rows += 1
+        if self._tb is not None:
+            step = next((int(metrics[k]) for k in STEP_KEYS if isinstance(metrics.get(k), (int, float))), self._rows)
+            for key, value in metrics.items():
+                if key not in STEP_KEYS and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    self._tb.add_scalar(key, value, step, walltime=record["time"])
 
     def close(self) -> None:
         self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self.curve_png:
+            try:
+                plot_learning_curve(self.path, self.path.parent / "plots" / self.curve_png)
+            except Exception as exc:   # a picture must never fail a finished run
+                log.warning("could not draw %s: %s", self.curve_png, exc)
+
+
+def _last_byte(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1)
+
+
+_TB_WARNED = False
+
+
+def _summary_writer(log_dir: Path):
+    """``torch.utils.tensorboard.SummaryWriter`` on ``log_dir``, or None (one warning) without tensorboard."""
+    global _TB_WARNED
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        if not _TB_WARNED:
+            _TB_WARNED = True
+            log.warning("no TensorBoard event files (%s); `pip install tensorboard` to get them", exc)
+        return None
+    return SummaryWriter(log_dir=str(log_dir), flush_secs=10)
+
+
+def read_metrics_counted(path: str | os.PathLike) -> tuple[list[dict], int]:
+    """(rows, number of bad lines) of a metrics.jsonl: lines that are not UTF-8, not JSON, or not a JSON
+    object (a half line from a crash, a stray value) are skipped and counted."""
+    path = Path(path)
+    if not path.exists():
+        return [], 0
+    rows, bad = [], 0
+    for raw in path.read_bytes().splitlines():
+        if not raw.strip():
+            continue
+        try:
+            row = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            bad += 1
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+        else:
+            bad += 1
+    return rows, bad
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:
-    path = Path(path)
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if line:
-            with contextlib.suppress(json.JSONDecodeError):
-                rows.append(json.loads(line))
+    """The rows of a metrics.jsonl; bad lines are skipped, and their count logged as one warning."""
+    rows, bad = read_metrics_counted(path)
+    if bad:
+        log.warning("%s: skipped %d unreadable line(s)", path, bad)
     return rows
+
+
+def curve_keys(rows: list[dict], limit: int = 9) -> list[str]:
+    """The numeric keys worth a learning-curve panel (losses, returns, rewards, rates), in first-seen order."""
+    keys: dict[str, None] = {}
+    for row in rows:
+        for key, value in row.items():
+            if key in STEP_KEYS or key == "time" or key.startswith("time/"):
+                continue
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and any(w in key for w in CURVE_WORDS):
+                keys.setdefault(key)
+    return list(keys)[:limit]
+
+
+def plot_learning_curve(metrics_path: str | os.PathLike, png_path: str | os.PathLike) -> Path | None:
+    """One panel per :func:`curve_keys` key against the row's step (:data:`STEP_KEYS`); None without rows."""
+    rows = read_metrics(metrics_path)
+    keys = curve_keys(rows)
+    if not keys:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(keys))
+    nrows = (len(keys) + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.5 * cols, 3.2 * nrows), squeeze=False)
+    for ax, key in zip(axes.flat, keys):
+        with_key = [(i, r) for i, r in enumerate(rows) if key in r]
+        xlabel = next((k for k in STEP_KEYS if k in with_key[0][1]), "row")
+        pts = [(r.get(xlabel, i), r[key]) for i, r in with_key]
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], lw=1.2)
+        ax.set(title=key, xlabel=xlabel)
+    for ax in list(axes.flat)[len(keys):]:
+        ax.axis("off")
+    fig.suptitle(Path(metrics_path).parent.name)
+    fig.tight_layout()
+    return save_png(fig, png_path)
 
 
 def _json_default(obj):

@@ -130,9 +130,11 @@ def _looks_like_expmap(path: Path) -> bool:
 
 def import_clips(sources: Iterable[str | Path], out_dir: str | Path, log: Callable[[str], None] = print,
                  progress: bool = True) -> ImportReport:
-    """Import every clip found under ``sources`` into the store at ``out_dir`` (merging)."""
-    out_dir = Path(out_dir)
-    (out_dir / "clips").mkdir(parents=True, exist_ok=True)
+    """Import every clip found under ``sources`` into the store at ``out_dir`` (merging).
+
+    StoreError naming the sources when not one clip could be imported; nothing is written then."""
+    sources = list(sources)
+    out_dir = Path(out_dir)                 # clips/ appears with the first clip written (nothing on failure)
     entries: dict[str, dict] = {}
     if (out_dir / "index.json").exists():
         try:
@@ -162,8 +164,11 @@ def import_clips(sources: Iterable[str | Path], out_dir: str | Path, log: Callab
         entries[clip_id] = {"id": clip_id, **clip.entry(), "file": str(clip.path.name), "frames": int(len(qpos)),
                             "seconds": round(len(qpos) * CONTROL_DT_S, 3), "split": split_of(clip_id)}
         report.imported.append(clip_id)
-    if not entries:
-        raise StoreError(f"nothing imported into {out_dir}: no valid clips found")
+    if not report.imported:                 # also when merging: an empty or all-bad source is a mistake to report
+        where = ", ".join(str(s) for s in sources) or "(no sources)"
+        why = f"{len(report.skipped)} skipped, e.g. {report.skipped[0][0]}: {report.skipped[0][1]}" if report.skipped \
+            else "no .amc, exp-map .txt or DeepMimic JSON files there"
+        raise StoreError(f"no clips imported from {where} ({why}); {out_dir} left unchanged")
     write_index(out_dir, list(entries.values()), CONTROL_DT_S)
     write_feature_stats(out_dir)
     return report

@@ -17,6 +17,7 @@ half-written clip or index. The train/valid split is a deterministic function of
 from __future__ import annotations
 
 import hashlib
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -51,12 +52,20 @@ class ClipStore:
         if not index_path.exists():
             raise StoreError(f"{self.path} is not a clip store (no index.json); "
                              "create one with `lsp data import SRC --out DIR`")
-        index = read_json(index_path)
-        if index.get("version") != STORE_VERSION:
-            raise StoreError(f"{index_path}: store version {index.get('version')!r}, expected {STORE_VERSION}")
-        self.dt_s = float(index["dt_s"])
-        self.clips: list[dict] = index["clips"]
-        self._by_id = {c["id"]: c for c in self.clips}
+        try:
+            index = read_json(index_path)
+        except (ValueError, OSError) as exc:            # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise StoreError(f"{index_path}: not a readable index ({type(exc).__name__}: {exc}); "
+                             "re-import the store with `lsp data import`") from None
+        if not isinstance(index, dict) or index.get("version") != STORE_VERSION:
+            version = index.get("version") if isinstance(index, dict) else None
+            raise StoreError(f"{index_path}: store version {version!r}, expected {STORE_VERSION}")
+        try:
+            self.dt_s = float(index["dt_s"])
+            self.clips: list[dict] = list(index["clips"])
+            self._by_id = {c["id"]: c for c in self.clips}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StoreError(f"{index_path}: malformed index ({type(exc).__name__}: {exc})") from None
         self._stats = None
 
     def __len__(self) -> int:
@@ -85,19 +94,33 @@ class ClipStore:
         except KeyError:
             raise KeyError(f"clip {clip_id!r} is not in the store {self.path}") from None
 
-    def _load(self, clip_id: str) -> np.lib.npyio.NpzFile:
+    def clip_path(self, clip_id: str) -> Path:
         self.info(clip_id)
-        return np.load(self.path / "clips" / f"{clip_id}.npz")
+        return self.path / "clips" / f"{clip_id}.npz"
+
+    def _array(self, clip_id: str, key: str) -> np.ndarray:
+        """One array of a clip file; StoreError naming the file when it is missing, truncated or damaged."""
+        path = self.clip_path(clip_id)
+        try:
+            with np.load(path) as f:
+                return f[key]
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+            raise StoreError(f"{path}: unreadable clip file ({type(exc).__name__}: {exc}); re-import it with "
+                             "`lsp data import`") from None
 
     def qpos(self, clip_id: str) -> np.ndarray:
         """qpos [T, 63] float64 at 33.3 Hz."""
-        with self._load(clip_id) as f:
-            return f["qpos"]
+        return self._array(clip_id, "qpos")
 
     def features(self, clip_id: str) -> np.ndarray:
         """Un-normalised features [T, F] float32 (``lsp_core.body.features`` layout)."""
-        with self._load(clip_id) as f:
-            return f["features"]
+        return self._array(clip_id, "features")
+
+    def verify(self, ids: list[str] | None = None) -> None:
+        """Read every clip file of ``ids`` (default: all) so that a damaged one fails before a run starts."""
+        for clip_id in self.ids() if ids is None else ids:
+            self.qpos(clip_id)
+            self.features(clip_id)
 
     @property
     def feature_stats(self) -> tuple[np.ndarray, np.ndarray]:

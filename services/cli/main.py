@@ -70,6 +70,16 @@ def build() -> CommandLine:
     return cli
 
 
+ONE_LINE_ERRORS = (("services.bus.session", "BusUnavailable"),      # no router within --timeout
+                   ("lsp_core.mocap.store", "StoreError"))          # a missing, empty or damaged clip store
+
+
+def _one_line_errors() -> tuple[type, ...]:
+    """The error types printed as one line (exit 1) instead of a traceback, from the modules already loaded
+    (a command that never imported the store cannot raise StoreError; importing it here would cost seconds)."""
+    return tuple(getattr(sys.modules[mod], cls) for mod, cls in ONE_LINE_ERRORS if mod in sys.modules)
+
+
 def main(argv: list[str] | None = None) -> int:
     cli = build()
     args = cli.parser.parse_args(argv)
@@ -77,7 +87,6 @@ def main(argv: list[str] | None = None) -> int:
         cli.parser.print_help()
         return 2
     args._cli = cli
-    from services.bus.session import BusUnavailable
     from services.cli.common import EXIT_CONFIG, ConfigError
 
     name = " ".join(a for a in (getattr(args, "group", None), getattr(args, "command", None)) if a)
@@ -86,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"lsp {name}: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG
-    except BusUnavailable as exc:
+    except Exception as exc:
+        if not isinstance(exc, _one_line_errors()):
+            raise
         print(f"lsp {name}: {exc}", file=sys.stderr, flush=True)
         return 1
     return int(result or 0)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from lsp_core import wire
-from services.bus.session import (AliveSet, Bus, BusConfig, StopOnSignal, TrajectoryInbox, WeightsServer, ZenohTrajectorySink,
-                          ZenohWeightsSource)
+from services.bus.session import (AliveSet, Bus, BusConfig, BusUnavailable, StopOnSignal, TrajectoryInbox, WeightsServer,
+                                  ZenohTrajectorySink, ZenohWeightsSource)
 from services.launch.supervisor import free_port
 from services.bus.router import RouterConfig, make_router_config
 
@@ -151,7 +151,7 @@ def test_bus_client_reconnects_after_router_restart():
 
 def test_bus_open_waits_for_the_router_then_gives_up_clearly():
     cfg = BusConfig(connect=[f"tcp/127.0.0.1:{free_port()}"], open_timeout_s=0.5)
-    with pytest.raises(ConnectionError, match="within 0.5s"):
+    with pytest.raises(BusUnavailable, match="no router at tcp/127.0.0.1:.* after 0.5s .*lsp router"):
         Bus(cfg, "actor", "0").__enter__()
 
 

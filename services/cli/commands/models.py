@@ -81,11 +81,15 @@ def cmd_train_vae(args) -> int:
     from lsp_core.training.vae_trainer import train_vae
 
     _threads()
+    from lsp_core.runio import new_run_dir
+
     run_dir = Path(args.out)
     store = _store(args)
-    preset, cfgs = _configs(run_dir, args.preset, args, ("vae", "vae_train"))
-    _save_config(run_dir, preset, store.path, cfgs)
-    summary = train_vae(run_dir, store, cfgs["vae"], cfgs["vae_train"], progress=not args.no_progress, log=_err)
+    store.verify()                          # a damaged clip file fails here, before the run directory exists
+    with new_run_dir(run_dir):
+        preset, cfgs = _configs(run_dir, args.preset, args, ("vae", "vae_train"))
+        _save_config(run_dir, preset, store.path, cfgs)
+        summary = train_vae(run_dir, store, cfgs["vae"], cfgs["vae_train"], progress=not args.no_progress, log=_err)
     print_json({"run": str(run_dir), "preset": preset, **summary})
     return 0
 

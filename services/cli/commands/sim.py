@@ -72,6 +72,7 @@ def cmd_render(args) -> int:
     if not ok:
         print(f"lsp render: skipped: {message}")
         return 0
+    args.out = _render_target(Path(args.out))
     env = BatchEnv(args.task, 1, seed=args.seed, **_task_kwargs(args.task, args.data))
     renderer = Renderer(env)
     result = record_episode(env, _load_policy(args.policy), args.steps, every=max(1, args.every), renderer=renderer)
@@ -79,6 +80,23 @@ def cmd_render(args) -> int:
     renderer.close()
     print(f"wrote {out}: {result['steps']} steps, return {result['return']:.3f}")
     return 0
+
+
+def _render_target(out: Path) -> Path:
+    """Checked before simulating: a known suffix, and ffmpeg for .mp4 (without it: the same name as .gif, said so)."""
+    import shutil
+
+    from services.cli.common import ConfigError
+
+    suffix = out.suffix.lower()
+    if suffix not in (".png", ".gif", ".mp4"):
+        raise ConfigError(f"--out {out}: use .png (a strip of frames), .gif or .mp4")
+    if suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        gif = out.with_suffix(".gif")
+        print(f"lsp render: ffmpeg is not on PATH, so writing {gif} instead of {out} "
+              "(apt-get install -y ffmpeg for .mp4)", flush=True)
+        return gif
+    return out
 
 
 def cmd_bench_env(args) -> int:
