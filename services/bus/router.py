@@ -45,7 +45,26 @@ def make_router_config(cfg: RouterConfig):
     zc.insert_json5("transport/unicast/max_sessions", str(cfg.max_sessions))
     zc.insert_json5("transport/unicast/accept_pending", str(cfg.accept_pending))
     zc.insert_json5("transport/unicast/accept_timeout", str(cfg.accept_timeout_ms))
+    zc.insert_json5("adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}')   # session counts
     return zc
+
+
+def session_counts(session, timeout_s: float = 0.5) -> dict:
+    """{"clients", "peers", "routers"}: the sessions connected to this router, by kind, from its own admin space
+    (``@/<zid>/router``; ``session.info`` lists peers and routers but never clients)."""
+    counts = {"clients": 0, "peers": 0, "routers": 0}
+    try:
+        for reply in session.get(f"@/{session.zid()}/router", timeout=timeout_s):
+            if reply.ok is not None:
+                for entry in json.loads(reply.ok.payload.to_string()).get("sessions", []):
+                    kind = f"{entry.get('whatami')}s"
+                    if kind in counts:
+                        counts[kind] += 1
+                return counts
+    except Exception as exc:  # an admin space that is off or denied: fall back to what info knows
+        log.debug("admin space query failed: %s", exc)
+    counts.update(peers=len(list(session.info.peers_zid())), routers=len(list(session.info.routers_zid())))
+    return counts
 
 
 def serve(cfg: RouterConfig) -> int:
@@ -65,9 +84,7 @@ def serve(cfg: RouterConfig) -> int:
         start = time.monotonic()
         try:
             while not stop.wait(1.0):
-                info = session.info
-                values = {"uptime_s": time.monotonic() - start, "clients": len(list(info.peers_zid())),
-                          "routers": len(list(info.routers_zid()))}
+                values = {"uptime_s": time.monotonic() - start, **session_counts(session)}
                 metrics.put(wire.encode("metrics", role="router", id=cfg.ident, values=values))
         finally:
             metrics.undeclare()

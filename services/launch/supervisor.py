@@ -1,11 +1,12 @@
-"""``lsp up`` and ``lsp status`` (DESIGN.md "Launcher").
+"""``lsp up`` and ``lsp actors`` (DESIGN.md "Launcher").
 
 :class:`Supervisor` starts child processes in their own sessions (so Ctrl-C reaches only the
-parent), restarts a child that dies with exponential backoff, and stops everything with SIGTERM
-then SIGKILL (actors first, then the prior service, the learner, the router). :class:`StatusMonitor`
-reads ``alive/**`` liveliness and ``metrics/**`` on the bus and aggregates per-actor and total env
-steps/s, learner updates/s, version lag, losses, the mean return of recent episodes and the prior
-service's queries/s. ``lsp up --algo sac`` builds its children in :mod:`services.launch.highlevel`.
+parent) that die with the launcher even when it is SIGKILLed (Linux ``PR_SET_PDEATHSIG``), restarts
+a child that dies with exponential backoff, gives up on a child that exits with the configuration-error
+code (or keeps dying right after starting) and then stops the launch, and stops everything with SIGTERM
+then SIGKILL (actors first, then the prior service, the learner, the router). Flags are checked before
+anything starts (:mod:`services.launch.checks`); what the run is doing is read by
+:mod:`services.launch.status`. ``lsp up --algo sac`` builds its children in :mod:`services.launch.highlevel`.
 """
 from __future__ import annotations
 
@@ -22,8 +23,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.launch.status import MONITOR_ROLES, StatusMonitor, read_status, status_line  # noqa: F401 (re-exported)
+
 log = logging.getLogger("lsp.launcher")
-MONITOR_ROLES = ("status", "launcher")          # onlookers, not services
 
 
 @dataclass
@@ -204,78 +206,6 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
-class StatusMonitor:
-    """Latest metrics per (role, id) and the live services of one run, from a bus session."""
-
-    def __init__(self, bus) -> None:
-        from services.bus.session import AliveSet
-
-        self.metrics: dict[tuple[str, str], dict] = {}
-        self.seen_at: dict[tuple[str, str], float] = {}
-        self._lock = threading.Lock()
-        self.alive = AliveSet(bus, "alive/**")
-        bus.declare(bus.session.declare_subscriber("metrics/**", self._on_metrics))
-
-    def _on_metrics(self, sample) -> None:
-        from lsp_core import wire
-
-        try:
-            msg = wire.decode(sample.payload.to_bytes(), expect="metrics")
-        except wire.WireError as exc:
-            log.debug("ignored bad metrics on %s: %s", sample.key_expr, exc)
-            return
-        key, now, values = (msg["role"], msg["id"]), time.monotonic(), dict(msg["values"])
-        with self._lock:
-            if msg["role"] == "prior" and key in self.metrics and now > self.seen_at[key]:
-                done = values.get("prior/queries", 0) - self.metrics[key].get("prior/queries", 0)
-                values["prior/queries_per_s"] = max(0.0, done) / (now - self.seen_at[key])
-            self.metrics[key] = values
-            self.seen_at[key] = now
-
-    def snapshot(self) -> dict:
-        """The ``lsp status --json`` object."""
-        with self._lock:
-            metrics = dict(self.metrics)
-        alive = {tuple(key.split("/")[-2:]) for key in self.alive.alive}
-        services = []
-        for role, ident in sorted(alive | set(metrics)):
-            if role in MONITOR_ROLES:
-                continue
-            entry = {"role": role, "id": ident, "alive": (role, ident) in alive}
-            entry.update(metrics.get((role, ident), {}))
-            services.append(entry)
-        actors = [s for s in services if s["role"] == "actor" and s["alive"]]
-        learner = next((s for s in services if s["role"] == "learner" and s["alive"]), {})
-        versions = [s["policy_version"] for s in actors if "policy_version" in s]
-        version = learner.get("policy_version")
-        lags = [max(0, version - v) for v in versions] if version is not None else []   # metrics are ~1 s apart
-        prior = next((s for s in services if s["role"] == "prior"), None)
-        return {"services": services, "num_actors_alive": len(actors),
-                "env_steps_per_s": float(sum(s.get("env_steps_per_s", 0.0) for s in actors)),
-                "learner_updates": learner.get("learner/updates", 0),
-                "learner_updates_per_s": learner.get("updates_per_s", 0.0),
-                "policy_version": version,
-                "version_lag": {"min": min(lags), "max": max(lags), "avg": sum(lags) / len(lags)} if lags else None,
-                "losses": {k: v for k, v in learner.items() if k.startswith("loss/")},
-                "episode_return": learner.get("rollout/episode_return"),
-                "prior": None if prior is None else {"alive": prior["alive"], "queries": prior.get("prior/queries", 0),
-                                                     "errors": prior.get("prior/errors", 0),
-                                                     "queries_per_s": prior.get("prior/queries_per_s", 0.0)}}
-
-
-def status_line(snap: dict) -> str:
-    lag = snap["version_lag"]
-    lag_text = f"{lag['min']}/{lag['avg']:.1f}/{lag['max']}" if lag else "-"
-    alive = sum(s["alive"] for s in snap["services"])
-    return (f"[{time.strftime('%H:%M:%S')}] alive {alive} (actors {snap['num_actors_alive']}) "
-            f"env_steps/s {snap['env_steps_per_s']:.0f} updates {snap['learner_updates']} "
-            f"({snap['learner_updates_per_s']:.2f}/s) version {snap['policy_version']} lag {lag_text} "
-            f"loss/policy {snap['losses'].get('loss/policy', float('nan')):.3f}"
-            + (f" return {snap['episode_return']:.2f}" if snap.get("episode_return") is not None else "")
-            + (f" prior {'up' if snap['prior']['alive'] else 'DOWN'} {snap['prior']['queries_per_s']:.0f} q/s"
-               if snap.get("prior") else ""))
-
-
 def env_argv(args) -> list[str]:
     argv = ["--task", args.task, "--latents", args.latents]
     if getattr(args, "data", None):
@@ -420,14 +350,3 @@ def run_actor_pool(args) -> int:
         children = make_children(bus_cfg.run, bus_cfg.connect[0], run_dir, args.count, args.envs_per_actor,
                                  env_argv(args) + extra, None, router=False, first_actor=args.start_id)
     return _run_supervised(children, bus_cfg, None, "lsp actors")
-
-
-def read_status(bus_cfg, wait_s: float) -> dict:
-    """Listen on the run's namespace for ``wait_s`` seconds and return :meth:`StatusMonitor.snapshot`."""
-    from services.bus.session import Bus
-
-    with Bus(bus_cfg, "status", str(os.getpid())) as bus:
-        monitor = StatusMonitor(bus)
-        time.sleep(wait_s)
-        snap = monitor.snapshot()
-    return snap

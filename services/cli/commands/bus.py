@@ -74,8 +74,10 @@ def register(cli) -> None:
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses")
     add_bus_flags(p, timeout_s=5.0)
-    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering")
+    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering (default 2.5)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="SECONDS",
+                   help="redraw the table every SECONDS (default 2) until Ctrl-C")
 
     p = cli.command("bench", "bus", cmd_bench_bus, help="unroll msgs/s and MB/s through the router; weight broadcast latency",
                     group_help="benchmarks (one JSON object on the last line)")
@@ -261,20 +263,16 @@ def cmd_up(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from services.launch import supervisor as launcher
-    from services.bus.session import bus_config_from_args
+    from services.bus.session import StopOnSignal, bus_config_from_args
+    from services.launch import status
 
-    snap = launcher.read_status(bus_config_from_args(args), args.wait_s)
-    if args.json:
-        print_json(snap)
-    else:
-        from services.launch.supervisor import status_line
-
-        for s in snap["services"]:
-            extra = {k: v for k, v in s.items() if k in ("env_steps_per_s", "policy_version", "updates_per_s",
-                                                         "rollout/episode_return", "prior/queries", "prior/queries_per_s")}
-            print(f"{s['role']:8s} {s['id']:>4s} {'alive' if s['alive'] else 'gone '} {extra}")
-        print(status_line(snap))
+    bus_cfg = bus_config_from_args(args)
+    if args.watch is not None:
+        with StopOnSignal() as stop:
+            status.watch_status(bus_cfg, args.watch, stop)
+        return 0
+    snap = status.read_status(bus_cfg, args.wait_s)
+    print_json(snap) if args.json else print(status.status_table(snap))
     return 0
 
 
