@@ -139,6 +139,11 @@ class BatchEnv:
         self.buf.gather(i, d, self._kin)
         self.episode_step[i] = 0
 
+    def seed_env(self, i: int, seed: int) -> None:
+        """Re-seed env i as if it were ``BatchEnv(task, 1, seed)``'s only env (takes effect at its next reset),
+        so env i of a batch and a single env seeded alike run the same episodes (Gymnasium's vector seeding)."""
+        self.rngs[i] = np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(1)[0])
+
     def reset(self) -> dict:
         """Start a new episode in every env; returns obs (a fresh dict of float32 arrays)."""
         for i in range(self.n):

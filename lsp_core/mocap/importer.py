@@ -179,3 +179,16 @@ def _check_qpos(path: Path, qpos: np.ndarray) -> None:
         raise ClipImportError(path, f"converted to shape {qpos.shape}, expected [T, 63]")
     if not np.isfinite(qpos).all():
         raise ClipImportError(path, "non-finite values after conversion")
+
+
+def store_dir_for(path: str | Path, cache_dir: str | Path | None = None, log: Callable[[str], None] = print) -> Path:
+    """The clip store for a data location (``--data`` / ``$LSP_DATA``): ``path`` itself when it is a store,
+    else raw clips imported once into ``cache_dir`` (default ``runs/data/<name>``) and reused after."""
+    path = Path(path).expanduser()
+    if (path / "index.json").exists():
+        return path
+    cache = Path(cache_dir) if cache_dir else Path("runs") / "data" / path.name
+    if not (cache / "index.json").exists():
+        log(f"{path} holds raw clips: importing them into {cache} (once)")
+        import_clips([path], cache, log=log)
+    return cache

@@ -28,16 +28,9 @@ def open_store(data: str | None, cache_dir: Path | None = None):
     """A ClipStore from ``--data``/``$LSP_DATA``: a store directory, or raw clips imported once
     into ``cache_dir`` (default ``runs/data/<name>``)."""
     from lsp_core.mocap import ClipStore
-    from lsp_core.mocap.importer import import_clips
+    from lsp_core.mocap.importer import store_dir_for
 
-    path = resolve_data(data)
-    if (path / "index.json").exists():
-        return ClipStore(path)
-    cache_dir = cache_dir or Path("runs") / "data" / path.name
-    if not (cache_dir / "index.json").exists():
-        print(f"{path} holds raw clips: importing them into {cache_dir} (once)", flush=True)
-        import_clips([path], cache_dir, log=lambda msg: print(msg, flush=True))
-    return ClipStore(cache_dir)
+    return ClipStore(store_dir_for(resolve_data(data), cache_dir, log=lambda msg: print(msg, flush=True)))
 
 
 def cmd_import(args) -> int:
