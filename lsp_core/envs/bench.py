@@ -147,3 +147,53 @@ def bench_composer(seconds: float = 5.0, seed: int = 0) -> dict:
     for _ in range(10):
         env.reset()
     return {"composer_steps_per_s": round(rate, 1), "composer_reset_ms": round(1e3 * (time.perf_counter() - t0) / 10, 2)}
+
+
+def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, **task_kwargs) -> dict:
+    """The single Gymnasium env against raw MuJoCo on one core: ``{"gym_steps_per_s", "raw_control_steps_per_s",
+    "ratio", "made_steps_per_s", "made_ratio", ...}``. ``gym``: ``HumanoidTaskEnv.step`` (reset when an episode
+    ends); ``made``: the same through ``gym.make``'s wrappers (time limit, order enforcing, passive checker);
+    raw: ``mj_step`` x 6 on the env's model. Interleaved in 0.5 s blocks like :func:`bench_env`."""
+    import gymnasium as gym
+
+    from lsp_core.envs.gym_env import GYM_IDS, HumanoidTaskEnv
+
+    allowed, core = _pin_to_one_core()
+    try:
+        env = HumanoidTaskEnv(task, **task_kwargs)
+        made = gym.make(next(k for k, v in GYM_IDS.items() if v == env.batch_env.name), **task_kwargs)
+        for e in (env, made):
+            e.reset(seed=seed)
+        model, data = copy.copy(env.batch_env.models[0]), copy.copy(env.batch_env.datas[0])
+        actions = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(512, NUM_ACTIONS)).astype(np.float32)
+        raw_actions = actions[:, None].astype(np.float64)
+        totals = {"raw": [0, 0.0], "gym": [0, 0.0], "made": [0, 0.0]}
+
+        def run(name, block_s):
+            steps, t0 = 0, time.perf_counter()
+            if name == "raw":
+                steps, _ = _raw_block([model], [data], raw_actions, totals[name][0], block_s)
+            else:
+                e = env if name == "gym" else made
+                while time.perf_counter() - t0 < block_s:
+                    _, _, term, trunc, _ = e.step(actions[(totals[name][0] + steps) % 512])
+                    if term or trunc:
+                        e.reset()
+                    steps += 1
+            totals[name][0] += steps
+            totals[name][1] += time.perf_counter() - t0
+
+        for name in totals:
+            run(name, 0.1)                                   # warm-up
+        totals = {k: [0, 0.0] for k in totals}
+        while sum(t for _, t in totals.values()) < seconds:
+            for name in totals:
+                run(name, min(BLOCK_S, seconds / 6))
+        rate = {k: n / t for k, (n, t) in totals.items()}
+    finally:
+        if allowed is not None:
+            os.sched_setaffinity(0, allowed)
+    return {"task": env.batch_env.name, "gym_steps_per_s": round(rate["gym"], 1), "made_steps_per_s": round(rate["made"], 1),
+            "raw_control_steps_per_s": round(rate["raw"], 1), "ratio": round(rate["gym"] / rate["raw"], 3),
+            "made_ratio": round(rate["made"] / rate["raw"], 3), "seconds": round(sum(t for _, t in totals.values()), 2),
+            "overhead_us_per_step": round(1e6 / rate["gym"] - 1e6 / rate["raw"], 1), "core": core}

@@ -25,6 +25,8 @@ def register(cli) -> None:
     b.add_argument("--seconds", type=float, default=10.0, help="total measuring time, raw and env interleaved")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true", help="print only the JSON object")
+    b.add_argument("--gym", action="store_true", help="measure the single Gymnasium env (gym.make) instead of "
+                   "BatchEnv, against raw mj_step on one core (default: off)")
     b.add_argument("--composer", action="store_true",
                    help="also time dm_control's composer GoToTarget with the same walker (context, 1 env)")
     add_data_flag(b, help="clip store for --task tracking (default: $LSP_DATA)")
@@ -108,6 +110,11 @@ def cmd_bench_env(args) -> int:
     kwargs = _task_kwargs(args.task, args.data)
     if not args.json:
         print(f"bench env {args.task}: n={args.n}, {args.seconds} s (raw mj_step and BatchEnv interleaved)", flush=True)
+    if args.gym:
+        from lsp_core.envs.bench import bench_gym_single
+
+        print_json(bench_gym_single(args.task, seconds=args.seconds, seed=args.seed, **kwargs))
+        return 0
     result = bench_env(args.task, n=args.n, seconds=args.seconds, seed=args.seed, composer=args.composer, **kwargs)
     print_json(result)
     return 0
