@@ -1,4 +1,4 @@
-"""Run directories and atomic files (DESIGN.md "Stages and the artifacts between them").
+"""Run directories and atomic files (docs/DESIGN.md "Stages and the artifacts between them").
 
 A run directory holds ``config.json`` (the full typed config), checkpoints written
 atomically (temp file + ``os.replace``), ``metrics.jsonl`` (one flat dict per line, keys

@@ -1,4 +1,4 @@
-"""The bus message schema (DESIGN.md "Wire format").
+"""The bus message schema (docs/DESIGN.md "Wire format").
 
 Every message is a msgpack map ``{"schema": SCHEMA_VERSION, "kind": <kind>, ...fields}``.
 numpy arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian bytes; there is

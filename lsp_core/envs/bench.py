@@ -1,4 +1,4 @@
-"""Throughput of ``BatchEnv`` against raw MuJoCo stepping of the same model (issue 4, item 7).
+"""Throughput of ``BatchEnv`` against raw MuJoCo stepping of the same model (docs/results.md, Environments).
 
 raw: for each of n ``MjData`` on the task's model, ``ctrl = a; mj_step(model, data, 6)`` with
 random actions, nothing else. env: ``BatchEnv.step`` with the same actions (observations,

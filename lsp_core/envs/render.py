@@ -1,4 +1,4 @@
-"""Offscreen rendering of an env for people: a PNG strip, an animated GIF or an MP4 (issue 4, item 6).
+"""Offscreen rendering of an env for people: a PNG strip, an animated GIF or an MP4.
 
 MuJoCo's offscreen renderer needs OpenGL without a display: EGL (``MUJOCO_GL=egl``, Debian
 ``libegl1``) or OSMesa (``MUJOCO_GL=osmesa``, ``libosmesa6``). ``lsp_core.body.humanoid`` picks EGL

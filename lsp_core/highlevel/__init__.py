@@ -1,1 +1,1 @@
-"""High-level transfer learning with latent space priors (paper Section 3, App. C.4; issue 6)."""
+"""High-level transfer learning with latent space priors (paper Section 3, App. C.4)."""

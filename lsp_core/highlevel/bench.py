@@ -1,4 +1,4 @@
-"""Benchmarks of the prior for issue 6's targets (``lsp bench prior``), as ratios to the same machine.
+"""Benchmarks of the prior against its targets (docs/results.md) (``lsp bench prior``), as ratios to the same machine.
 
 - :func:`matmul_flops_per_s`: the machine's fp32 matmul throughput (square matmuls), measured now.
 - :func:`plan_query`: one plan query of N candidates x h latents (App. "Planning": 1024 x 64): KV-cached

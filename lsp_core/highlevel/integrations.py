@@ -46,7 +46,7 @@ class LinearSchedule:
 class ExploreConfig:
     """z-prior Explore (Sec. 3.1, App. C.4 ablations)."""
 
-    eps_start: float = 0.1  # issue 6 / App. ablations: eps 0.1
+    eps_start: float = 0.1  # App. ablations: eps 0.1
     eps_anneal_samples: int = 10_000_000  # annealed to 0 over 10M samples
     poisson_lambda: float = 5.0  # k ~ Poisson(lambda = 5)
     context: int = 1  # c in {1, 4, 8}: last c high-level actions condition the prior

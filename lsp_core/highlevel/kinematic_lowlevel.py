@@ -1,4 +1,4 @@
-"""A kinematic low level: the VAE decodes the high-level latent and the character follows it (issue 6 item 5).
+"""A kinematic low level: the VAE decodes the high-level latent and the character follows it (docs/CONTRACTS.md).
 
 Instead of a physics policy pi_lo(a | s, z) (Section 2.3) tracking the decoded motion, the character
 *is* the decoded motion. Per control step (dt = 0.03 s, App. A) and environment:

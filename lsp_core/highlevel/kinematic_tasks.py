@@ -1,4 +1,4 @@
-"""Transfer tasks on the kinematic low level (App. B task rules; issue 6 item 5).
+"""Transfer tasks on the kinematic low level (App. B task rules; docs/CONTRACTS.md).
 
 The rules are those of :mod:`lsp_core.envs.tasks` (same configs): GoToTargets (goals uniform in an
 ``area_m`` square, reward 1 within ``reach_m``, the next goal at once; the agent sees the current and

@@ -1,5 +1,5 @@
 """Transfer tasks on the physics low level: a frozen pi_lo(a | s_proprio, z) steps the MuJoCo humanoid
-(paper Sec. 2.3 and 3, App. B, App. C.4; issue 6 items 2-4).
+(paper Sec. 2.3 and 3, App. B, App. C.4).
 
 :class:`PhysicsTask` wraps a :class:`~lsp_core.envs.BatchEnv` transfer task (gototargets, gaps, butterflies,
 stairs, gotosphere) with the interface of :class:`~lsp_core.highlevel.kinematic_tasks.KinematicTask`:

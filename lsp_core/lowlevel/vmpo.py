@@ -34,7 +34,7 @@ class VMPOConfig:
     batch_trajectories: int = 160         # App. C.3: each gradient step on 160 trajectories
     target_update_interval: int = 100     # App. C.3: 100 gradient steps per target policy
     top_fraction: float = 0.5             # Song et al. Sec. 4.1: top 50% of advantages
-    eps_eta: float = 0.1                  # Song et al. Table 4 / issue 5: temperature constraint
+    eps_eta: float = 0.1                  # Song et al. Table 4: temperature constraint
     eps_alpha_mu: float = 0.1             # mean KL bound
     eps_alpha_sigma: float = 1e-5         # std KL bound
     discount: float = 0.95                # not stated in the paper; our choice for per-step tracking rewards

@@ -1,7 +1,7 @@
 """Latent space priors: the shared interface and the causal Transformer (paper Section 2.2, App. C.2).
 
 A prior models latent sequences auto-regressively, p(z) = prod_t pi_0(z_t | z_<t). Every prior
-downstream code uses (explore, regularize, options, planning; issue 6) offers:
+downstream code uses (explore, regularize, options, planning; Sec. 3) offers:
 
 - ``sample(context [B,c,D], horizon, temperature, mixture_temperature, generator) -> [B,h,D]``;
   ``temperature=0`` is the deterministic mode (mean of the most likely component, App. C.4 options);
@@ -15,7 +15,7 @@ window all look alike to the model.
 The Transformer (App. C.2): inputs mapped to 256-d embeddings plus learned positions; 4 blocks of
 single-head dense causal attention followed by layer norm, a 2-layer GELU MLP and another layer
 norm (post-norm, as the appendix words it). The sampler keeps a key-value cache, so each new latent
-costs one token's forward pass (issue 6: a 1024 x 64 plan query must be compute-bound). When a
+costs one token's forward pass (a 1024 x 64 plan query must be compute-bound; docs/results.md). When a
 sequence would exceed ``max_len`` the window is re-anchored: the start token plus the newest
 ``max_len // 2`` latents are re-encoded once, then caching resumes.
 """
@@ -107,7 +107,7 @@ class TransformerPriorConfig:
     latent_dim: int = 32  # App. C.1
     embed_dim: int = 256  # App. C.2: "256-dimensional embeddings"
     num_blocks: int = 4  # App. C.2: "4 blocks"
-    mlp_hidden: int = 256  # App. C.2 two-layer GELU MLP; width as Jukebox's m_mlp=1 (issue 6: ~3.4 MFLOP/latent)
+    mlp_hidden: int = 256  # App. C.2 two-layer GELU MLP; width as Jukebox's m_mlp=1 (~3.4 MFLOP/latent)
     max_len: int = 64  # App. C.2: windows of length 64
     num_components: int = 8  # App. C.2: 8 mixture components (1 = single Gaussian baseline)
     head: gmm.GMMHeadConfig = field(init=False)

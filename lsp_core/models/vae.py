@@ -111,7 +111,7 @@ class VAE(nn.Module):
         return feats.features_to_qpos_torch(self.decode(z), start_xy)
 
     def decode_root_xy(self, z: torch.Tensor, start_xy: torch.Tensor | None = None) -> torch.Tensor:
-        """Latents [B,T,D] -> root X/Y path [B,T,2] (m), integrated from ``start_xy`` (planning, issue 6)."""
+        """Latents [B,T,D] -> root X/Y path [B,T,2] (m), integrated from ``start_xy`` (planning, App. "Planning")."""
         vel = self.decode(z)[..., feats.ROOT_VEL]
         xy = torch.cumsum(vel * feats.DT_S, dim=-2) - vel * feats.DT_S
         return xy if start_xy is None else xy + start_xy.unsqueeze(-2)

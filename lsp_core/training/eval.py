@@ -1,4 +1,4 @@
-"""Evaluation of the demonstration models (issue 3, item 6; paper Section 4.1 prior samples, App. coverage).
+"""Evaluation of the demonstration models (paper Section 4.1 prior samples, App. coverage).
 
 VAE, on held-out clips, latents = tanh(mu) of the encoder:
 - ``joint_error_cm``: mean per-joint position error with the reference root X/Y path (pose only);

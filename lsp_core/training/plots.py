@@ -1,4 +1,4 @@
-"""PNG pictures of the demonstration models (issue 3 item 7; paper Fig. "prior samples").
+"""PNG pictures of the demonstration models (paper Fig. "prior samples").
 
 - :func:`plot_reconstruction`: decoded vs original motion of one held-out clip (root path, root
   height, toe heights);

@@ -1,4 +1,4 @@
-"""Presets for the demonstration models (DESIGN.md: a preset changes values, never code paths).
+"""Presets for the demonstration models (docs/DESIGN.md: a preset changes values, never code paths).
 
 ``paper``: the paper's values (App. C.1, C.2) -- all config defaults.
 ``tiny``: small windows, batches and update counts (and a narrower prior) so that the VAE and the

@@ -1,5 +1,5 @@
 """Actors: step ``envs_per_actor`` humanoids in lockstep with batched policy inference and publish
-unrolls of 32 steps (paper App. C.3; DESIGN.md "Actors").
+unrolls of 32 steps (paper App. C.3; docs/DESIGN.md "Actors").
 
 :func:`run_actor` is the loop and knows nothing about processes or Zenoh: it is handed a batched
 env, a :class:`WeightsSource` and a :class:`TrajectorySink`. Tests pass in-memory ones;
@@ -176,7 +176,7 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
 
 
 def make_envs(task: str, n: int, seed: int, data: str | None, **task_kwargs):
-    """The batched humanoid envs of issue 4 (``lsp_core.envs.BatchEnv``) for ``task``; ``data`` is the clip store."""
+    """The batched humanoid envs (``lsp_core.envs.BatchEnv``, docs/envs.md) for ``task``; ``data`` is the clip store."""
     from lsp_core.envs import BatchEnv, make_config
 
     if data is not None:

@@ -1,4 +1,4 @@
-"""Querying the prior service over Zenoh (``prior/sample``, ``prior/score``; DESIGN.md key table).
+"""Querying the prior service over Zenoh (``prior/sample``, ``prior/score``; docs/DESIGN.md key table).
 
 Messages follow the bus wire format (msgpack maps with ``schema``; arrays as dtype/shape/bytes via
 :mod:`lsp_core.wire`). A query is ``{"schema", "kind": "prior_query", "op", ...}`` with ``op``:
@@ -30,7 +30,7 @@ MAX_QUERY_BYTES = 64 << 20
 
 @dataclass(frozen=True)
 class QueryLimits:
-    """What the service refuses as absurd (issue 6: oversized queries get an error reply)."""
+    """What the service refuses as absurd (oversized queries get an error reply; docs/DESIGN.md "Prior service")."""
 
     latent_dim: int = 32
     max_batch: int = 4096

@@ -1,8 +1,8 @@
-"""``lsp router``: a Zenoh session in router mode (no zenohd binary is on PyPI; DESIGN.md "Router").
+"""``lsp router``: a Zenoh session in router mode (no zenohd binary is on PyPI; docs/DESIGN.md "Router").
 
 Limits are sized for the paper's 320 actors (App. C.3) plus learner, prior and monitors:
 ``transport/unicast/max_sessions`` and ``accept_pending`` (the accept backlog). A json5 file
-(``deploy/zenoh-router.json5``, with TLS and user/password examples) may set anything else; flags
+(``deploy/zenoh/router.json5``, with TLS and user/password examples) may set anything else; flags
 win over the file. With ``--run NAME`` the router also shows itself as ``alive/router/<id>`` in that
 run's namespace so that ``lsp status --run NAME`` lists it.
 """

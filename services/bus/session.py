@@ -1,4 +1,4 @@
-"""Bus plumbing shared by every service (DESIGN.md "services", key space table).
+"""Bus plumbing shared by every service (docs/DESIGN.md "services", key space table).
 
 - :class:`BusConfig` / :func:`add_bus_flags`: a Zenoh session from ``--mode --connect --listen
   --run``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
@@ -29,7 +29,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 @dataclass
 class BusConfig:
-    mode: str = "client"                       # actors are clients behind a router (DESIGN.md)
+    mode: str = "client"                       # actors are clients behind a router (docs/DESIGN.md)
     connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
     listen: list[str] = field(default_factory=list)
     run: str = "default"                       # Zenoh namespace

@@ -1,4 +1,4 @@
-"""Measured runs of the distributed low-level setup (issue 5 items 8-10): ``lsp bench bus``,
+"""Measured runs of the distributed low-level setup (docs/results.md, Bus and pool): ``lsp bench bus``,
 ``lsp bench pool``, ``lsp train lowlevel`` (and its evaluation on fixed seeds), ``lsp demo``'s step.
 
 Every figure is measured in the same run as its baseline and reported as a ratio to it.

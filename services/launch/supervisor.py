@@ -1,4 +1,4 @@
-"""``lsp up`` and ``lsp status`` (DESIGN.md "Launcher").
+"""``lsp up`` and ``lsp status`` (docs/DESIGN.md "Launcher").
 
 :class:`Supervisor` starts child processes in their own sessions (so Ctrl-C reaches only the
 parent), restarts a child that dies with exponential backoff, and stops everything with SIGTERM

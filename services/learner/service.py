@@ -1,4 +1,4 @@
-"""The learner service (``lsp learner --algo vmpo``; DESIGN.md "Learner").
+"""The learner service (``lsp learner --algo vmpo``; docs/DESIGN.md "Learner").
 
 It wraps an algorithm object the way a worker wraps a learner: the algorithm is a plug-in with
 ``step(batch) -> metrics``, ``state_dict()``, ``load_state_dict()``, ``version`` and

@@ -1,4 +1,4 @@
-"""``lsp serve prior``: the latent space prior as a Zenoh queryable (DESIGN.md "Prior service").
+"""``lsp serve prior``: the latent space prior as a Zenoh queryable (docs/DESIGN.md "Prior service").
 
 Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a channel;
 ``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups

@@ -1,4 +1,4 @@
-"""Prior sources for the distributed high level that survive a prior service going away (issue 6 Faults).
+"""Prior sources for the distributed high level that survive a prior service going away (docs/CONTRACTS.md).
 
 A prior source (:mod:`lsp_core.highlevel.integrations`) answers ``sample(context [B,c,D], horizon, temperature,
 mixture_temperature) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
@@ -29,7 +29,7 @@ class PriorSourceConfig:
 
     connect: tuple[str, ...] = ()   # empty: query through the caller's own bus session (same router and run)
     run: str = "default"
-    timeout_s: float = 1.0       # an explore query answers in milliseconds (issue 6 targets)
+    timeout_s: float = 1.0       # an explore query answers in milliseconds (docs/results.md)
     retry_s: float = 1.0         # after a failure, fall back without asking for this long
 
     def __post_init__(self) -> None:

@@ -1,6 +1,6 @@
 """Faults with real processes on loopback: ``lsp up`` runs router, V-MPO learner and 2 actors;
 kill -9 an actor, feed bad messages, kill -9 the learner, kill -9 the router; everything recovers
-(issue 5, Faults)."""
+(docs/DESIGN.md "services")."""
 import json
 import os
 import re

@@ -1,4 +1,4 @@
-"""The prior service with real processes (issue 6 item 1, Faults): a router and `lsp serve prior` as
+"""The prior service with real processes (docs/DESIGN.md "Prior service"): a router and `lsp serve prior` as
 subprocesses; answers agree with the same checkpoint loaded here; bad queries get error replies naming
 the field while the service keeps serving; 16 concurrent clients; a service that dies makes Explore
 fall back to the policy (counted) and queries succeed again once it is back."""

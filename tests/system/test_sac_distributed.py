@@ -1,4 +1,4 @@
-"""Distributed high-level SAC (issue 6 item 2) with real processes on loopback: a router, ``lsp learner
+"""Distributed high-level SAC (App. C.4) with real processes on loopback: a router, ``lsp learner
 --algo sac`` and two ``lsp highlevel actor`` processes on the kinematic GoToTargets task. The test's own
 bus session watches ``metrics/**`` and injects malformed transitions."""
 import dataclasses

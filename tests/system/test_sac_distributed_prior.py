@@ -1,4 +1,4 @@
-"""The prior integrations on the distributed SAC path (issue 6 items 3 and Faults) with real processes:
+"""The prior integrations on the distributed SAC path (Sec. 3) with real processes:
 a router, ``lsp serve prior``, ``lsp learner --algo sac --method ...`` and ``lsp highlevel actor --method
 ...``. Explore actors keep running while the prior service is killed and use it again when it is back;
 a learner killed with SIGKILL resumes its sample count, replay and schedules from its checkpoint; options

@@ -1,4 +1,4 @@
-"""``lsp up --algo sac`` (issue 6: "a distributed learning check") with real processes on loopback: router,
+"""``lsp up --algo sac`` (a distributed learning check) with real processes on loopback: router,
 ``lsp serve prior``, the SAC learner and high-level actors on the kinematic transfer tasks; ``lsp status`` shows
 them, a killed actor is restarted, ``lsp actors --kind highlevel`` adds one; ``lsp eval highlevel`` scores the
 learner's checkpoints on fixed seeds, and (slow) the trained policy beats the version-0 policy."""

@@ -1,4 +1,4 @@
-"""BatchEnv mechanics (issue 4): bad input, auto-reset, no recompilation, Gymnasium wrapper, CLI, rendering."""
+"""BatchEnv mechanics (docs/envs.md): bad input, auto-reset, no recompilation, Gymnasium wrapper, CLI, rendering."""
 from __future__ import annotations
 
 import json

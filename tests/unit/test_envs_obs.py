@@ -1,4 +1,4 @@
-"""Proprioception and observation layouts (issue 4): against dm_control's own observables and docs/envs.md."""
+"""Proprioception and observation layouts: against dm_control's own observables and docs/envs.md."""
 from __future__ import annotations
 
 import re

@@ -1,4 +1,4 @@
-"""Transfer tasks (issue 4, App. B): each task's events fire when the robot is placed there via qpos."""
+"""Transfer tasks (App. B): each task's events fire when the robot is placed there via qpos."""
 from __future__ import annotations
 
 import numpy as np

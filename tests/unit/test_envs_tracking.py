@@ -1,4 +1,4 @@
-"""Mocap tracking task (issue 4): the CoMic reward against dm_control's, termination, latents, references."""
+"""Mocap tracking task (App. C.3): the CoMic reward against dm_control's, termination, latents, references."""
 from __future__ import annotations
 
 import shutil

@@ -1,4 +1,4 @@
-"""Kinematic low level (issue 6 item 5): hand-computed heading-frame motion, replaying a real clip's
+"""Kinematic low level (docs/CONTRACTS.md): hand-computed heading-frame motion, replaying a real clip's
 latents reproduces the clip's own displacement, batched path rollouts agree with stepping, task rules."""
 from __future__ import annotations
 

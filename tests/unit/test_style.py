@@ -18,7 +18,7 @@ def test_ruff_is_clean():
 
 
 def test_lsp_core_never_imports_services_or_zenoh():
-    """lsp_core is the library: no bus, no processes (DESIGN.md "lsp_core")."""
+    """lsp_core is the library: no bus, no processes (docs/DESIGN.md "lsp_core")."""
     import re
     pattern = re.compile(r"^\s*(import|from)\s+(services|zenoh)\b", re.M)
     offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "lsp_core").rglob("*.py") if pattern.search(p.read_text())]

@@ -1,4 +1,4 @@
-"""A short run of every model command, in order, on a small real clip store (issue 3 item 9)."""
+"""A short run of every model command, in order, on a small real clip store."""
 import json
 
 import pytest

@@ -1,4 +1,4 @@
-"""Distributed low-level training on the Zenoh bus (issue 5): ``lsp router``, ``lsp actor``,
+"""Distributed low-level training on the Zenoh bus (docs/DESIGN.md "services"): ``lsp router``, ``lsp actor``,
 ``lsp actors``, ``lsp learner``, ``lsp up``, ``lsp status``, ``lsp bench bus``, ``lsp bench pool``,
 ``lsp train lowlevel``, and the demo step "distributed low-level run"."""
 from __future__ import annotations
@@ -44,7 +44,7 @@ def _store_path(args) -> str | None:
 def register(cli) -> None:
     p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services")
     p.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447; repeatable)")
-    p.add_argument("--zenoh-config", default=None, help="json5 config file (deploy/zenoh-router.json5)")
+    p.add_argument("--zenoh-config", default=None, help="json5 config file (deploy/zenoh/router.json5)")
     p.add_argument("--max-sessions", type=int, default=1024)
     p.add_argument("--accept-pending", type=int, default=400)
     p.add_argument("--run", default=None, help="also announce alive/router/<id> in this run's namespace")

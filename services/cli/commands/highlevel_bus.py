@@ -1,4 +1,4 @@
-"""Distributed high-level SAC (issue 6 item 2): ``lsp highlevel actor`` and ``lsp highlevel spec``.
+"""Distributed high-level SAC (paper App. C.4; deploy/README.md): ``lsp highlevel actor`` and ``lsp highlevel spec``.
 
 Run a router, ``lsp learner --algo sac --policy highlevel --obs-spec "$(lsp highlevel spec --vae-run R)"``
 and N ``lsp highlevel actor --id i --vae-run R``; actors publish transitions on ``traj/<id>``, the

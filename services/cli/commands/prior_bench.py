@@ -1,5 +1,5 @@
 """``lsp bench prior``: plan-query FLOPs and time against the machine's matmul throughput, and explore-query
-latency / throughput from concurrent clients of a real prior service (issue 6 targets)."""
+latency / throughput from concurrent clients of a real prior service (docs/results.md)."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ from services.cli.common import print_json
 
 
 def register(cli) -> None:
-    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark (issue 6 targets)")
+    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark")
     p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (default: paper-sized, untrained)")
     p.add_argument("--candidates", type=int, default=1024)
     p.add_argument("--horizon", type=int, default=64)

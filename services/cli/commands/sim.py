@@ -1,4 +1,4 @@
-"""Humanoid simulation commands: ``lsp render``, ``lsp bench env`` and the demo's task episodes (issue 4)."""
+"""Humanoid simulation commands: ``lsp render``, ``lsp bench env`` and the demo's task episodes (docs/envs.md)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""Transfer learning with the prior (issue 6): ``lsp serve prior``, ``lsp prior sample``, ``lsp train highlevel``,
+"""Transfer learning with the prior (paper Sec. 3): ``lsp serve prior``, ``lsp prior sample``, ``lsp train highlevel``,
 ``lsp compare``, ``lsp plan``, and the demo step (order 50); ``lsp bench prior`` is in prior_bench.py."""
 from __future__ import annotations
 
