@@ -1,4 +1,4 @@
-"""The physics low level in the transfer harness and in planning (Sec. 3, App. C.4, App. "Planning"): a frozen V-MPO pi_lo (a real
+"""The physics low level in the transfer harness and in planning (Sec. 3, App. "Planning"): a frozen V-MPO pi_lo (a real
 version-0 learner checkpoint) steps the MuJoCo humanoid for the high-level latent; SAC on raw actions;
 `lsp compare --low-level physics`; MPC on physics GoToSphere with the VAE-encoded recent states."""
 from __future__ import annotations
