@@ -45,24 +45,27 @@ class BusConfig:
 
 
 def add_bus_flags(parser, mode: str = "client") -> None:
-    group = parser.add_argument_group("bus")
-    group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help=f"Zenoh mode (default {mode})")
-    group.add_argument("--connect", action="append", default=None, help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})")
-    group.add_argument("--listen", action="append", default=None, help="endpoint to listen on (repeatable)")
-    group.add_argument("--run", default="default", help="run name, used as the Zenoh namespace")
+    group = parser.add_argument_group("bus", "the Zenoh session of this process (docs/DESIGN.md \"services\")")
+    group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help="Zenoh mode")
+    group.add_argument("--connect", action="append", default=None,
+                       help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT}; none in router mode)")
+    group.add_argument("--listen", action="append", default=None, help="endpoint to listen on, repeatable (default: none)")
+    group.add_argument("--namespace", "--run", dest="namespace", default="default", metavar="NAME",
+                       help="the run's Zenoh namespace; two runs on one router never see each other")
     group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
-    group.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file applied before the flags")
+    group.add_argument("--zenoh-config", default=None,
+                       help="Zenoh json5 config file applied before the flags (default: none; see deploy/zenoh/)")
 
 
 def bus_config_from_args(args) -> BusConfig:
     connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ENDPOINT])
-    return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.run,
+    return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.namespace,
                      scouting=args.scouting, config_file=args.zenoh_config)
 
 
 def bus_flags_to_argv(cfg: BusConfig) -> list[str]:
     """The command-line flags that reproduce ``cfg`` (the launcher passes them to children)."""
-    argv = ["--mode", cfg.mode, "--run", cfg.run]
+    argv = ["--mode", cfg.mode, "--namespace", cfg.run]
     for ep in cfg.connect:
         argv += ["--connect", ep]
     for ep in cfg.listen:

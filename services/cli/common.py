@@ -1,6 +1,7 @@
-"""Small helpers shared by command modules: data location, JSON output, run directories."""
+"""Small helpers shared by command modules: data location, presets, JSON output, run directories."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 from pathlib import Path
@@ -10,6 +11,39 @@ DATA_ENV = "LSP_DATA"
 
 def add_data_flag(parser, help: str = "clip store or raw mocap folder (default: $LSP_DATA)") -> None:
     parser.add_argument("--data", default=None, help=help)
+
+
+PRESETS = ("paper", "small", "tiny")
+"""The preset names every ``--preset`` takes (docs/DESIGN.md: a preset changes values, never code paths): ``paper``
+is the paper's values, ``tiny`` the CPU smoke-run sizes, ``small`` a middle size that only the low level
+(V-MPO) defines so far; a stage without a value set for a name refuses it at parse time, naming its own."""
+STAGE_PRESETS = {
+    "models": ("paper", "tiny"),           # lsp_core.training.presets.PRESETS (VAE and prior)
+    "lowlevel": ("paper", "small", "tiny"),  # services.learner.service.VMPO_PRESETS
+    "highlevel": ("paper", "tiny"),        # lsp_core.highlevel.harness.preset, services.learner.sac.SAC_PRESETS
+    "plan": ("paper", "tiny"),             # services.cli.commands.transfer.PLAN_PRESETS
+}
+"""Which of :data:`PRESETS` each stage defines; kept here so that ``lsp --help`` imports no torch
+(tests/unit/test_cli_vocabulary.py checks these against the stages' own tables)."""
+
+
+class _PresetAction(argparse.Action):
+    def __init__(self, option_strings, dest, supported=PRESETS, stage="this command", **kwargs):
+        self.supported, self.stage = tuple(supported), stage
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        if value not in self.supported:
+            parser.error(f"--preset {value!r}: {self.stage} has presets {', '.join(self.supported)}")
+        setattr(namespace, self.dest, value)
+
+
+def add_preset_flag(parser, default: str | None, help: str, supported=PRESETS, stage: str = "this command") -> None:
+    """``--preset`` with the shared choices :data:`PRESETS`; names outside ``supported`` are refused."""
+    if default is not None and default not in supported:
+        raise ValueError(f"preset default {default!r} is not among {supported}")
+    parser.add_argument("--preset", default=default, choices=PRESETS, action=_PresetAction, supported=supported,
+                        stage=stage, help=help)
 
 
 def resolve_data(value: str | None) -> Path:

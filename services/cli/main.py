@@ -6,6 +6,12 @@ command never means editing a central list. A module may also expose
 ``DEMO_STEPS = [(order, title, function(args, out_dir) -> dict)]`` that ``lsp demo`` runs in
 ascending ``order``. Heavy imports (torch, mujoco) belong inside the handlers so that
 ``lsp --help`` stays fast.
+
+Vocabulary shared by every command (``tests/unit/test_cli_vocabulary.py`` walks this tree and checks it):
+``--run-dir DIR`` is the command's own run directory and ``--vae-run-dir`` / ``--prior-run-dir`` /
+``--lowlevel-run-dir`` name input runs; ``--namespace NAME`` is a run's Zenoh namespace; ``--preset`` takes
+``services.cli.common.PRESETS``; ``--seed`` on every command that trains or acts; every flag's help gives its
+default, and every command's help ends with an example.
 """
 from __future__ import annotations
 
@@ -16,6 +22,36 @@ import sys
 from typing import Callable
 
 import services.cli.commands as commands_pkg
+
+
+GROUP_HELP = {
+    "data": "clip stores: import, summarise and draw motion-capture clips (paper App. A)",
+    "train": "train one stage into its run directory: vae, prior, lowlevel, highlevel",
+    "eval": "evaluate trained runs on fixed held-out data or seeds: vae, prior, highlevel",
+    "bench": "benchmarks; each prints JSON with ratios to a baseline measured in the same run",
+    "serve": "long-running services on the Zenoh bus: prior",
+    "prior": "query a running prior service (lsp serve prior)",
+    "highlevel": "processes of distributed high-level SAC (paper App. C.4): actor, spec",
+}
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the example's line breaks and appends ``(default: X)`` to a flag's help unless the help already
+    says what the default is; a flag whose default is ``None`` must say it in its own words."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text.lower() or action.required or action.nargs == 0 or action.default is argparse.SUPPRESS:
+            return text
+        if action.default is None:
+            return text
+        if action.default == []:
+            return text + " (default: none)"
+        return text + " (default: %(default)s)"
+
+
+def _example(example: str) -> str | None:
+    return "example:\n  " + example if example else None
 
 
 def _version() -> str:
@@ -31,7 +67,8 @@ class CommandLine:
 
     def __init__(self) -> None:
         self.parser = argparse.ArgumentParser(
-            prog="lsp", description="Latent space priors for a simulated humanoid (Gehring et al., TMLR 2023).")
+            prog="lsp", description="Latent space priors for a simulated humanoid (Gehring et al., TMLR 2023).",
+            formatter_class=HelpFormatter, epilog=_example("lsp demo --data ../shared/data/mocap"))
         self.parser.add_argument("--version", action="version", version=f"lsp {_version()}")
         self._top = self.parser.add_subparsers(dest="group", metavar="<group>")
         self._groups: dict[str, argparse._SubParsersAction] = {}
@@ -39,22 +76,26 @@ class CommandLine:
         self.demo_steps: list[tuple[int, str, Callable]] = []
 
     def group(self, name: str, help: str = "") -> argparse._SubParsersAction:
+        help = help or GROUP_HELP.get(name, "")
         if name not in self._groups:
-            gp = self._top.add_parser(name, help=help, description=help)
+            gp = self._top.add_parser(name, help=help, description=help, formatter_class=HelpFormatter)
             gp.set_defaults(func=lambda args, gp=gp: (gp.print_help(), 2)[1])
             self._group_parsers[name] = gp
             self._groups[name] = gp.add_subparsers(dest="command", metavar="<command>")
         return self._groups[name]
 
-    def command(self, group: str, name: str, func: Callable, help: str = "", group_help: str = ""):
-        """Add ``lsp <group> <name>``; ``func(args) -> int`` runs it. Returns its parser."""
-        parser = self.group(group, group_help).add_parser(name, help=help, description=help)
+    def command(self, group: str, name: str, func: Callable, help: str = "", group_help: str = "", example: str = ""):
+        """Add ``lsp <group> <name>``; ``func(args) -> int`` runs it; ``example`` is one command line shown at
+        the end of its help. Returns its parser."""
+        parser = self.group(group, group_help).add_parser(name, help=help, description=help, epilog=_example(example),
+                                                          formatter_class=HelpFormatter)
         parser.set_defaults(func=func)
         return parser
 
-    def top(self, name: str, func: Callable, help: str = ""):
-        """Add a top-level command ``lsp <name>``."""
-        parser = self._top.add_parser(name, help=help, description=help)
+    def top(self, name: str, func: Callable, help: str = "", example: str = ""):
+        """Add a top-level command ``lsp <name>`` (``example`` as in :meth:`command`)."""
+        parser = self._top.add_parser(name, help=help, description=help, epilog=_example(example),
+                                      formatter_class=HelpFormatter)
         parser.set_defaults(func=func)
         return parser
 

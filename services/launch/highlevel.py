@@ -1,7 +1,7 @@
 """What ``lsp up --algo sac`` and ``lsp actors --kind highlevel`` start (paper Section 3, App. C.4).
 
 High-level training on one machine is a router, ``lsp serve prior`` (when the method queries the prior,
-or always when ``--prior-run`` is given), ``lsp learner --algo sac --policy highlevel --obs-spec ...``
+or always when ``--prior-run-dir`` is given), ``lsp learner --algo sac --policy highlevel --obs-spec ...``
 and N ``lsp highlevel actor`` processes on a transfer task with the frozen kinematic low level. This
 module turns a :class:`HighLevelLaunch` into :class:`~services.launch.supervisor.ChildSpec` argv lists; the
 :class:`~services.launch.supervisor.Supervisor` runs and restarts them. The launch is saved to
@@ -34,7 +34,7 @@ class HighLevelLaunch:
 
     def __post_init__(self) -> None:
         if not (Path(self.vae_run) / "vae.pt").is_file():
-            raise ValueError(f"--vae-run {self.vae_run!r} holds no vae.pt (train one with `lsp train vae`)")
+            raise ValueError(f"--vae-run-dir {self.vae_run!r} holds no vae.pt (train one with `lsp train vae`)")
         if self.method not in DISTRIBUTED_METHODS:
             raise ValueError(f"--method {self.method!r} is not one of {DISTRIBUTED_METHODS}")
         if self.preset not in ("paper", "tiny"):
@@ -53,7 +53,7 @@ class HighLevelLaunch:
     def check_prior(self) -> None:
         """The prior service needs ``prior.pt`` in ``prior_checkpoint`` (ValueError naming it)."""
         if self.serves_prior and not (Path(self.prior_checkpoint) / "prior.pt").is_file():
-            raise ValueError(f"--prior-run {self.prior_checkpoint!r} holds no prior.pt (method {self.method!r} "
+            raise ValueError(f"--prior-run-dir {self.prior_checkpoint!r} holds no prior.pt (method {self.method!r} "
                              f"needs the prior service; train one with `lsp train prior`)")
 
     def method_argv(self) -> list[str]:
@@ -62,10 +62,11 @@ class HighLevelLaunch:
 
 
 def launch_from_args(args) -> HighLevelLaunch:
-    if not getattr(args, "vae_run", None):
-        raise ValueError("give --vae-run RUN_DIR (the run with vae.pt: the frozen low level)")
-    return HighLevelLaunch(vae_run=str(args.vae_run), task=args.task or "gototargets", preset=args.preset,
-                           method=args.method, prior_run=getattr(args, "prior_run", None), envs_per_actor=args.envs_per_actor)
+    if not getattr(args, "vae_run_dir", None):
+        raise ValueError("give --vae-run-dir DIR (the run with vae.pt: the frozen low level)")
+    return HighLevelLaunch(vae_run=str(args.vae_run_dir), task=args.task or "gototargets", preset=args.preset,
+                           method=args.method, prior_run=getattr(args, "prior_run_dir", None),
+                           envs_per_actor=args.envs_per_actor)
 
 
 def actor_children(launch: HighLevelLaunch, bus: list[str], logs: Path, num_actors: int, first_actor: int = 0,
@@ -73,7 +74,7 @@ def actor_children(launch: HighLevelLaunch, bus: list[str], logs: Path, num_acto
     """``lsp highlevel actor`` processes with ids ``first_actor ..``; seeds default to the actor id."""
     children = []
     for i in range(first_actor, first_actor + num_actors):
-        argv = ["highlevel", "actor", "--id", str(i), "--vae-run", launch.vae_run, "--task", launch.task, "--preset",
+        argv = ["highlevel", "actor", "--id", str(i), "--vae-run-dir", launch.vae_run, "--task", launch.task, "--preset",
                 launch.preset, "--envs", str(launch.envs_per_actor), "--policy", policy, *bus, *launch.method_argv()]
         if seed is not None:
             argv += ["--seed", str(seed + i)]
@@ -83,30 +84,31 @@ def actor_children(launch: HighLevelLaunch, bus: list[str], logs: Path, num_acto
 
 def obs_spec_json(launch: HighLevelLaunch) -> str:
     """The learner's ``--obs-spec``: the output of ``lsp highlevel spec`` with the actors' task settings."""
-    out = subprocess.run(lsp_argv("highlevel", "spec", "--vae-run", launch.vae_run, "--task", launch.task, "--preset",
+    out = subprocess.run(lsp_argv("highlevel", "spec", "--vae-run-dir", launch.vae_run, "--task", launch.task, "--preset",
                                   launch.preset), capture_output=True, text=True, timeout=300)
     if out.returncode != 0:
-        raise ValueError(f"`lsp highlevel spec --vae-run {launch.vae_run} --task {launch.task}` failed: "
+        raise ValueError(f"`lsp highlevel spec --vae-run-dir {launch.vae_run} --task {launch.task}` failed: "
                          f"{(out.stderr or out.stdout).strip()[-500:]}")
     return out.stdout.strip().splitlines()[-1]
 
 
 def make_children(run: str, endpoint: str, run_dir: Path, launch: HighLevelLaunch, num_actors: int,
-                  learner_args: list[str], router: bool = True) -> list[ChildSpec]:
-    """Router (optional), prior service (when served), SAC learner and high-level actors; logs in ``run_dir/logs``."""
+                  learner_args: list[str], router: bool = True, seed: int = 0) -> list[ChildSpec]:
+    """Router (optional), prior service (when served), SAC learner and high-level actors; logs in ``run_dir/logs``.
+    ``seed`` seeds the learner; actor ``i`` gets ``seed + i``."""
     launch.check_prior()
-    bus = ["--run", run, "--connect", endpoint]
+    bus = ["--namespace", run, "--connect", endpoint]
     logs = Path(run_dir) / "logs"
     children = []
     if router:
-        children.append(ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run), logs / "router.log"))
+        children.append(ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--namespace", run), logs / "router.log"))
     if launch.serves_prior:
-        children.append(ChildSpec("prior", lsp_argv("serve", "prior", "--checkpoint", launch.prior_checkpoint,
+        children.append(ChildSpec("prior", lsp_argv("serve", "prior", "--run-dir", launch.prior_checkpoint,
                                                     "--metrics-every-s", "1", *bus), logs / "prior.log"))
     learner = ["learner", *bus, "--run-dir", str(run_dir), "--algo", "sac", "--policy", "highlevel", "--preset",
-               launch.preset, "--obs-spec", obs_spec_json(launch), *launch.method_argv(), *learner_args]
+               launch.preset, "--seed", str(seed), "--obs-spec", obs_spec_json(launch), *launch.method_argv(), *learner_args]
     children.append(ChildSpec("learner", lsp_argv(*learner), logs / "learner.log"))
-    return children + actor_children(launch, bus, logs, num_actors)
+    return children + actor_children(launch, bus, logs, num_actors, seed=seed)
 
 
 def up_children(args, run_dir: Path) -> list[ChildSpec]:
@@ -116,9 +118,9 @@ def up_children(args, run_dir: Path) -> list[ChildSpec]:
     from lsp_core.runio import write_json
 
     launch = launch_from_args(args)
-    children = make_children(args.run, args.listen, run_dir, launch, args.actors, args.learner_arg,
-                             router=not args.no_router)
-    write_json(Path(run_dir) / LAUNCH_FILE, {**dataclasses.asdict(launch), "run": args.run, "endpoint": args.listen,
+    children = make_children(args.namespace, args.listen, run_dir, launch, args.actors, args.learner_arg,
+                             router=not args.no_router, seed=getattr(args, "seed", 0))
+    write_json(Path(run_dir) / LAUNCH_FILE, {**dataclasses.asdict(launch), "run": args.namespace, "endpoint": args.listen,
                                              "actors": args.actors})
     return children
 

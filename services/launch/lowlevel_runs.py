@@ -115,7 +115,7 @@ def bench_bus(num_actors: int, envs_per_actor: int, seconds: float, hidden: int)
 def _router_child(endpoint: str, run: str):
     from services.launch.supervisor import ChildSpec
 
-    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run))
+    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--namespace", run))
 
 
 def _wait_for(predicate, timeout_s: float) -> bool:
@@ -336,6 +336,7 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
     env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
                                                      "yes" if task_kwargs.get("use_latents") else "no"]
+    env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
     sup.start()
     start = time.monotonic()

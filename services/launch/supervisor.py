@@ -205,11 +205,11 @@ def env_argv(args) -> list[str]:
 def make_children(run: str, endpoint: str, run_dir: Path, num_actors: int, envs_per_actor: int, env_args: list[str],
                   learner_args: list[str], router: bool = True, first_actor: int = 0) -> list[ChildSpec]:
     """Router (optional), learner and actors as ``lsp`` child processes; logs in ``run_dir/logs``."""
-    bus = ["--run", run, "--connect", endpoint]
+    bus = ["--namespace", run, "--connect", endpoint]
     logs = Path(run_dir) / "logs"
     children = []
     if router:
-        children.append(ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run), logs / "router.log"))
+        children.append(ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--namespace", run), logs / "router.log"))
     if learner_args is not None:
         children.append(ChildSpec("learner", lsp_argv("learner", *bus, "--run-dir", str(run_dir), *env_args, *learner_args),
                                   logs / "learner.log"))
@@ -255,7 +255,8 @@ def _up_children(args, run_dir: Path) -> list[ChildSpec]:
         return highlevel_launch.up_children(args, run_dir)
     args.task = args.task or "tracking"
     learner_args = ["--algo", args.algo, "--preset", args.preset, *args.learner_arg]
-    return make_children(args.run, args.listen, run_dir, args.actors, args.envs_per_actor, env_argv(args),
+    env_args = env_argv(args) + ["--seed", str(getattr(args, "seed", 0))]     # learner and actors (with their id)
+    return make_children(args.namespace, args.listen, run_dir, args.actors, args.envs_per_actor, env_args,
                          learner_args, router=not args.no_router)
 
 
@@ -263,11 +264,11 @@ def run_up(args) -> int:
     """``lsp up``: everything on this machine until Ctrl-C (or ``--seconds``); children stopped cleanly.
 
     ``--algo vmpo``: router, V-MPO learner, low-level actors. ``--algo sac``: router, the prior service
-    (when the method needs it or ``--prior-run`` is given), the SAC learner and high-level actors
+    (when the method needs it or ``--prior-run-dir`` is given), the SAC learner and high-level actors
     (:mod:`services.launch.highlevel`)."""
     from services.bus.session import BusConfig
 
-    run_dir = Path(args.run_dir or Path("runs") / args.run)
+    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
     try:
         children = _up_children(args, run_dir)
     except ValueError as exc:
@@ -275,7 +276,7 @@ def run_up(args) -> int:
     sup = Supervisor(children)
     sup.start()
     try:
-        supervise(sup, BusConfig(connect=[args.listen], run=args.run), args.seconds)
+        supervise(sup, BusConfig(connect=[args.listen], run=args.namespace), args.seconds)
     finally:
         sup.stop()
     print(f"stopped; logs in {run_dir / 'logs'}")

@@ -172,11 +172,11 @@ def main(args) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     torch.set_num_threads(max(1, args.threads))
-    vae, prior = load_models(args.checkpoint, args.prior_name)
+    vae, prior = load_models(args.run_dir, args.prior_name)
     service = PriorService(PriorEngine(vae, prior, args.seed), workers=args.workers)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
         service.attach(bus.declare, bus.session)
-        print(f"prior service ready: run {args.run!r}, checkpoint {args.checkpoint}, {args.workers} workers", flush=True)
+        print(f"prior service ready: namespace {args.namespace!r}, run dir {args.run_dir}, {args.workers} workers", flush=True)
         last = time.monotonic()
         while not stop.wait(0.5):
             if time.monotonic() - last >= args.metrics_every_s:

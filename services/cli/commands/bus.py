@@ -9,16 +9,16 @@ import time
 from pathlib import Path
 
 from services.bus.session import add_bus_flags
-from services.cli.common import add_data_flag, print_json
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
 
 
 def _logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
-def _env_flags(p) -> None:
+def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking") -> None:
     add_data_flag(p)
-    p.add_argument("--task", default="tracking", help="BatchEnv task (default tracking)")
+    p.add_argument("--task", default=task, help=f"BatchEnv task (docs/envs.md; default: {task_default})")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
                    help="feed the clip store's latents (auto: when `lsp encode` has written them)")
 
@@ -42,125 +42,145 @@ def _store_path(args) -> str | None:
 
 
 def register(cli) -> None:
-    p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services")
-    p.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447; repeatable)")
-    p.add_argument("--zenoh-config", default=None, help="json5 config file (deploy/zenoh/router.json5)")
-    p.add_argument("--max-sessions", type=int, default=1024)
-    p.add_argument("--accept-pending", type=int, default=400)
-    p.add_argument("--run", default=None, help="also announce alive/router/<id> in this run's namespace")
-    p.add_argument("--id", default="0")
+    p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services",
+                example="lsp router --listen tcp/0.0.0.0:7447 --namespace run1")
+    p.add_argument("--listen", action="append", default=None, help="endpoint, repeatable (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", default=None, help="json5 config file (default: none; see deploy/zenoh/router.json5)")
+    p.add_argument("--max-sessions", type=int, default=1024, help="transport/unicast/max_sessions")
+    p.add_argument("--accept-pending", type=int, default=400, help="transport/unicast/accept_pending (accept backlog)")
+    p.add_argument("--namespace", "--run", dest="namespace", default=None, metavar="NAME",
+                   help="also announce alive/router/<id> in this run's namespace (default: announce nothing)")
+    p.add_argument("--id", default="0", help="router id in alive/router/<id>")
 
-    p = cli.top("actor", cmd_actor, help="one actor process: step M envs, publish unrolls on traj/<id>")
+    p = cli.top("actor", cmd_actor, help="one actor process: step M envs, publish unrolls on traj/<id>",
+                example="lsp actor --id 0 --namespace run1 --connect tcp/127.0.0.1:7447 --data runs/store")
     _actor_flags(p)
-    p.add_argument("--id", type=int, required=True)
+    p.add_argument("--id", type=int, required=True, help="actor id (traj/<id>; seeds derive from it)")
 
-    p = cli.top("actors", cmd_actors, help="a local pool of N actor processes (restarted when they die)")
-    _actor_flags(p)
-    p.add_argument("--count", type=int, required=True)
-    p.add_argument("--start-id", type=int, default=0)
+    p = cli.top("actors", cmd_actors, help="a local pool of N actor processes (restarted when they die)",
+                example="lsp actors --count 4 --start-id 2 --namespace run1 --data runs/store")
+    _actor_flags(p, pool=True)
+    p.add_argument("--count", type=int, required=True, help="number of actor processes")
+    p.add_argument("--start-id", type=int, default=0, help="id of the first actor")
     p.add_argument("--kind", default="lowlevel", choices=["lowlevel", "highlevel"],
                    help="lowlevel: `lsp actor` (V-MPO); highlevel: `lsp highlevel actor` for `lsp up --algo sac`")
     _highlevel_flags(p)
-    p.set_defaults(task=None, policy=None, seed=None)   # per kind: tracking/lowlevel/0 or gototargets/highlevel/actor id
 
-    p = cli.top("learner", cmd_learner, help="learner service: V-MPO on unrolls from traj/*, weights on weights/<policy>")
+    p = cli.top("learner", cmd_learner, help="learner service: V-MPO on unrolls from traj/*, weights on weights/<policy>",
+                example="lsp learner --namespace run1 --run-dir runs/run1 --preset tiny --data runs/store")
     _learner_flags(p)
     add_bus_flags(p)
     _env_flags(p)
 
-    p = cli.top("up", cmd_up, help="start router, learner and N actors on this machine; restart what dies")
+    p = cli.top("up", cmd_up, help="start router, learner and N actors on this machine; restart what dies",
+                example="lsp up --namespace run1 --actors 2 --envs-per-actor 16 --preset tiny --data runs/store")
     _up_flags(p)
 
-    p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses")
+    p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses",
+                example="lsp status --namespace run1 --json")
     add_bus_flags(p)
     p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
 
     p = cli.command("bench", "bus", cmd_bench_bus, help="unroll msgs/s and MB/s through the router; weight broadcast latency",
-                    group_help="benchmarks (one JSON object on the last line)")
-    p.add_argument("--seconds", type=float, default=4.0)
-    p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--envs-per-actor", type=int, default=16)
-    p.add_argument("--hidden", type=int, default=1024)
-    p.add_argument("--json", action="store_true")
+                    example="lsp bench bus --seconds 4 --json")
+    p.add_argument("--seconds", type=float, default=4.0, help="measuring time")
+    p.add_argument("--actors", type=int, default=2, help="publishing processes")
+    p.add_argument("--envs-per-actor", type=int, default=16, help="envs per synthetic unroll")
+    p.add_argument("--hidden", type=int, default=1024, help="width of the broadcast weights' layers")
+    p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
-    p = cli.command("bench", "pool", cmd_bench_pool, help="env steps/s of an actor pool publishing to a validating learner")
-    p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--envs-per-actor", type=int, default=16)
-    p.add_argument("--seconds", type=float, default=20.0)
+    p = cli.command("bench", "pool", cmd_bench_pool, help="env steps/s of an actor pool publishing to a validating learner",
+                    example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/store --json")
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
+    p.add_argument("--seconds", type=float, default=20.0, help="measuring time")
     p.add_argument("--train", action="store_true", help="let V-MPO train while measuring")
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--json", action="store_true")
+    add_preset_flag(p, "tiny", "V-MPO preset of the learner", STAGE_PRESETS["lowlevel"], "the V-MPO learner")
+    p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
 
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
-                    "evaluates before/after on fixed seeds", group_help="training stages")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
-    p.add_argument("--run-dir", default=None, help="default runs/lowlevel_<preset>")
-    p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--envs-per-actor", type=int, default=None)
-    p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates")
-    p.add_argument("--seconds", type=float, default=None, help="wall-clock budget")
-    p.add_argument("--json", action="store_true")
+                    "evaluates before/after on fixed seeds (App. C.3)",
+                    example="lsp train lowlevel --preset tiny --data runs/store --run-dir runs/lowlevel_tiny")
+    add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget)", STAGE_PRESETS["lowlevel"],
+                    "the V-MPO learner")
+    p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/lowlevel_<preset>)")
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--envs-per-actor", type=int, default=None, help="envs per actor (default: the preset's: 8/16/160)")
+    p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates (default: time budget)")
+    p.add_argument("--seconds", type=float, default=None, help="wall-clock budget (default: the preset's; paper: none)")
+    p.add_argument("--seed", type=int, default=0, help="learner and actor seeds (actors derive theirs from it and their id)")
+    p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
 
 
-def _actor_flags(p) -> None:
+def _actor_flags(p, pool: bool = False) -> None:
+    """``pool``: ``lsp actors``, whose task, policy and seed defaults depend on ``--kind``."""
     add_bus_flags(p)
-    _env_flags(p)
-    p.add_argument("--envs-per-actor", type=int, default=16)
-    p.add_argument("--unroll-len", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy", default="lowlevel")
+    _env_flags(p, None if pool else "tracking", "tracking; gototargets for --kind highlevel" if pool else "tracking")
+    p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep by one actor")
+    p.add_argument("--unroll-len", type=int, default=32, help="steps per unroll (App. C.3)")
+    p.add_argument("--seed", type=int, default=None if pool else 0,
+                   help="env and sampling seeds derive from (seed, actor id) (default: 0; --kind highlevel: the actor id)"
+                   if pool else "env and sampling seeds derive from (seed, actor id)")
+    p.add_argument("--policy", default=None if pool else "lowlevel", help="weights/<policy> to follow"
+                   + (" (default: lowlevel; highlevel for --kind highlevel)" if pool else ""))
 
 
 def _learner_flags(p) -> None:
     p.add_argument("--algo", default="vmpo", help="registered algorithm (vmpo; sac: high-level, needs --obs-spec)")
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--policy", default="lowlevel")
-    p.add_argument("--id", default="0")
-    p.add_argument("--run-dir", default=None, help="default runs/<run>")
-    p.add_argument("--publish-every", type=int, default=None)
-    p.add_argument("--max-version-lag", type=int, default=None)
-    p.add_argument("--checkpoint-every-s", type=float, default=None)
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    p.add_argument("--policy", default="lowlevel", help="weights/<policy> to publish")
+    p.add_argument("--id", default="0", help="learner id in alive/learner/<id>")
+    p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/<namespace>)")
+    p.add_argument("--seed", type=int, default=None, help="network initialisation and replay sampling (default: 0)")
+    p.add_argument("--publish-every", type=int, default=None, help="broadcast weights every K updates (default: 1)")
+    p.add_argument("--max-version-lag", type=int, default=None,
+                   help="drop data older than this many updates (default: 100, one target-policy period)")
+    p.add_argument("--checkpoint-every-s", type=float, default=None, help="checkpoint period (default: 60 s)")
     p.add_argument("--keep-checkpoints", type=int, default=None, help="newest N kept (version 0 always; default 3)")
-    p.add_argument("--max-updates", type=int, default=None)
+    p.add_argument("--max-updates", type=int, default=None, help="stop after this many updates (default: never)")
     p.add_argument("--no-train", dest="train", action="store_false", default=None,
                    help="ingest and validate only (bench pool)")
-    p.add_argument("--obs-spec", default=None, help="JSON ObsSpec instead of reading it off an env")
+    p.add_argument("--obs-spec", default=None, help="JSON ObsSpec (default: read it off an env of --task)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override, repeatable")
     from services.cli.commands.highlevel_bus import add_sac_learner_flags
 
     add_sac_learner_flags(p)
 
 
 def _highlevel_flags(p) -> None:
-    g = p.add_argument_group("high level (--algo sac / --kind highlevel)")
-    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
+    g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
+    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
+                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
     g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
-    g.add_argument("--preset", default="paper", choices=["paper", "tiny"], help="SAC and task preset (App. C.4; tiny: CI)")
+    add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
 
 
 def _up_flags(p) -> None:
-    p.add_argument("--run", default="default")
+    p.add_argument("--namespace", "--run", dest="namespace", default="default", metavar="NAME",
+                   help="the run's Zenoh namespace")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="router endpoint")
     p.add_argument("--no-router", action="store_true", help="connect to an existing router at --listen")
-    p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--envs-per-actor", type=int, default=16)
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--algo", default="vmpo",
-                   help="vmpo: low-level actors; sac: high-level actors on a transfer task (needs --vae-run)")
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--run-dir", default=None)
+                   help="vmpo: low-level actors; sac: high-level actors on a transfer task (needs --vae-run-dir)")
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    p.add_argument("--run-dir", default=None, metavar="DIR", help="the learner's run directory (default: runs/<namespace>)")
+    p.add_argument("--seed", type=int, default=0, help="learner seed; actors derive theirs from it and their id")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--learner-arg", action="append", default=[], help="extra flag for the learner (repeatable)")
-    _env_flags(p)
-    p.set_defaults(task=None)              # tracking for vmpo, gototargets for sac
-    g = p.add_argument_group("high level (--algo sac)")
-    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
-    g.add_argument("--prior-run", default=None, help="run dir with prior.pt to serve (default: --vae-run, when the "
-                   "method queries the prior); given, `lsp serve prior` always starts")
+    _env_flags(p, None, "tracking for --algo vmpo, gototargets for sac")
+    g = p.add_argument_group("high level (--algo sac)", "what the SAC actors and learner train on (paper Sec. 3, App. C.4)")
+    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
+                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --algo sac)")
+    g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
+                   help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
+                   "given, `lsp serve prior` always starts")
     g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
 
 
@@ -169,7 +189,8 @@ def cmd_router(args) -> int:
 
     _logging()
     return serve(RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                              max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.run, ident=args.id))
+                              max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
+                              ident=args.id))
 
 
 def cmd_actor(args) -> int:
@@ -203,7 +224,7 @@ def cmd_learner(args) -> int:
     except ValueError as exc:
         raise SystemExit(f"lsp learner: {exc}") from None
     if args.algo == "sac" and not args.obs_spec:
-        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run RUN`)")
+        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
     if args.obs_spec:
         raw = json.loads(args.obs_spec)
         spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
@@ -218,7 +239,7 @@ def cmd_learner(args) -> int:
     from services.cli.commands.highlevel_bus import sac_learner_overrides
 
     overrides.update(sac_learner_overrides(args))
-    run_dir = Path(args.run_dir or Path("runs") / args.run)
+    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
     return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
 
 

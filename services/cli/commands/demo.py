@@ -14,17 +14,18 @@ from services.cli.common import add_data_flag, print_json
 
 
 def register(cli) -> None:
-    p = cli.top("demo", cmd_demo, help="run the whole pipeline on small defaults (minutes on 2 cores)")
+    p = cli.top("demo", cmd_demo, help="run the whole pipeline on small defaults (minutes on 2 cores)",
+                example="lsp demo --data ../shared/data/mocap --run-dir runs/demo")
     add_data_flag(p, help="mocap folder (CMU .amc files) or clip store (default: $LSP_DATA)")
-    p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--only", default=None, help="comma-separated step titles (substring match) to run")
+    p.add_argument("--run-dir", "--out", dest="run_dir", default="runs/demo", metavar="DIR", help="output folder")
+    p.add_argument("--only", default=None, help="comma-separated step titles (substring match) to run (default: all)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
 
 
 def cmd_demo(args) -> int:
     from lsp_core.runio import write_json
 
-    out_dir = Path(args.out)
+    out_dir = Path(args.run_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     steps = args._cli.demo_steps
     if args.only:

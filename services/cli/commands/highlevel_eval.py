@@ -12,24 +12,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from services.cli.common import print_json
+from services.cli.common import STAGE_PRESETS, add_preset_flag, print_json
 
 
 def register(cli) -> None:
     p = cli.command("eval", "highlevel", cmd_eval_highlevel, help="evaluate each checkpoint of a high-level SAC run on "
-                    "fixed seeds; learning-curve PNG")
-    p.add_argument("--run-dir", action="append", required=True,
+                    "fixed seeds; learning-curve PNG", example="lsp eval highlevel --run-dir runs/hl --episodes 20 --json")
+    p.add_argument("--run-dir", action="append", required=True, metavar="DIR",
                    help="run dir of `lsp up --algo sac` (checkpoints/, metrics.jsonl); repeat to draw several runs")
-    p.add_argument("--vae-run", default=None, help="frozen low level (default: from highlevel_launch.json)")
+    p.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
+                   help="frozen low level (default: from highlevel_launch.json)")
     p.add_argument("--task", default=None, help="transfer task (default: from highlevel_launch.json, else gototargets)")
-    p.add_argument("--preset", default=None, choices=["paper", "tiny"], help="task settings (default: the launch's)")
+    add_preset_flag(p, None, "task settings (default: the launch's)", STAGE_PRESETS["highlevel"], "high-level SAC")
     p.add_argument("--method", default=None, help="method the policy was trained with (default: the launch's)")
-    p.add_argument("--prior-run", default=None, help="prior for method options (default: the launch's prior or VAE run)")
+    p.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
+                   help="prior for method options (default: the launch's prior or VAE run)")
     p.add_argument("--episodes", type=int, default=20, help="fixed-seed evaluation instances (paper 50)")
     p.add_argument("--every", type=int, default=1, help="evaluate every N-th checkpoint (first and last always)")
-    p.add_argument("--out", default=None, help="learning-curve PNG path")
-    p.add_argument("--title", default=None)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", default=None, help="learning-curve PNG path (default: no picture)")
+    p.add_argument("--title", default=None, help="plot title (default: task, preset and method)")
+    p.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
 
 def launch_settings(args) -> dict:
@@ -41,9 +43,10 @@ def launch_settings(args) -> dict:
     saved = read_json(path) if path.exists() else {}
     out = {"task": "gototargets", "preset": "tiny", "method": "none", "prior_run": None, "vae_run": None}
     out.update({k: v for k, v in saved.items() if k in out and v is not None})
-    out.update({k: getattr(args, k) for k in out if getattr(args, k, None) is not None})
+    flags = {"vae_run": "vae_run_dir", "prior_run": "prior_run_dir"}      # launch key -> flag dest
+    out.update({k: getattr(args, flags.get(k, k)) for k in out if getattr(args, flags.get(k, k), None) is not None})
     if not out["vae_run"]:
-        raise SystemExit(f"lsp eval highlevel: give --vae-run (no {LAUNCH_FILE} in {args.run_dir})")
+        raise SystemExit(f"lsp eval highlevel: give --vae-run-dir (no {LAUNCH_FILE} in {args.run_dir})")
     return out
 
 

@@ -13,7 +13,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from services.cli.common import add_data_flag, print_json, resolve_data
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json, resolve_data
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
@@ -22,12 +22,13 @@ TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr"
 
 def _add_train_flags(parser, preset: bool = True) -> None:
     if preset:
-        parser.add_argument("--preset", choices=("paper", "tiny"), default=None, help="value set (default: saved, else paper)")
-    parser.add_argument("--steps", type=int, default=None, help="number of updates (overrides the preset)")
-    parser.add_argument("--batch", type=int, default=None, help="mini-batch size")
-    parser.add_argument("--window", type=int, default=None, help="window length in frames")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate")
-    parser.add_argument("--seed", type=int, default=None)
+        add_preset_flag(parser, None, "value set (default: the run's saved preset, else paper)", STAGE_PRESETS["models"],
+                        "the VAE and prior")
+    parser.add_argument("--steps", type=int, default=None, help="number of updates (default: the preset's)")
+    parser.add_argument("--batch", type=int, default=None, help="mini-batch size (default: the preset's)")
+    parser.add_argument("--window", type=int, default=None, help="window length in frames (default: the preset's)")
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
+    parser.add_argument("--seed", type=int, default=None, help="initialisation and batch sampling (default: the preset's)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -81,7 +82,7 @@ def cmd_train_vae(args) -> int:
     from lsp_core.training.vae_trainer import train_vae
 
     _threads()
-    run_dir = Path(args.out)
+    run_dir = Path(args.run_dir)
     store = _store(args)
     preset, cfgs = _configs(run_dir, args.preset, args, ("vae", "vae_train"))
     _save_config(run_dir, preset, store.path, cfgs)
@@ -96,7 +97,7 @@ def cmd_encode(args) -> int:
 
     _threads()
     store = _store(args)
-    meta = encode_store(load_vae(args.run), store, args.run, progress=not args.no_progress)
+    meta = encode_store(load_vae(args.run_dir), store, args.run_dir, progress=not args.no_progress)
     print_json({"latents": str(store.latents_dir), **meta})
     return 0
 
@@ -105,7 +106,7 @@ def cmd_train_prior(args) -> int:
     from lsp_core.training.prior_trainer import train_prior
 
     _threads()
-    run_dir = Path(args.run)
+    run_dir = Path(args.run_dir)
     store = _store(args)
     _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, args.preset, args, ("prior", "prior_train"))
@@ -152,7 +153,7 @@ def cmd_eval_vae(args) -> int:
     from lsp_core.training.plots import plot_loss_curves, plot_reconstruction
 
     _threads()
-    run_dir, store = Path(args.run), _store(args)
+    run_dir, store = Path(args.run_dir), _store(args)
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
     _, cfgs = _configs(run_dir, None, None, ("vae_train",))
     result = evaluate_vae(vae, store, window=cfgs["vae_train"].window)
@@ -175,7 +176,7 @@ def cmd_eval_prior(args) -> int:
     from lsp_core.training.data import WindowSampler
 
     _threads()
-    run_dir, store = Path(args.run), _store(args)
+    run_dir, store = Path(args.run_dir), _store(args)
     _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, None, args, ("prior", "prior_train"))
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
@@ -253,35 +254,43 @@ def _refusing(func):
 
 def register(cli) -> None:
     p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)",
-                    group_help="training")
+                    example="lsp train vae --preset tiny --data runs/store --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR", help="the run directory")
     _add_train_flags(p)
-    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store")
+    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store",
+                example="lsp encode --run-dir runs/vae --data runs/store")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True, help="VAE run directory")
-    p.add_argument("--no-progress", action="store_true")
-    p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)")
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="VAE run directory")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)",
+                    example="lsp train prior --preset tiny --data runs/store --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True, help="run directory of the VAE (latents encoded with `lsp encode`)")
-    p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer")
-    p.add_argument("--components", type=int, default=None, help="mixture components (1 = single Gaussian)")
-    p.add_argument("--name", default=None, help="checkpoint name (default prior / lstm_prior)")
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
+                   help="run directory of the VAE (latents encoded with `lsp encode`); the prior is written there")
+    p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer",
+                   help="prior model (App. H: LSTM baseline)")
+    p.add_argument("--components", type=int, default=None,
+                   help="mixture components, 1 = single Gaussian (default: the preset's, 8)")
+    p.add_argument("--name", default=None, help="checkpoint name (default: prior / lstm_prior by --kind)")
     _add_train_flags(p)
     p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
-                    group_help="evaluation")
+                    example="lsp eval vae --run-dir runs/vae --data runs/store --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True)
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="the VAE run directory")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p = cli.command("eval", "prior", _refusing(cmd_eval_prior),
-                    help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots")
+                    help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots",
+                    example="lsp eval prior --run-dir runs/vae --data runs/store --samples 20 --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True)
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
+                   help="the run directory with vae.pt and prior.pt")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p.add_argument("--samples", type=int, default=100, help="number of sampled 10 s continuations")
     p.add_argument("--retrain-baselines", action="store_true", help="retrain the Gaussian and LSTM baselines")
     p.add_argument("--baselines-from", default=None,
-                   help="directory with gaussian_prior.pt and lstm_prior.pt to evaluate instead of training them")
+                   help="directory with gaussian_prior.pt and lstm_prior.pt to evaluate instead of training them "
+                   "(default: the run's own, trained when missing)")
     _add_train_flags(p, preset=False)
 
 
@@ -302,24 +311,25 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run), "--steps", str(DEMO_VAE_STEPS),
+    _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
           "--no-progress"])
-    _run(["encode", "--run", str(run), "--data", data, "--no-progress"])
+    _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
 
 
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run), "--steps", str(DEMO_PRIOR_STEPS),
+    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
           "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
 def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["eval", "vae", "--run", str(run), "--data", data, "--json"])
-    _run(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "20", "--steps", str(DEMO_PRIOR_STEPS),
+    _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
+    _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
+          str(DEMO_PRIOR_STEPS),
           "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 

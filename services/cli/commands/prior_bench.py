@@ -10,13 +10,15 @@ from services.cli.common import print_json
 
 
 def register(cli) -> None:
-    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark")
-    p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (default: paper-sized, untrained)")
-    p.add_argument("--candidates", type=int, default=1024)
-    p.add_argument("--horizon", type=int, default=64)
+    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark",
+                    example="lsp bench prior --seconds 5 --json")
+    p.add_argument("--run-dir", "--run", dest="run_dir", default=None, metavar="DIR",
+                   help="run directory with vae.pt and prior.pt (default: paper-sized, untrained)")
+    p.add_argument("--candidates", type=int, default=1024, help="N: candidates of the plan query (App. \"Planning\")")
+    p.add_argument("--horizon", type=int, default=64, help="h: latents per candidate")
     p.add_argument("--clients", type=int, default=16, help="concurrent explore clients")
     p.add_argument("--seconds", type=float, default=5.0, help="duration of the concurrent explore phase")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
 
 def _bench_models(args, tmp: Path):
@@ -26,8 +28,8 @@ def _bench_models(args, tmp: Path):
     from lsp_core.models.vae import VAE, vae_checkpoint
     from lsp_core.runio import save_torch
 
-    if args.run:
-        return Path(args.run), *load_models(args.run)
+    if args.run_dir:
+        return Path(args.run_dir), *load_models(args.run_dir)
     save_torch(tmp / "vae.pt", vae_checkpoint(VAE()))
     save_torch(tmp / "prior.pt", prior_checkpoint(TransformerPrior(), "transformer"))
     return tmp, *load_models(tmp)
@@ -67,7 +69,7 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     procs = [subprocess.Popen([sys.executable, "-m", "services.cli", *argv], **quiet)
              for argv in (["router", "--listen", endpoint],
-                          ["serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name])]
+                          ["serve", "prior", "--run-dir", str(run_dir), "--connect", endpoint, "--namespace", name])]
     sessions = []
     try:
         sessions = [PriorClient(connect=endpoint, run=name, timeout_s=5.0) for _ in range(clients)]
@@ -121,7 +123,7 @@ def cmd_bench_prior(args) -> int:
                        "seconds": plan["seconds"], "gflop_per_s": plan["flops_per_s"] / 1e9,
                        "ratio_to_matmul": plan["flops_per_s"] / peak, "mflop_per_latent": plan["mflop_per_latent"],
                        "sample_seconds": plan["sample_seconds"]},
-              "explore": explore, "models": "run " + str(args.run) if args.run else "paper-sized, untrained"}
+              "explore": explore, "models": "run " + str(args.run_dir) if args.run_dir else "paper-sized, untrained"}
     print(json.dumps(result, indent=1))
     if args.json:
         print_json(result)

@@ -9,21 +9,22 @@ TASKS = ("tracking", "gototargets", "gaps", "butterflies", "stairs", "gotosphere
 
 
 def register(cli) -> None:
-    p = cli.top("render", cmd_render, help="render an episode of a humanoid task to a PNG strip, GIF or MP4")
-    p.add_argument("--task", required=True, choices=TASKS)
+    p = cli.top("render", cmd_render, help="render an episode of a humanoid task to a PNG strip, GIF or MP4",
+                example="lsp render --task gototargets --policy random --out ep.png")
+    p.add_argument("--task", required=True, choices=TASKS, help="humanoid task (docs/envs.md)")
     p.add_argument("--policy", default="random", help="'random' or a checkpoint with a low-level policy (arch + params)")
     p.add_argument("--out", required=True, help="output file: .png (strip of frames), .gif or .mp4 (needs ffmpeg)")
-    p.add_argument("--steps", type=int, default=150, help="control steps to run (0.03 s each; default 150)")
-    p.add_argument("--every", type=int, default=3, help="keep every k-th frame (default 3)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=150, help="control steps to run (0.03 s each)")
+    p.add_argument("--every", type=int, default=3, help="keep every k-th frame")
+    p.add_argument("--seed", type=int, default=0, help="env and random-policy seed")
     add_data_flag(p, help="clip store for --task tracking (default: $LSP_DATA)")
 
     b = cli.command("bench", "env", cmd_bench_env, help="BatchEnv steps/s vs raw mj_step on the same model (one JSON line)",
-                    group_help="benchmarks")
-    b.add_argument("--task", required=True, choices=TASKS)
-    b.add_argument("--n", type=int, default=16, help="environments per batch (default 16)")
+                    example="lsp bench env --task tracking --n 16 --seconds 6 --json")
+    b.add_argument("--task", required=True, choices=TASKS, help="humanoid task (docs/envs.md)")
+    b.add_argument("--n", type=int, default=16, help="environments per batch")
     b.add_argument("--seconds", type=float, default=10.0, help="total measuring time, raw and env interleaved")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=int, default=0, help="env seed")
     b.add_argument("--json", action="store_true", help="print only the JSON object")
     b.add_argument("--composer", action="store_true",
                    help="also time dm_control's composer GoToTarget with the same walker (context, 1 env)")

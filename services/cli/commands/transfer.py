@@ -6,60 +6,73 @@ import json
 import time
 from pathlib import Path
 
-from services.cli.common import add_data_flag, print_json
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
 
 
 def register(cli) -> None:
-    p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)")
+    p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)",
+                example="lsp compare --vae-run-dir runs/vae --task gototargets --methods none,explore --seeds 3 --preset tiny")
     _add_run_flags(p)
     p.add_argument("--methods", default="none,explore", help="comma-separated: none, explore, regularize, options, repeat, "
                    "explore-lstm, explore-dataset, raw (SAC on raw actions; physics low level only)")
-    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
-    p.add_argument("--out", default=None, help="output folder for curves.json and the PNG (default: <run>/compare)")
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (--seed .. --seed + N-1)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
+                   help="output folder for curves.json and the PNG (default: <vae-run-dir>/compare)")
     _add_budget_flags(p)
 
-    p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task")
+    p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task",
+                    example="lsp train highlevel --vae-run-dir runs/vae --method explore --preset tiny --run-dir runs/hl")
     _add_run_flags(p)
-    p.add_argument("--method", default="none")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
+    p.add_argument("--method", default="none", help="prior integration (Section 3): none, explore, regularize, options, ...")
+    p.add_argument("--seed", type=int, default=0, help="SAC, task and prior sampling seed")
+    p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR",
+                   help="the run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
     _add_budget_flags(p)
 
-    p = cli.top("plan", cmd_plan, help="MPC with the prior on GoToSphere (App. 'Planning with latent space priors')")
+    p = cli.top("plan", cmd_plan, help="MPC with the prior on GoToSphere (App. 'Planning with latent space priors')",
+                example="lsp plan --vae-run-dir runs/vae --preset tiny --run-dir runs/plan")
     _add_run_flags(p)
     p.set_defaults(task="gotosphere")
-    p.add_argument("--goals", type=int, default=None, help="number of fixed goals (paper 50; tiny 10)")
-    p.add_argument("--candidates", type=int, default=None, help="candidate sequences per re-plan (paper 1024; tiny 128)")
-    p.add_argument("--horizon", type=int, default=None, help="latents per candidate (paper 64; tiny 32)")
+    p.add_argument("--goals", type=int, default=None, help="number of fixed goals (default: the preset's; paper 50, tiny 10)")
+    p.add_argument("--candidates", type=int, default=None,
+                   help="candidate sequences per re-plan (default: the preset's; paper 1024, tiny 128)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="latents per candidate (default: the preset's; paper 64, tiny 32)")
     p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
     p.add_argument("--latent-offset", type=int, default=0, help="step t follows plan latent t + offset (Alg. 1: 0)")
-    p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
+    p.add_argument("--seed", type=int, default=0, help="seed of the prior's candidate sampling (goals are fixed)")
+    p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
+                   help="folder for plan.json and the rollout PNG (default: <vae-run-dir>/plan)")
 
 
     from services.bus.session import add_bus_flags
 
-    p = cli.command("serve", "prior", cmd_serve_prior, help="serve the prior on prior/sample and prior/score (Zenoh)")
-    p.add_argument("--checkpoint", required=True, help="run directory with vae.pt and prior.pt")
+    p = cli.command("serve", "prior", cmd_serve_prior, help="serve the prior on prior/sample and prior/score (Zenoh)",
+                    example="lsp serve prior --run-dir runs/vae --namespace run1 --connect tcp/127.0.0.1:7447")
+    p.add_argument("--run-dir", "--checkpoint", dest="run_dir", required=True, metavar="DIR",
+                   help="run directory with vae.pt and prior.pt")
     p.add_argument("--prior-name", default="prior", help="prior checkpoint name in the run directory (prior, lstm_prior)")
     p.add_argument("--workers", type=int, default=2, help="worker threads draining the query channel")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--metrics-every-s", type=float, default=5.0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the service's sampling")
+    p.add_argument("--metrics-every-s", type=float, default=5.0, help="period of metrics/prior/<id>")
     add_bus_flags(p)
 
-    p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer")
-    p.add_argument("--op", default="explore", choices=["explore", "option", "plan", "score"])
+    p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer",
+                    example="lsp prior sample --op explore --horizon 8 --namespace run1 --json")
+    p.add_argument("--op", default="explore", choices=["explore", "option", "plan", "score"], help="query kind")
     p.add_argument("--batch", type=int, default=1, help="B: contexts (zero latents) or first latents")
     p.add_argument("--context", type=int, default=1, help="c: context length")
     p.add_argument("--n", type=int, default=1, help="sequences per context")
-    p.add_argument("--horizon", type=int, default=8)
+    p.add_argument("--horizon", type=int, default=8, help="h: latents per sequence")
     p.add_argument("--k", type=int, default=2, help="option length")
-    p.add_argument("--temperature", type=float, default=1.0)
-    p.add_argument("--mixture-temperature", type=float, default=1.0)
-    p.add_argument("--latent-dim", type=int, default=32)
-    p.add_argument("--timeout-s", type=float, default=10.0)
-    p.add_argument("--out", default=None, help="write the arrays to this .npz file")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--temperature", type=float, default=1.0, help="sampling temperature of the Gaussians")
+    p.add_argument("--mixture-temperature", type=float, default=1.0, help="temperature of the mixture weights (plan)")
+    p.add_argument("--latent-dim", type=int, default=32, help="D: latent size of the served VAE")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="query timeout")
+    p.add_argument("--out", default=None, help="write the arrays to this .npz file (default: none)")
+    p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     add_bus_flags(p)
 
 
@@ -67,20 +80,23 @@ def _add_run_flags(p) -> None:
     p.add_argument("--task", default="gototargets", help="transfer task (kinematic: gototargets, gotosphere; physics: "
                    "also gaps, butterflies, stairs)")
     p.add_argument("--low-level", default="kinematic", choices=["kinematic", "physics"],
-                   help="kinematic: the VAE-decoded character; physics: MuJoCo humanoid with a frozen pi_lo (--lowlevel-run)")
-    p.add_argument("--lowlevel-run", default=None, help="low-level run directory or learner_*.pt checkpoint (V-MPO pi_lo; "
-                   "--low-level physics)")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
-    p.add_argument("--samples", type=int, default=None, help="override the preset's total environment samples")
-    p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (lsp train vae / prior); needed "
-                   "by the kinematic low level, prior methods and planning")
+                   help="kinematic: the VAE-decoded character; physics: MuJoCo humanoid with a frozen pi_lo "
+                   "(--lowlevel-run-dir)")
+    p.add_argument("--lowlevel-run-dir", "--lowlevel-run", dest="lowlevel_run_dir", default=None, metavar="DIR",
+                   help="low-level run directory or learner_*.pt checkpoint (V-MPO pi_lo; needed by --low-level physics; "
+                   "default: none)")
+    add_preset_flag(p, "tiny", "value set (App. C.4; tiny: CPU minutes)", STAGE_PRESETS["highlevel"], "the high level")
+    p.add_argument("--samples", type=int, default=None, help="total environment samples (default: the preset's)")
+    p.add_argument("--vae-run-dir", "--run", dest="vae_run_dir", default=None, metavar="DIR",
+                   help="run directory with vae.pt and prior.pt (lsp train vae / prior); needed by the kinematic low "
+                   "level, prior methods and planning (default: none)")
     add_data_flag(p, help="clip store (for the dataset prior baseline; default: $LSP_DATA)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
 
 
 def _add_budget_flags(p) -> None:
-    p.add_argument("--eval-episodes", type=int, default=None, help="override the preset's evaluation instances (paper 50)")
-    p.add_argument("--episode-steps", type=int, default=None, help="override the preset's episode time limit (paper 1000)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="evaluation instances (default: the preset's; paper 50)")
+    p.add_argument("--episode-steps", type=int, default=None, help="episode time limit (default: the preset's; paper 1000)")
 
 
 def _load(args) -> dict:
@@ -91,17 +107,18 @@ def _load(args) -> dict:
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     models = {"vae": None, "prior": None, "lstm": None, "dataset": None, "lowlevel": _load_lowlevel(args)}
-    if args.run is None:
+    if args.vae_run_dir is None:
         if args.low_level == "kinematic":
-            raise SystemExit("--run (VAE and prior run directory) is required with --low-level kinematic")
+            raise SystemExit("--vae-run-dir (VAE and prior run directory) is required with --low-level kinematic")
         return models
-    vae, models["prior"] = load_models(args.run)
+    vae, models["prior"] = load_models(args.vae_run_dir)
     models["vae"] = vae
     if models["lowlevel"] is not None and models["lowlevel"][1] != vae.latent_dim:
-        raise SystemExit(f"pi_lo in {args.lowlevel_run} takes {models['lowlevel'][1]}-d latents, the VAE in {args.run} "
+        raise SystemExit(f"pi_lo in {args.lowlevel_run_dir} takes {models['lowlevel'][1]}-d latents, the VAE in "
+                         f"{args.vae_run_dir} "
                          f"has {vae.latent_dim}")
-    if (Path(args.run) / "lstm_prior.pt").exists():
-        models["lstm"] = load_prior(args.run, "lstm_prior", expect_latent_dim=vae.latent_dim)
+    if (Path(args.vae_run_dir) / "lstm_prior.pt").exists():
+        models["lstm"] = load_prior(args.vae_run_dir, "lstm_prior", expect_latent_dim=vae.latent_dim)
     if getattr(args, "data", None) or getattr(args, "store", None):
         from lsp_core.mocap import ClipStore
         from lsp_core.models.dataset_prior import DatasetPrior
@@ -116,13 +133,13 @@ def _load_lowlevel(args):
     """(frozen pi_lo, its latent size) for --low-level physics, else None."""
     if getattr(args, "low_level", "kinematic") != "physics":
         return None
-    if not args.lowlevel_run:
-        raise SystemExit("--low-level physics needs --lowlevel-run (a `lsp train lowlevel` / `lsp up --algo vmpo` run)")
+    if not args.lowlevel_run_dir:
+        raise SystemExit("--low-level physics needs --lowlevel-run-dir (a `lsp train lowlevel` / `lsp up --algo vmpo` run)")
     from lsp_core.envs import PROPRIO_SIZE
     from lsp_core.lowlevel.policy import load_frozen_lowlevel
 
-    policy, version = load_frozen_lowlevel(args.lowlevel_run)
-    print(f"physics low level: pi_lo version {version} from {args.lowlevel_run}")
+    policy, version = load_frozen_lowlevel(args.lowlevel_run_dir)
+    print(f"physics low level: pi_lo version {version} from {args.lowlevel_run_dir}")
     return policy, policy.trunk.in_dim - PROPRIO_SIZE - 2
 
 
@@ -159,8 +176,8 @@ def cmd_compare(args) -> int:
     models = _load(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     make_cfg, make_task = _makers(args, models)
-    summary, curves = compare(methods, list(range(args.seeds)), make_cfg, make_task, models)
-    out = Path(args.out or Path(args.run or args.lowlevel_run) / "compare")
+    summary, curves = compare(methods, list(range(args.seed, args.seed + args.seeds)), make_cfg, make_task, models)
+    out = Path(args.run_dir or Path(args.vae_run_dir or args.lowlevel_run_dir) / "compare")
     png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
     write_json(out / "curves.json", {"summary": summary, "curves": curves})
     summary_out = {**summary, "_plot": str(png)}
@@ -180,9 +197,9 @@ def cmd_train_highlevel(args) -> int:
     models = _load(args)
     make_cfg, make_task = _makers(args, models)
     cfg = make_cfg(args.method)
-    out = Path(args.out)
+    out = Path(args.run_dir)
     write_json(out / "config.json", {"highlevel": config_to_dict(cfg), "task": args.task, "seed": args.seed,
-                                     "low_level": args.low_level, "models_run": str(args.run)})
+                                     "low_level": args.low_level, "models_run": str(args.vae_run_dir)})
     writer = MetricsWriter(out / "metrics.jsonl")
     trainer = harness.HighLevelTrainer(cfg, lambda n: make_task(n, args.method), args.seed,
                                        prior_sources_for(args.method, models, args.seed), log=lambda m: (print(m, flush=True)))
@@ -221,7 +238,7 @@ def cmd_prior_sample(args) -> int:
 
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     ctx = np.zeros((args.batch, args.context, args.latent_dim), np.float32)
-    with PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s) as client:
+    with PriorClient(connect=connect, run=args.namespace, timeout_s=args.timeout_s) as client:
         start = time.perf_counter()
         if args.op == "explore":
             arrays = {"latents": client.explore(ctx, args.n, args.horizon, args.temperature)}
@@ -261,7 +278,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
         raise SystemExit(f"lsp plan: task {args.task!r} is not supported; planning is defined on gotosphere")
     sizes = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in PLAN_PRESETS[args.preset].items()}
     if models["vae"] is None:
-        raise SystemExit("lsp plan needs --run (the VAE and prior)")
+        raise SystemExit("lsp plan needs --vae-run-dir (the VAE and prior)")
     cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps,
                      latent_offset=getattr(args, "latent_offset", 0))
     low_level = getattr(args, "low_level", "kinematic")
@@ -269,7 +286,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
         task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
     else:
         task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
-    planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], 0), cfg)
+    planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], getattr(args, "seed", 0)), cfg)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
     result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
@@ -281,7 +298,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
 
 def cmd_plan(args) -> int:
     models = _load(args)
-    out = Path(args.out or Path(args.run) / "plan")
+    out = Path(args.run_dir or Path(args.vae_run_dir) / "plan")
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
           f"{args.max_steps} over {result['goals']} goals ({result['low_level']} low level)")
