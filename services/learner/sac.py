@@ -254,7 +254,7 @@ def make_prior_source(plugin: SACPluginConfig, act_dim: int):
 
         return integ.LocalPrior(load_prior(plugin.prior_checkpoint, expect_latent_dim=act_dim).requires_grad_(False))
     if not plugin.prior.connect:
-        raise ValueError("method 'regularize' needs --prior-checkpoint RUN_DIR or --prior-connect ENDPOINT")
+        raise ValueError("method 'regularize' needs --prior-run-dir DIR or --prior-connect ENDPOINT")
     return ResilientPrior(plugin.prior)
 
 

@@ -179,7 +179,7 @@ def test_bus_actor_pool_command_starts_and_stops_its_actors(router, small_store)
     import psutil
 
     argv = [sys.executable, "-m", "services.cli", "actors", "--count", "2", "--start-id", "5", "--envs-per-actor", "1",
-            "--run", "pool", "--connect", router, "--data", str(small_store.path), "--latents", "no"]
+            "--namespace", "pool", "--connect", router, "--data", str(small_store.path), "--latents", "no"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         with _bus(router, "pool", "status") as watcher:

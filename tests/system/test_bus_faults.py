@@ -25,7 +25,7 @@ from proc_helpers import child as _child, service as _service, stop_group, until
 def up(small_store, tmp_path):
     port, run = free_port(), f"faults{os.getpid()}"
     endpoint = f"tcp/127.0.0.1:{port}"
-    argv = [sys.executable, "-m", "services.cli", "up", "--run", run, "--listen", endpoint, "--actors", "2",
+    argv = [sys.executable, "-m", "services.cli", "up", "--namespace", run, "--listen", endpoint, "--actors", "2",
             "--envs-per-actor", "2", "--preset", "tiny", "--data", str(small_store.path), "--latents", "no",
             "--run-dir", str(tmp_path / "run"), "--learner-arg=--checkpoint-every-s", "--learner-arg=1"]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -44,7 +44,7 @@ def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
     assert _until(lambda: updates() >= 3 and monitor.snapshot()["num_actors_alive"] == 2, 120), "pool never trained"
 
     # lsp status --json: one object naming every live service with the pool's rates
-    out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--run", run, "--connect", endpoint, "--json",
+    out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--namespace", run, "--connect", endpoint, "--json",
                           "--wait-s", "2.5"], capture_output=True, text=True, timeout=60)
     status = json.loads(out.stdout.strip().splitlines()[-1])
     assert {("router", "0"), ("learner", "0"), ("actor", "0"), ("actor", "1")} <= {

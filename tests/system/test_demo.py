@@ -9,7 +9,7 @@ from pathlib import Path
 def test_demo_runs_every_stage_and_writes_its_outputs(mocap_dir, tmp_path):
     out = tmp_path / "demo"
     env = dict(os.environ, LSP_DATA=str(mocap_dir))
-    result = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--out", str(out), "--json"],
+    result = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--run-dir", str(out), "--json"],
                             capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).resolve().parents[2])
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])

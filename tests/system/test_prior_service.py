@@ -64,7 +64,7 @@ def service(tiny_models):
     port, name = _free_port(), f"t{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{port}"
     router = _spawn("router", "--listen", endpoint)
-    argv = ("serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name, "--workers", "2")
+    argv = ("serve", "prior", "--run-dir", str(run_dir), "--connect", endpoint, "--namespace", name, "--workers", "2")
     state = {"proc": _spawn(*argv), "argv": argv}
     client = None
     try:

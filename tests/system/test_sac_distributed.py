@@ -160,7 +160,7 @@ def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):
     spec = obs_spec(str(run_dir), "gototargets")
     port, run = free_port(), "sacdist"
     endpoint = f"tcp/127.0.0.1:{port}"
-    bus = ["--connect", endpoint, "--run", run]
+    bus = ["--connect", endpoint, "--namespace", run]
     procs = [_spawn(["router", "--listen", endpoint], tmp_path / "router.log")]
     session = None
     try:
@@ -169,7 +169,7 @@ def test_sac_learner_and_two_actors_over_the_bus(tiny_models, tmp_path):
                              "--set", "warmup_samples=64", "--set", "batch_size=32", "--set", "samples_per_update=16",
                              "--set", "grad_steps=4", "--set", "hidden=32", *bus], tmp_path / "learner.log"))
         for ident in (1, 2):
-            procs.append(_spawn(["highlevel", "actor", "--id", str(ident), "--vae-run", str(run_dir), "--envs", "2",
+            procs.append(_spawn(["highlevel", "actor", "--id", str(ident), "--vae-run-dir", str(run_dir), "--envs", "2",
                                  "--batch-steps", "8", *bus], tmp_path / f"actor{ident}.log"))
         session = _open(make_zenoh_config(BusConfig(connect=[endpoint], run=run)))
         watch = _Watch(session)

@@ -40,7 +40,7 @@ class _Cluster:
         self.tmp, self.run_dir = tmp_path, run_dir
         self.spec = obs_spec(str(run_dir), "gototargets")
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.bus = ["--connect", endpoint, "--run", run]
+        self.bus = ["--connect", endpoint, "--namespace", run]
         self.procs = {"router": _spawn(["router", "--listen", endpoint], tmp_path / "router.log")}
         self.session = _open(make_zenoh_config(BusConfig(connect=[endpoint], run=run)))
         self.watch = _Watch(self.session)
@@ -49,7 +49,7 @@ class _Cluster:
         self.procs[name] = _spawn([*argv, *self.bus], self.tmp / f"{name}.log")
 
     def start_prior(self) -> None:
-        self.start("prior", ["serve", "prior", "--checkpoint", str(self.run_dir), "--workers", "1", "--metrics-every-s",
+        self.start("prior", ["serve", "prior", "--run-dir", str(self.run_dir), "--workers", "1", "--metrics-every-s",
                              "0.5"])
 
     def start_learner(self, method: str, *extra: str) -> None:
@@ -57,7 +57,7 @@ class _Cluster:
                                "--obs-spec", json.dumps(dataclasses.asdict(self.spec)), *SMALL_SAC, *extra])
 
     def start_actor(self, ident: int, method: str, *extra: str) -> None:
-        self.start(f"actor{ident}", ["highlevel", "actor", "--id", str(ident), "--vae-run", str(self.run_dir), "--envs",
+        self.start(f"actor{ident}", ["highlevel", "actor", "--id", str(ident), "--vae-run-dir", str(self.run_dir), "--envs",
                                      "2", "--batch-steps", "8", "--method", method, *extra])
 
     def kill(self, name: str) -> None:
@@ -310,7 +310,7 @@ def test_mismatched_methods_are_refused_with_named_errors(tmp_path):
     spec = ObsSpec(3, 3, 2, ("task",))
     with pytest.raises(ValueError, match="option_length 1"):
         make_sac(spec, "tiny", {"method": "options", "option_length": 1}, 0)
-    with pytest.raises(ValueError, match="--prior-checkpoint RUN_DIR or --prior-connect"):
+    with pytest.raises(ValueError, match="--prior-run-dir DIR or --prior-connect"):
         make_sac(spec, "tiny", {"method": "regularize"}, 0)
     with pytest.raises(ValueError, match="regularize.context"):
         make_sac(spec, "tiny", {"method": "regularize", "context": 0, "prior_connect": "tcp/127.0.0.1:1"}, 0)

@@ -23,8 +23,8 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def _up_argv(vae_run, run, endpoint, run_dir, *extra):
-    return [*LSP, "up", "--algo", "sac", "--preset", "tiny", "--vae-run", str(vae_run), "--actors", "2", "--run", run,
-            "--listen", endpoint, "--run-dir", str(run_dir), *extra]
+    return [*LSP, "up", "--algo", "sac", "--preset", "tiny", "--vae-run-dir", str(vae_run), "--actors", "2",
+            "--namespace", run, "--listen", endpoint, "--run-dir", str(run_dir), *extra]
 
 
 def _eval(run_dir, episodes, *extra) -> dict:
@@ -37,15 +37,15 @@ def _eval(run_dir, episodes, *extra) -> dict:
 def test_up_sac_refuses_bad_launches_with_named_errors(tiny_models, tmp_path):
     run_dir = tiny_models[0]
     base = ["up", "--algo", "sac", "--run-dir", str(tmp_path / "r"), "--preset", "tiny"]
-    cases = [([], "--vae-run RUN_DIR"), (["--vae-run", str(tmp_path)], "holds no vae.pt"),
-             (["--vae-run", str(run_dir), "--method", "bogus"], "--method 'bogus'"),
-             (["--vae-run", str(run_dir), "--method", "explore", "--prior-run", str(tmp_path)], "holds no prior.pt"),
-             (["--vae-run", str(run_dir), "--preset", "small"], "presets paper and tiny")]
+    cases = [([], "--vae-run-dir DIR"), (["--vae-run-dir", str(tmp_path)], "holds no vae.pt"),
+             (["--vae-run-dir", str(run_dir), "--method", "bogus"], "--method 'bogus'"),
+             (["--vae-run-dir", str(run_dir), "--method", "explore", "--prior-run-dir", str(tmp_path)], "holds no prior.pt"),
+             (["--vae-run-dir", str(run_dir), "--preset", "small"], "presets paper and tiny")]
     for flags, needle in cases:
         with pytest.raises(SystemExit) as err:
             cli.main(base + flags)
         assert needle in str(err.value), (flags, err.value)
-    with pytest.raises(SystemExit, match="--vae-run"):
+    with pytest.raises(SystemExit, match="--vae-run-dir"):
         cli.main(["actors", "--kind", "highlevel", "--count", "1"])
     assert not (tmp_path / "r").exists()                    # nothing was started or written
 
@@ -65,7 +65,7 @@ def test_up_sac_children_serve_the_prior_only_when_needed(tiny_models, tmp_path)
     assert spec == json.loads(json.dumps(dataclasses.asdict(obs_spec(run_dir, "gototargets"))))
     assert learner[learner.index("--method") + 1] == "explore" and actor[actor.index("--method") + 1] == "explore"
     assert learner[learner.index("--policy") + 1] == "highlevel" and "--algo" in learner
-    assert explore[1].argv[explore[1].argv.index("--checkpoint") + 1] == run_dir
+    assert explore[1].argv[explore[1].argv.index("--run-dir") + 1] == run_dir
     order = sorted([ChildSpec(n, []) for n in ("router", "learner", "prior", "actor-1", "actor-0")], key=_stop_rank)
     assert [c.name for c in order][2:] == ["prior", "learner", "router"]      # actors stop first
     served = hl.make_children("r", "tcp/127.0.0.1:1", tmp_path, hl.HighLevelLaunch(run_dir, prior_run=run_dir), 1, [],
@@ -112,8 +112,8 @@ def test_up_sac_trains_restarts_and_scales(sac_up, tiny_models, tmp_path):
     before = _service(monitor.snapshot(), "learner").get("learner/from_actor_0", 0)
     assert _until(lambda: learner().get("learner/from_actor_0", 0) > before + 1000, 90), "restarted actor sent nothing"
 
-    pool = subprocess.Popen([*LSP, "actors", "--kind", "highlevel", "--count", "1", "--start-id", "2", "--vae-run",
-                             str(tiny_models[0]), "--preset", "tiny", "--envs-per-actor", "1", "--run", run, "--connect",
+    pool = subprocess.Popen([*LSP, "actors", "--kind", "highlevel", "--count", "1", "--start-id", "2", "--vae-run-dir",
+                             str(tiny_models[0]), "--preset", "tiny", "--envs-per-actor", "1", "--namespace", run, "--connect",
                              endpoint], stdout=open(tmp_path / "pool.log", "w"), stderr=subprocess.STDOUT,
                             start_new_session=True, env=ENV)
     try:

@@ -23,8 +23,8 @@ def test_summarise_hand_computed():
 
 def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     run = tiny_models[0]
-    code = cli.main(["compare", "--run", str(run), "--task", "gototargets", "--methods", "none,explore", "--seeds", "1",
-                     "--samples", "2100", "--out", str(tmp_path), "--json"])
+    code = cli.main(["compare", "--vae-run-dir", str(run), "--task", "gototargets", "--methods", "none,explore",
+                     "--seeds", "1", "--samples", "2100", "--run-dir", str(tmp_path), "--json"])
     assert code == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) >= {"none", "explore"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "explore"))
@@ -35,18 +35,18 @@ def test_compare_command_short_run(tiny_models, tmp_path, capsys):
 
 def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path):
     with pytest.raises(ValueError, match="method 'bogus'"):
-        cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "bogus", "--seeds", "1", "--samples", "10",
-                  "--out", str(tmp_path)])
+        cli.main(["compare", "--vae-run-dir", str(tiny_models[0]), "--methods", "bogus", "--seeds", "1", "--samples", "10",
+                  "--run-dir", str(tmp_path)])
     with pytest.raises(ValueError, match="LSTM prior"):
-        cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "explore-lstm", "--seeds", "1", "--samples", "10",
-                  "--out", str(tmp_path)])
+        cli.main(["compare", "--vae-run-dir", str(tiny_models[0]), "--methods", "explore-lstm", "--seeds", "1",
+                  "--samples", "10", "--run-dir", str(tmp_path)])
 
 
 @pytest.mark.slow
 def test_explore_beats_no_prior_over_three_seeds(tiny_models, tmp_path, capsys):
     """The paper's central claim at a CPU budget: z-prior Explore's mean return exceeds no prior's."""
-    code = cli.main(["compare", "--run", str(tiny_models[0]), "--methods", "none,explore", "--seeds", "3",
-                     "--samples", "30000", "--out", str(tmp_path), "--json"])
+    code = cli.main(["compare", "--vae-run-dir", str(tiny_models[0]), "--methods", "none,explore", "--seeds", "3",
+                     "--samples", "30000", "--run-dir", str(tmp_path), "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["explore"]["mean_return"] > last["none"]["mean_return"], last
 

@@ -111,17 +111,17 @@ def test_raw_method_needs_the_physics_task_without_pi_lo(pi_lo):
 
 
 def test_compare_physics_none_and_raw_end_to_end(lowlevel_run, tmp_path, capsys):
-    code = cli.main(["compare", "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--task", "gototargets",
+    code = cli.main(["compare", "--low-level", "physics", "--lowlevel-run-dir", str(lowlevel_run), "--task", "gototargets",
                      "--methods", "none,raw", "--seeds", "1", "--samples", "2150", "--eval-episodes", "3",
-                     "--episode-steps", "40", "--out", str(tmp_path), "--json"])
+                     "--episode-steps", "40", "--run-dir", str(tmp_path), "--json"])
     assert code == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) >= {"none", "raw"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "raw"))
     # the last curve point is the final policy even when the budget is not a multiple of eval_every (358)
     assert last["none"]["samples"] == last["raw"]["samples"] == 2150
     assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
-    with pytest.raises(SystemExit, match="--lowlevel-run"):
-        cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--lowlevel-run-dir"):
+        cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--run-dir", str(tmp_path)])
 
 
 def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_run, pi_lo, tmp_path, capsys):
@@ -141,8 +141,9 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
     assert plan.shape == (2, 8, 32) and paths.shape == (2, 8, 8, 2)
     # one 0.03 s step from the real root position (decoded speeds stay below 10 m/s)
     assert np.linalg.norm(paths[:, :, 0] - xy[:, None], axis=-1).max() < 0.3
-    code = cli.main(["plan", "--run", str(run), "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--goals", "2",
-                     "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--out", str(tmp_path), "--json"])
+    code = cli.main(["plan", "--vae-run-dir", str(run), "--low-level", "physics", "--lowlevel-run-dir", str(lowlevel_run),
+                     "--goals", "2", "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--run-dir", str(tmp_path),
+                     "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2 and 0 <= last["success_12"] <= 1
     assert 0 < last["mean_closest_distance_m"] <= 4.0 + 1e-6  # goals start 4 m away; the closest point over the episode

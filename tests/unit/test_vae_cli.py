@@ -28,40 +28,41 @@ def _last_json(capsys) -> dict:
 
 def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     run, data = tmp_path / "run", str(store_dir)
-    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "early")] + SMALL) == 2
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(tmp_path / "early")] + SMALL) == 2
     err = capsys.readouterr().err
     assert "no latents for clip" in err and "lsp encode --run" in err
 
-    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run)] + SMALL) == 0
+    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4
     config = read_json(run / "config.json")
     assert config["preset"] == "tiny" and config["vae_train"]["steps"] == 4 and config["vae"]["latent_dim"] == 32
 
-    assert main(["encode", "--run", str(run), "--data", data, "--no-progress"]) == 0
+    assert main(["encode", "--run-dir", str(run), "--data", data, "--no-progress"]) == 0
     meta = _last_json(capsys)
     store = ClipStore(store_dir)
     mu, std = store.latents(store.ids()[0])
     assert mu.shape == (store.info(store.ids()[0])["frames"], 32) and (std > 0).all()
     assert meta["squash"] == "tanh" and read_json(store_dir / "latents" / "meta.json")["vae_run"] == str(run.resolve())
 
-    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "other")] + SMALL) == 2
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(tmp_path / "other")] + SMALL) == 2
     assert f"were encoded by the VAE of {run.resolve()}, not by {tmp_path / 'other'}" in capsys.readouterr().err
-    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run)] + SMALL) == 0
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4 and (run / "prior.pt").exists()
 
-    assert main(["eval", "vae", "--run", str(run), "--data", data, "--json"]) == 0
+    assert main(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"]) == 0
     vae_eval = _last_json(capsys)
     assert vae_eval["joint_error_cm"] > 0 and vae_eval["root_drift_cm_10s"] >= 0
 
-    assert main(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "2"] + SMALL) == 0
+    assert main(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "2"] + SMALL) == 0
     prior_eval = _last_json(capsys)
     for key in ("nll_gmm8", "nll_gaussian", "nll_lstm", "sample_log_prob", "real_log_prob", "sample_foot_skating_cm_s"):
         assert isinstance(prior_eval[key], float), key
     assert (run / "gaussian_prior.pt").exists() and (run / "lstm_prior.pt").exists()
     for name in ("vae_reconstruction", "prior_samples", "loss_curves"):
         assert (run / "plots" / f"{name}.png").stat().st_size > 1000
-    assert main(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "2", "--baselines-from", str(run),
-                 "--steps", "5"]) == 0  # given checkpoints are evaluated as they are, not trained further
+    # given checkpoints are evaluated as they are, not trained further
+    assert main(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "2",
+                 "--baselines-from", str(run), "--steps", "5"]) == 0
     assert _last_json(capsys)["nll_lstm"] == prior_eval["nll_lstm"]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"vae/loss", "prior/nll", "lstm_prior/nll", "gaussian_prior/nll"} <= {k for r in rows for k in r}
@@ -69,9 +70,9 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
 
 def test_train_vae_with_another_preset_on_an_existing_run_is_refused(store_dir, tmp_path, capsys):
     run, data = tmp_path / "run", str(store_dir)
-    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run)] + SMALL) == 0
+    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run)] + SMALL) == 0
     cfg = read_json(run / "config.json")
     cfg["vae"]["latent_dim"] = 16  # an edited config no longer matches the checkpoint
     (run / "config.json").write_text(json.dumps(cfg))
-    assert main(["train", "vae", "--data", data, "--out", str(run), "--steps", "6", "--no-progress"]) == 2
+    assert main(["train", "vae", "--data", data, "--run-dir", str(run), "--steps", "6", "--no-progress"]) == 2
     assert "latent size 32, but the config asks for 16" in capsys.readouterr().err
