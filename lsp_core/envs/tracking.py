@@ -51,7 +51,7 @@ class Tracking(Task):
                 raise MissingLatentsForTracking(
                     f"clip store {cfg.store}: no latents for {len(missing)} of {len(ids)} clips (first: {missing[0]}); "
                     f"the tracking task feeds z_(t+k) to the policy: make them with "
-                    f"`lsp encode --run VAE_RUN --data {cfg.store}` "
+                    f"`lsp encode --run-dir VAE_RUN --data {cfg.store}` "
                     f"(or pass use_latents=False)")
         frames = np.array([int(self.store.info(c)["frames"]) for c in ids])
         keep = frames >= cfg.min_steps + 2

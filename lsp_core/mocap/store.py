@@ -117,7 +117,7 @@ class ClipStore:
         if not path.exists():
             raise MissingLatentsError(
                 f"clip store {self.path} has no latents for clip {clip_id!r}; "
-                f"make them with `lsp encode --run VAE_RUN --data {self.path}`")
+                f"make them with `lsp encode --run-dir VAE_RUN --data {self.path}`")
         with np.load(path) as f:
             return f["mu"], f["std"]
 

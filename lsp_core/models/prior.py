@@ -264,7 +264,7 @@ def load_prior(run_dir: str | Path, name: str = "prior", expect_latent_dim: int 
 
     path = Path(run_dir) / f"{name}.pt"
     if not path.exists():
-        raise FileNotFoundError(f"no prior checkpoint at {path} (run `lsp train prior --run {run_dir}`)")
+        raise FileNotFoundError(f"no prior checkpoint at {path} (run `lsp train prior --run-dir {run_dir}`)")
     ckpt = load_torch(path)
     model = prior_from_config(ckpt["kind"], ckpt["config"])
     if expect_latent_dim is not None and model.latent_dim != expect_latent_dim:

@@ -3,8 +3,8 @@
 Limits are sized for the paper's 320 actors (App. C.3) plus learner, prior and monitors:
 ``transport/unicast/max_sessions`` and ``accept_pending`` (the accept backlog). A json5 file
 (``deploy/zenoh/router.json5``, with TLS and user/password examples) may set anything else; flags
-win over the file. With ``--run NAME`` the router also shows itself as ``alive/router/<id>`` in that
-run's namespace so that ``lsp status --run NAME`` lists it.
+win over the file. With ``--namespace NAME`` the router also shows itself as ``alive/router/<id>`` in that
+run's namespace so that ``lsp status --namespace NAME`` lists it.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Bus plumbing shared by every service (docs/DESIGN.md "services", key space table).
 
 - :class:`BusConfig` / :func:`add_bus_flags`: a Zenoh session from ``--mode --connect --listen
-  --run``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
+  --namespace``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
   multicast scouting is off unless ``--scouting`` is given.
 - :class:`Bus`: opens the session (retrying while the router is not up yet), declares the
   service's liveliness token ``alive/<role>/<id>``, publishes ``metrics/<role>/<id>``, and

@@ -195,3 +195,17 @@ def test_version():
     assert exit_.value.code == 0
     text = out.getvalue().strip()
     assert text.startswith("lsp ") and len(text) > len("lsp ")
+
+
+def test_docs_and_deploy_files_use_the_new_names():
+    """README, docs/ and deploy/ show the vocabulary above, not the old spellings kept as aliases."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    old = re.compile(r"--(run|vae-run|prior-run|lowlevel-run|checkpoint|prior-checkpoint)(?![-\w])")
+    files = [root / "README.md", *sorted((root / "docs").glob("*.md")), *sorted(p for p in (root / "deploy").rglob("*")
+                                                                            if p.is_file())]
+    hits = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files
+            for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if old.search(line)]
+    assert not hits, "\n".join(hits)

@@ -30,7 +30,7 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     run, data = tmp_path / "run", str(store_dir)
     assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(tmp_path / "early")] + SMALL) == 2
     err = capsys.readouterr().err
-    assert "no latents for clip" in err and "lsp encode --run" in err
+    assert "no latents for clip" in err and "lsp encode --run-dir" in err
 
     assert main(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4

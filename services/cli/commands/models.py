@@ -128,7 +128,7 @@ def _check_latents_from(store, run_dir: Path) -> None:
         encoded_by = read_json(meta_path).get("vae_run")
         if encoded_by and Path(encoded_by).resolve() != run_dir.resolve():
             raise ValueError(f"the latents in {store.latents_dir} were encoded by the VAE of {encoded_by}, not by {run_dir}; "
-                             f"run `lsp encode --run {run_dir} --data {store.path}` first")
+                             f"run `lsp encode --run-dir {run_dir} --data {store.path}` first")
 
 
 def _prior_model_config(run_dir: Path, cfg, kind: str, components: int | None):
