@@ -22,8 +22,8 @@ def prior_sources_for(method: str, models: dict, seed: int):
         return None
     key = {"explore-lstm": "lstm", "explore-dataset": "dataset"}.get(method, "prior")
     if models.get(key) is None:
-        need = {"lstm": "an LSTM prior (lstm_prior.pt in --vae-run-dir)", "dataset": "a clip store (--data) for the dataset prior",
-                "prior": "a prior"}[key]
+        need = {"lstm": "an LSTM prior (lstm_prior.pt in --vae-run-dir)",
+                "dataset": "a clip store (--data) for the dataset prior", "prior": "a prior"}[key]
         raise ValueError(f"method {method!r} needs {need}")
     return integ.LocalPrior(models[key], seed)
 
