@@ -286,7 +286,8 @@ def run_plan(args, models, out: Path, log=print) -> dict:
         task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
     else:
         task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
-    planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], getattr(args, "seed", 0)), cfg)
+    seed = getattr(args, "seed", 0)
+    planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], seed), cfg, seed=seed)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
     result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
