@@ -34,7 +34,7 @@ class _PresetAction(argparse.Action):
 
     def __call__(self, parser, namespace, value, option_string=None):
         if value not in self.supported:
-            parser.error(f"--preset {value!r}: {self.stage} has presets {', '.join(self.supported)}")
+            parser.error(f"--preset {value!r} is not defined for {self.stage} (its presets: {', '.join(self.supported)})")
         setattr(namespace, self.dest, value)
 
 
