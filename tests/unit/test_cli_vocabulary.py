@@ -206,6 +206,10 @@ def test_docs_and_deploy_files_use_the_new_names():
     old = re.compile(r"--(run|vae-run|prior-run|lowlevel-run|checkpoint|prior-checkpoint)(?![-\w])")
     files = [root / "README.md", *sorted((root / "docs").glob("*.md")), *sorted(p for p in (root / "deploy").rglob("*")
                                                                             if p.is_file())]
-    hits = [f"{p.relative_to(root)}:{i}: {line.strip()}" for p in files
-            for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if old.search(line)]
+    hits = []
+    for path in files:
+        # paragraphs and list items; the one that names the old spellings as aliases is exempt
+        for chunk in re.split(r"\n\s*\n|\n- ", path.read_text(errors="replace")):
+            if "spellings" not in chunk:
+                hits += [f"{path.relative_to(root)}: {line.strip()}" for line in chunk.splitlines() if old.search(line)]
     assert not hits, "\n".join(hits)
