@@ -20,9 +20,13 @@ Kinds:
   Optional (same schema version: a message without them is the plain one-step kind above):
   ``step_index`` [N] int32 (i, the step inside the option, Sec. 3.3), ``discount`` [N] float32 in
   (0, 1] (gamma^(k-i); ``rewards`` is then the discounted sum to the option's end) and ``context``
-  [N, c, A] float32 (the last c executed latents before ``obs``, for Regularize, Sec. 3.2).
+  [N, c, A] float32 (the last c executed latents before ``obs``, for Regularize, Sec. 3.2) with
+  ``context_len`` [N] int32 in [0, c] (how many of them are real: 0 right after a reset, when the
+  prior sees only its start token; absent: all c).
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
-  of ints/floats/strings that rebuilds the network).
+  of ints/floats/strings that rebuilds the network); optional ``schedule`` (a flat map: the learner's
+  schedule state that actors follow, e.g. high-level SAC's ``samples``, ``gamma``, ``option_length``,
+  ``prior_context``, ``samples_budget``; see services/learner/sac.py).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
 
 Schema rule: a field is added without a version bump only as an *optional* field (:data:`OPTIONAL`)
@@ -111,8 +115,10 @@ FIELDS: dict[str, dict[str, Any]] = {
 }
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {
-    "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
-    "weights": {"incarnation": _scalar(str)},   # one id per learner process: actors follow a restarted learner
+    "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32,
+                    "context_len": Array(("int32",), 1)},
+    # incarnation: one id per learner process (actors follow a restarted learner); schedule: see the docstring
+    "weights": {"incarnation": _scalar(str), "schedule": _flat_map},
 }
 
 
@@ -272,3 +278,9 @@ def _check_transition_extensions(msg: dict, count: int) -> None:
             raise WireError("context", f"shape {msg['context'].shape}, expected ({count}, c, {act[0] if act else '?'})")
         if not np.isfinite(msg["context"]).all():
             raise WireError("context", "holds NaN or inf")
+    if "context_len" in msg:
+        width = msg["context"].shape[1] if "context" in msg else None
+        if width is None or msg["context_len"].shape != (count,):
+            raise WireError("context_len", f"needs context and shape {(count,)}, got {msg['context_len'].shape}")
+        if (msg["context_len"] < 0).any() or (msg["context_len"] > width).any():
+            raise WireError("context_len", f"values must lie in [0, {width}] (the context's length)")

@@ -13,14 +13,16 @@ import numpy as np
 
 from lsp_core.highlevel import harness
 from lsp_core.highlevel import integrations as integ
+from lsp_core.highlevel import methods
 from lsp_core.runio import save_png
 
 
 def prior_sources_for(method: str, models: dict, seed: int):
     """The prior a method uses: transformer (explore/regularize/options), LSTM or dataset prior, or none."""
-    if method in harness.NO_PRIOR_METHODS:
+    row = methods.method(method)
+    if not row.needs_prior:
         return None
-    key = {"explore-lstm": "lstm", "explore-dataset": "dataset"}.get(method, "prior")
+    key = row.prior_kind
     if models.get(key) is None:
         need = {"lstm": "an LSTM prior (lstm_prior.pt in --run)", "dataset": "a clip store (--data) for the dataset prior",
                 "prior": "a prior"}[key]

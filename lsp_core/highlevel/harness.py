@@ -26,11 +26,11 @@ import numpy as np
 import torch
 
 from lsp_core.highlevel import integrations as integ
+from lsp_core.highlevel.methods import METHOD_NAMES, method as method_row
 from lsp_core.highlevel.replay import ReplayBuffer
-from lsp_core.highlevel.sac import SACConfig, SACLearner
+from lsp_core.highlevel.sac import SACConfig, SACLearner, grad_steps_due
 
-METHODS = ("none", "explore", "regularize", "options", "repeat", "explore-lstm", "explore-dataset", "raw")
-NO_PRIOR_METHODS = ("none", "repeat", "raw")  # raw: SAC on the 56 actuator commands, no pi_lo (physics tasks only)
+METHODS = METHOD_NAMES  # the table in lsp_core.highlevel.methods
 EVAL_SEED_BASE = 1_000_000  # evaluation instance i uses seed EVAL_SEED_BASE + i, the same for every run
 
 
@@ -43,7 +43,8 @@ class HighLevelConfig:
     eval_every: int = 100_000  # App. C.4: "every 100k samples"
     eval_episodes: int = 50  # App. C.4: "50 task instances using fixed, per-instance seeds"
     num_envs: int = 5  # App. C.4: 5 actors
-    max_context: int = 8  # history kept for prior conditioning (c in {1, 4, 8})
+    prior_context: int = 1  # Sec. 4: c in {1, 4, 8} past latents condition the prior (Explore, Regularize,
+    #                          Options alike); Fig. 5's fixed choice is c = 1
     sac: SACConfig = field(default_factory=SACConfig)
     explore: integ.ExploreConfig = field(default_factory=integ.ExploreConfig)
     regularize: integ.RegularizeConfig = field(default_factory=integ.RegularizeConfig)
@@ -54,7 +55,9 @@ class HighLevelConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"HighLevelConfig.method {self.method!r} is not one of {METHODS}")
-        for name in ("total_samples", "eval_every", "eval_episodes", "num_envs", "max_context", "repeat"):
+        if self.prior_context < 0:
+            raise ValueError(f"HighLevelConfig.prior_context must be >= 0, got {self.prior_context}")
+        for name in ("total_samples", "eval_every", "eval_episodes", "num_envs", "repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HighLevelConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -96,27 +99,28 @@ class OptionSteps:
     def __init__(self, n: int) -> None:
         self.rows: list[list[tuple]] = [[] for _ in range(n)]
 
-    def add(self, i: int, obs, action, step_index: int, reward: float, context) -> None:
-        self.rows[i].append((obs, action, step_index, reward, context))
+    def add(self, i: int, obs, action, step_index: int, reward: float, context, context_len: int) -> None:
+        self.rows[i].append((obs, action, step_index, reward, context, context_len))
 
     def flush(self, i: int, next_obs, terminated: bool, gamma: float) -> list[dict]:
         steps, self.rows[i] = self.rows[i], []
         out, ret = [], 0.0
-        for back, (obs, action, step_index, reward, context) in enumerate(reversed(steps), 1):
+        for back, (obs, action, step_index, reward, context, context_len) in enumerate(reversed(steps), 1):
             ret = reward + gamma * ret
             out.append({"obs": obs, "action": action, "step_index": step_index, "reward": ret, "next_obs": next_obs,
-                        "done": float(terminated), "discount": gamma ** back, "context": context})
+                        "done": float(terminated), "discount": gamma ** back, "context": context,
+                        "context_len": context_len})
         return out
 
 
 def make_replay(cfg: HighLevelConfig, obs_dim: int, dim: int) -> ReplayBuffer:
     return ReplayBuffer(min(cfg.sac.replay_size, cfg.total_samples), {
         "obs": (obs_dim,), "action": (dim,), "reward": (), "next_obs": (obs_dim,), "done": (), "discount": (),
-        "step_index": (), "context": (cfg.max_context, dim)})
+        "step_index": (), "context": (cfg.prior_context, dim), "context_len": ()})
 
 
 def make_controller(cfg: HighLevelConfig, n: int, dim: int, prior_source) -> integ.OptionController:
-    continuation = "prior" if cfg.method == "options" else "repeat"
+    continuation = method_row(cfg.method).continuation
     return integ.OptionController(integ.OptionsConfig(cfg.option_length, continuation), n, dim, prior_source)
 
 
@@ -126,18 +130,18 @@ def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None) -> dict:
     n, dim = task.n, task.latent_dim
     obs = task.reset([EVAL_SEED_BASE + i for i in range(n)])
     ctrl = make_controller(cfg, n, dim, prior_source)
-    history = np.zeros((n, cfg.max_context, dim), np.float32)
+    history = integ.LatentHistory(n, cfg.prior_context, dim)
     returns, alive, successes = np.zeros(n), np.ones(n, bool), np.zeros(n)
     while alive.any():
         rows = np.flatnonzero(ctrl.needs_decision)
         if len(rows):
             first = policy.act(torch.as_tensor(obs[rows]), deterministic=True).numpy()
-            ctrl.begin(rows, first, history[rows])
+            ctrl.begin(rows, first, history.latents[rows], history.lengths[rows])
         z, _ = ctrl.next()
         obs, reward, term, trunc, info = task.step(z)
         returns += reward * alive
         successes += info.get("success", np.zeros(n)) * alive
-        history = np.concatenate([history[:, 1:], z[:, None]], axis=1)
+        history.push(z)
         ended = term | trunc
         ctrl.end(np.flatnonzero(ended))
         alive &= ~ended
@@ -161,6 +165,8 @@ class TransferStepper:
     ``step(choose, samples)``: envs whose option ended get a first latent ``choose(obs [m,O]) -> [m,D]``,
     the option controller executes, Explore may substitute prior latents (eps at ``samples``), the task
     steps; returns (step-conditioned transitions of the options that ended, reward [n], ended [n]).
+    ``history`` (:class:`~lsp_core.highlevel.integrations.LatentHistory`) holds the last ``context`` latents;
+    an env that was just reset has none, so its prior queries see the start token only.
     """
 
     def __init__(self, task, controller: integ.OptionController, explore: integ.Explore | None, context: int,
@@ -169,29 +175,30 @@ class TransferStepper:
         self.task, self.ctrl, self.explore, self.gamma = task, controller, explore, gamma
         self.k = controller.cfg.length
         self.pending = OptionSteps(n)
-        self.history = np.zeros((n, context, dim), np.float32)
+        self.history = integ.LatentHistory(n, context, dim)
         self.obs = task.reset(seeds)
 
     def step(self, choose, samples: int) -> tuple[list[dict], np.ndarray, np.ndarray]:
         rows = np.flatnonzero(self.ctrl.needs_decision)
         if len(rows):
-            self.ctrl.begin(rows, choose(self.obs[rows]), self.history[rows])
+            self.ctrl.begin(rows, choose(self.obs[rows]), self.history.latents[rows], self.history.lengths[rows])
         decision = self.ctrl.plan[:, 0].copy()
         z, step_index = self.ctrl.next()
         if self.explore is not None:
-            z, _ = self.explore.select(z, self.history, samples)
+            z, _ = self.explore.select(z, self.history.latents, samples, self.history.lengths)
         stored = z if self.k == 1 else decision
         obs2, reward, term, trunc, info = self.task.step(z)
         ended = term | trunc
         for i in range(self.task.n):
-            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history[i])
-        self.history = np.concatenate([self.history[:, 1:], z[:, None]], axis=1)
+            self.pending.add(i, self.obs[i], stored[i], int(step_index[i]), float(reward[i]), self.history.latents[i],
+                             int(self.history.lengths[i]))
+        self.history.push(z)
         transitions = []
         for i in np.flatnonzero(ended | (self.ctrl.index >= self.k)):
             transitions += self.pending.flush(i, info["final_obs"][i], bool(term[i]), self.gamma)
         ended_rows = np.flatnonzero(ended)
         self.ctrl.end(ended_rows)
-        self.history[ended_rows] = 0.0
+        self.history.reset(ended_rows)
         if self.explore is not None:
             self.explore.reset(ended_rows)
         self.obs = obs2
@@ -207,20 +214,20 @@ class HighLevelTrainer:
         self.eval_task = make_task(cfg.eval_episodes)
         n, dim = self.task.n, self.task.latent_dim
         check_task_fits_method(self.task, cfg.method)
-        needs_prior = cfg.method not in NO_PRIOR_METHODS
-        if needs_prior and prior_source is None:
+        row = method_row(cfg.method)
+        if row.needs_prior and prior_source is None:
             raise ValueError(f"method {cfg.method!r} needs a prior source")
         self.prior = prior_source
         sac_cfg = dataclasses.replace(cfg.sac, option_length=cfg.option_length)
         self.learner = SACLearner(sac_cfg, self.task.obs_dim, dim, seed)
         self.replay = make_replay(cfg, self.task.obs_dim, dim)
-        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, seed) if cfg.method.startswith("explore") else None
-        self.regularize = integ.Regularize(cfg.regularize, prior_source) if cfg.method == "regularize" else None
+        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, seed) if row.integration == "explore" else None
+        self.regularize = integ.Regularize(cfg.regularize, prior_source) if row.integration == "regularize" else None
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.stepper = TransferStepper(self.task, make_controller(cfg, n, dim, prior_source), self.explore,
-                                       cfg.max_context, cfg.sac.gamma, [seed * 100_003 + i for i in range(n)])
-        self.samples, self.last_update, self.next_eval = 0, 0, 0
+                                       cfg.prior_context, cfg.sac.gamma, [seed * 100_003 + i for i in range(n)])
+        self.samples, self.grad_steps_taken, self.next_eval = 0, 0, 0
         self.curve: list[dict] = []
         self.metrics: dict = {}
 
@@ -237,13 +244,14 @@ class HighLevelTrainer:
         self.samples += self.task.n
 
     def _update(self) -> None:
+        """Take the gradient steps the App. C.4 schedule (:func:`~lsp_core.highlevel.sac.grad_steps_due`) has due."""
         sac = self.cfg.sac
-        if self.samples < sac.warmup_samples or self.samples - self.last_update < sac.samples_per_update:
-            return
+        due = grad_steps_due(self.samples, sac)
         if len(self.replay) < sac.batch_size:  # a resume from a checkpoint without the replay refills it first
+            self.grad_steps_taken = due
             return
-        self.last_update = self.samples
-        for _ in range(sac.grad_steps):
+        while self.grad_steps_taken < due:
+            self.grad_steps_taken += 1
             batch = self.replay.sample(sac.batch_size, self.rng)
             if self.regularize is not None:
                 batch = self.regularize.augment(batch, self.samples)
@@ -277,7 +285,7 @@ class HighLevelTrainer:
     def state_dict(self) -> dict:
         """Learner, replay, counters, curve and random states (numpy states as JSON text: weights_only loads)."""
         state = {"learner": self.learner.state_dict(), "replay": self.replay.state_dict(), "samples": self.samples,
-                 "last_update": self.last_update, "next_eval": self.next_eval, "curve": self.curve,
+                 "grad_steps_taken": self.grad_steps_taken, "next_eval": self.next_eval, "curve": self.curve,
                  "rng": json.dumps(self.rng.bit_generator.state), "generator": self.generator.get_state()}
         if self.explore is not None:
             state["explore"] = {"counts": dict(self.explore.counts), "rng": json.dumps(self.explore.rng.bit_generator.state)}
@@ -285,7 +293,10 @@ class HighLevelTrainer:
 
     def load_state_dict(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
-        self.samples, self.last_update = int(state["samples"]), int(state["last_update"])
+        self.samples = int(state["samples"])
+        # older checkpoints kept the sample count of the last update instead: everything due then was taken
+        self.grad_steps_taken = int(state["grad_steps_taken"]) if "grad_steps_taken" in state else \
+            grad_steps_due(int(state["last_update"]), self.cfg.sac)
         self.next_eval, self.curve = int(state["next_eval"]), list(state["curve"])
         if "replay" in state:  # checkpoints before the replay was saved refill it instead
             self.replay.load_state_dict(state["replay"])

@@ -8,10 +8,19 @@
   deterministically (temperature 0) for k - 1 more steps; SAC uses the step-conditioned critic.
   With ``continuation="repeat"`` it is the action-repeat baseline (App. "SAC and Action Repeat").
 
+The prior's context (Sec. 3, "context c"): every integration conditions the prior on the last c executed
+latents, c = ``HighLevelConfig.prior_context`` in-process and on the bus alike (Options counts its first
+latent as the newest of the c). :class:`LatentHistory` keeps them per env together with how many are real:
+right after a reset there are none, and the prior then sees only its start token ("no earlier latents",
+:mod:`lsp_core.models.prior`), never zeros posing as latents. :func:`sample_ragged` is the one place that
+turns (context, lengths) into prior calls.
+
 Schedules are functions of the number of environment samples seen, so a learner restored from a
-checkpoint with its sample count continues them where they were. A *prior source* is anything with
-``sample(context [B,c,D] np, horizon, temperature=1, mixture_temperature=1) -> [B,h,D] np``:
-:class:`LocalPrior` in-process, or :class:`~services.bus.prior_client.PriorClient` over the bus.
+checkpoint with its sample count continues them where they were. A *prior source*
+(:class:`lsp_core.interfaces.PriorSource`) is anything with
+``sample(context [B,c,D] np, horizon, temperature=1, mixture_temperature=1, lengths=None, seed=None) -> [B,h,D]``
+(``lengths`` [B]: real latents at the end of each row, None: all c): :class:`LocalPrior` in-process, or
+``services.bus.prior_client.PriorClient`` over the bus; a query with a ``seed`` has the same answer from both.
 """
 from __future__ import annotations
 
@@ -49,11 +58,10 @@ class ExploreConfig:
     eps_start: float = 0.1  # issue 6 / App. ablations: eps 0.1
     eps_anneal_samples: int = 10_000_000  # annealed to 0 over 10M samples
     poisson_lambda: float = 5.0  # k ~ Poisson(lambda = 5)
-    context: int = 1  # c in {1, 4, 8}: last c high-level actions condition the prior
 
     def __post_init__(self) -> None:
-        if not 0 <= self.eps_start <= 1 or self.poisson_lambda <= 0 or self.context < 0:
-            raise ValueError(f"ExploreConfig needs 0 <= eps_start <= 1, poisson_lambda > 0 and context >= 0, got {self}")
+        if not 0 <= self.eps_start <= 1 or self.poisson_lambda <= 0:
+            raise ValueError(f"ExploreConfig needs 0 <= eps_start <= 1 and poisson_lambda > 0, got {self}")
 
 
 @dataclass(frozen=True)
@@ -62,11 +70,10 @@ class RegularizeConfig:
 
     delta_start: float = 0.01  # delta 0.01
     delta_anneal_samples: int = 1_000_000  # annealed to 0 over 1M samples
-    context: int = 1
 
     def __post_init__(self) -> None:
-        if self.delta_start < 0 or self.context < 0:
-            raise ValueError(f"RegularizeConfig needs delta_start >= 0 and context >= 0, got {self}")
+        if self.delta_start < 0:
+            raise ValueError(f"RegularizeConfig needs delta_start >= 0, got {self}")
 
 
 @dataclass(frozen=True)
@@ -81,24 +88,84 @@ class OptionsConfig:
             raise ValueError(f"OptionsConfig needs length >= 1 and continuation in ('prior', 'repeat'), got {self}")
 
 
+def check_lengths(lengths, batch: int, context_len: int) -> np.ndarray:
+    """``lengths`` [B] ints in [0, c] (None: every row's c latents are real); ValueError naming the field."""
+    if lengths is None:
+        return np.full(batch, context_len, np.int64)
+    out = np.asarray(lengths)
+    if out.shape != (batch,) or not np.all(np.isfinite(out)) or not np.all(np.mod(out, 1) == 0):
+        raise ValueError(f"lengths must be {batch} integers (one per context row), got shape {out.shape}")
+    out = out.astype(np.int64)
+    if out.size and (out.min() < 0 or out.max() > context_len):
+        raise ValueError(f"lengths must lie in [0, {context_len}] (the context's time length), got {out.tolist()}")
+    return out
+
+
+def sample_ragged(prior, context, lengths, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+                  generator: torch.Generator | None = None) -> np.ndarray:
+    """Continue each row of ``context`` [B,c,D] from its last ``lengths[b]`` latents -> [B,horizon,D] (Sec. 3).
+
+    Rows are grouped by their number of real latents (ascending) and each group is one ``prior.sample``
+    call on start token + those latents, so a row after a reset (length 0) sees the start token only.
+    The groups draw from ``generator`` in that order: the same (query, seed) gives the same latents
+    in-process (:class:`LocalPrior`) and in ``lsp serve prior``.
+    """
+    context = np.asarray(context, np.float32)
+    if context.ndim != 3:
+        raise ValueError(f"context must have shape [B, c, D], got {context.shape}")
+    batch, width, dim = context.shape
+    lengths = check_lengths(lengths, batch, width)
+    out = np.empty((batch, horizon, dim), np.float32)
+    for length in sorted(set(lengths.tolist())):
+        rows = np.flatnonzero(lengths == length)
+        ctx = torch.as_tensor(context[rows, width - length:])
+        with torch.no_grad():
+            out[rows] = prior.sample(ctx, horizon, temperature, mixture_temperature, generator).numpy()
+    return out
+
+
 class LocalPrior:
-    """In-process prior source around a :class:`~lsp_core.models.prior.LatentPrior`."""
+    """In-process prior source around a :class:`~lsp_core.models.prior.LatentPrior` (implements
+    :class:`lsp_core.interfaces.PriorSource`): its own generator, or a fresh one seeded by a query's ``seed``."""
 
     def __init__(self, prior, seed: int = 0) -> None:
         self.prior = prior
         self.latent_dim = prior.latent_dim
         self.generator = torch.Generator().manual_seed(seed)
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
-        ctx = torch.as_tensor(np.asarray(context, np.float32))
-        with torch.no_grad():
-            return self.prior.sample(ctx, horizon, temperature, mixture_temperature, self.generator).numpy()
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
+        gen = self.generator if seed is None else torch.Generator().manual_seed(int(seed))
+        return sample_ragged(self.prior, context, lengths, horizon, temperature, mixture_temperature, gen)
+
+
+class LatentHistory:
+    """The last c executed latents per env (``latents`` [n,c,D], newest last) and how many are real
+    (``lengths`` [n] in [0, c]); ``reset(rows)`` forgets an env's past (its prior sees the start token)."""
+
+    def __init__(self, num_envs: int, context: int, latent_dim: int) -> None:
+        if context < 0:
+            raise ValueError(f"prior context c must be >= 0, got {context}")
+        self.context = context
+        self.latents = np.zeros((num_envs, context, latent_dim), np.float32)
+        self.lengths = np.zeros(num_envs, np.int64)
+
+    def push(self, z: np.ndarray) -> None:
+        if self.context:
+            self.latents = np.concatenate([self.latents[:, 1:], np.asarray(z, np.float32)[:, None]], axis=1)
+            self.lengths = np.minimum(self.lengths + 1, self.context)
+
+    def reset(self, rows) -> None:
+        rows = np.atleast_1d(np.asarray(rows, int))
+        self.latents[rows] = 0.0
+        self.lengths[rows] = 0
 
 
 class Explore:
     """Per-env eps-greedy switching between the policy and prior sequences (Sec. 3.1).
 
-    ``select(policy_z [n,D], history [n,c,D], samples) -> (z [n,D], from_prior [n] bool)``;
+    ``select(policy_z [n,D], history [n,c,D], samples, lengths [n] | None) -> (z [n,D], from_prior [n] bool)``:
+    a new prior segment is conditioned on an env's last c latents (its real ones only, ``lengths``);
     ``reset(rows)`` drops queued prior latents of envs whose episode ended.
     """
 
@@ -113,7 +180,7 @@ class Explore:
         for i in np.atleast_1d(rows):
             self.queue[int(i)] = self.queue[int(i)][:0]
 
-    def _start_sequences(self, history: np.ndarray, samples: int) -> None:
+    def _start_sequences(self, history: np.ndarray, samples: int, real) -> None:
         idle = [i for i in range(self.n) if len(self.queue[i]) == 0]
         eps = self.eps(samples)
         starts = [i for i in idle if self.rng.random() < eps]
@@ -122,9 +189,9 @@ class Explore:
         if not starts:
             return
         horizon = max(lengths[i] for i in starts)
-        context = history[starts][:, history.shape[1] - self.cfg.context:] if self.cfg.context else history[starts][:, :0]
+        real = check_lengths(real, self.n, history.shape[1])
         try:
-            seqs = self.prior.sample(context, horizon)
+            seqs = self.prior.sample(history[starts], horizon, lengths=real[starts])
         except PriorUnavailable:
             self.counts["explore/prior_failures"] += len(starts)
             return
@@ -132,8 +199,8 @@ class Explore:
             self.queue[i] = np.asarray(seqs[row, :lengths[i]], np.float32)
         self.counts["explore/segments"] += len(starts)
 
-    def select(self, policy_z: np.ndarray, history: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:
-        self._start_sequences(history, samples)
+    def select(self, policy_z: np.ndarray, history: np.ndarray, samples: int, lengths=None) -> tuple[np.ndarray, np.ndarray]:
+        self._start_sequences(history, samples, lengths)
         z = np.array(policy_z, np.float32, copy=True)
         from_prior = np.zeros(self.n, bool)
         for i in range(self.n):
@@ -146,7 +213,8 @@ class Explore:
 
 
 class Regularize:
-    """Adds ``prior_z0`` and ``reg_weight`` to a replay batch that carries ``context`` [B,c,D] (Sec. 3.2)."""
+    """Adds ``prior_z0`` and ``reg_weight`` to a replay batch that carries ``context`` [B,c,D] (Sec. 3.2) and
+    ``context_len`` [B] (its real latents; absent: all c)."""
 
     def __init__(self, cfg: RegularizeConfig, prior_source) -> None:
         self.cfg, self.prior = cfg, prior_source
@@ -156,16 +224,17 @@ class Regularize:
         delta = self.delta(samples)
         if delta <= 0:
             return batch
-        context = batch["context"].numpy()
-        context = context[:, context.shape[1] - self.cfg.context:] if self.cfg.context else context[:, :0]
-        z0 = self.prior.sample(context, 1)[:, 0]
+        lengths = batch["context_len"].numpy().astype(np.int64) if "context_len" in batch else None
+        z0 = self.prior.sample(batch["context"].numpy(), 1, lengths=lengths)[:, 0]
         return {**batch, "prior_z0": torch.as_tensor(z0, dtype=torch.float32), "reg_weight": torch.tensor(delta)}
 
 
 class OptionController:
     """Temporally extended high-level actions of length k (Sec. 3.3; action repeat baseline).
 
-    ``begin(rows, first [m,D], history [m,c,D])`` plans the next k latents for envs ``rows``;
+    ``begin(rows, first [m,D], history [m,c,D], lengths [m] | None)`` plans the next k latents for envs ``rows``:
+    the prior continues from the last c latents counting ``first`` as the newest (the c-1 before it,
+    real ones only, then ``first``);
     ``next()`` -> (z [n,D], step_index [n]) executes one step of every env's current option.
     """
 
@@ -183,7 +252,7 @@ class OptionController:
     def end(self, rows) -> None:
         self.index[np.atleast_1d(rows)] = self.cfg.length
 
-    def begin(self, rows: np.ndarray, first: np.ndarray, history: np.ndarray) -> None:
+    def begin(self, rows: np.ndarray, first: np.ndarray, history: np.ndarray, lengths=None) -> None:
         rows = np.asarray(rows, int)
         if len(rows) == 0:
             return
@@ -192,8 +261,8 @@ class OptionController:
             if self.cfg.continuation == "repeat":
                 self.plan[rows, 1:] = first[:, None]
             else:
-                context = np.concatenate([history[:, 1:], first[:, None]], axis=1) if history.shape[1] else first[:, None]
-                self.plan[rows, 1:] = self.prior.sample(context, self.cfg.length - 1, temperature=0.0)
+                context, lens = option_context(first, history, lengths)
+                self.plan[rows, 1:] = self.prior.sample(context, self.cfg.length - 1, temperature=0.0, lengths=lens)
         self.index[rows] = 0
 
     def next(self) -> tuple[np.ndarray, np.ndarray]:
@@ -203,3 +272,15 @@ class OptionController:
         z = self.plan[np.arange(self.n), step]
         self.index += 1
         return z, step
+
+
+def option_context(first: np.ndarray, history: np.ndarray, lengths=None) -> tuple[np.ndarray, np.ndarray]:
+    """Options' prior context (Sec. 3.3): the c-1 latents before the option (real ones only) and the first
+    latent as the newest -> (context [m,max(c,1),D], lengths [m] >= 1)."""
+    first = np.asarray(first, np.float32)
+    width = history.shape[1]
+    lengths = check_lengths(lengths, len(first), width)
+    if width == 0:
+        return first[:, None], np.ones(len(first), np.int64)
+    context = np.concatenate([history[:, 1:], first[:, None]], axis=1)
+    return context, np.minimum(lengths, width - 1) + 1

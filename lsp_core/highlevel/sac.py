@@ -75,6 +75,21 @@ class SACConfig:
             raise ValueError(f"SACConfig.warmup_samples must be >= 0, got {self.warmup_samples}")
 
 
+def grad_steps_due(samples: int, cfg: SACConfig) -> int:
+    """The App. C.4 update schedule, the one definition: after ``samples`` environment samples, how many
+    gradient steps are due. None during the first ``warmup_samples``; then ``grad_steps`` at warm-up's end
+    and ``grad_steps`` more every ``samples_per_update`` samples. The in-process trainer and the
+    distributed learner's feeder both step until they have taken this many."""
+    after = samples - cfg.warmup_samples
+    return 0 if after < 0 else (after // cfg.samples_per_update + 1) * cfg.grad_steps
+
+
+def samples_when_due(steps_taken: int, cfg: SACConfig) -> int:
+    """The sample count at which the gradient step after ``steps_taken`` falls due (inverse of
+    :func:`grad_steps_due`: the smallest ``s`` with ``grad_steps_due(s) > steps_taken``)."""
+    return cfg.warmup_samples + (steps_taken // cfg.grad_steps) * cfg.samples_per_update
+
+
 class TanhGaussianPolicy(nn.Module):
     """pi(z | s): z = tanh(u), u ~ N(mu(s), sigma(s)^2); ``forward(obs [B,O]) -> (mean, log_std) [B,D]``."""
 

@@ -1,5 +1,9 @@
 """Presets for the demonstration models (DESIGN.md: a preset changes values, never code paths).
 
+One preset module per stage: this one (VAE and prior), :mod:`lsp_core.lowlevel.presets` (V-MPO) and
+:mod:`lsp_core.highlevel.presets` (high-level SAC, transfer tasks, planning). :data:`PRESET_NAMES` is the
+list all of them draw from (a stage offers a subset; :func:`check_preset` names what it offers).
+
 ``paper``: the paper's values (App. C.1, C.2) -- all config defaults.
 ``tiny``: small windows, batches and update counts (and a narrower prior) so that the VAE and the
 prior train in a few minutes on 2 CPU cores; the same classes and loops run.
@@ -15,7 +19,18 @@ from lsp_core.models.vae import VAEConfig
 from lsp_core.training.prior_trainer import PriorTrainConfig
 from lsp_core.training.vae_trainer import VAETrainConfig
 
-PRESETS = ("paper", "tiny")
+PRESET_NAMES = ("paper", "small", "tiny")  # paper: the paper's values; small: one machine; tiny: CI minutes
+PRESETS = ("paper", "tiny")                 # what the demonstration models offer
+
+
+def check_preset(name: str, offered: tuple[str, ...], stage: str) -> str:
+    """``name`` if ``stage`` offers it, else ValueError naming the stage's choices."""
+    unknown = [n for n in offered if n not in PRESET_NAMES]
+    if unknown:
+        raise ValueError(f"{stage} presets {unknown} are not in the shared list {PRESET_NAMES}")
+    if name not in offered:
+        raise ValueError(f"unknown {stage} preset {name!r}; choose one of {', '.join(offered)}")
+    return name
 
 
 @dataclass(frozen=True)
@@ -36,6 +51,7 @@ class Preset:
 
 
 def get_preset(name: str) -> Preset:
+    check_preset(name, PRESETS, "VAE/prior")
     if name == "paper":
         return Preset(VAEConfig(), VAETrainConfig(), TransformerPriorConfig(), PriorTrainConfig())
     if name == "tiny":
@@ -50,4 +66,4 @@ def get_preset(name: str) -> Preset:
             PriorTrainConfig(window=32, batch_size=32, steps=2000, lr=1e-3, entropy_weight=0.02, log_every=50,
                              checkpoint_every=500),
         )
-    raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    raise AssertionError(name)  # unreachable: check_preset refused it

@@ -5,21 +5,24 @@ latent; nothing of the low level trains), acts with the newest ``weights/<policy
 publishes every ``batch_steps`` env steps one ``transitions`` message on ``traj/<actor>``. While it
 holds version 0 (the learner has not updated yet: SAC warm-up, App. C.4) it acts with uniform random
 latents in [-1, 1]^D. Newer weights are applied between batches; their version goes with the data.
-The learner's ``arch["samples_budget"]`` keeps the App. C.4 ratio of samples to gradient steps across
-processes: at that global sample count the actor waits (``throttled_waits``) for newer weights.
+The learner's schedule (the weights message's ``schedule`` field) carries ``samples_budget``, which keeps
+the App. C.4 ratio of samples to gradient steps across processes: at that global sample count the actor
+waits (``throttled_waits``) for newer weights. It also carries ``prior_context`` c, how many past latents
+condition the prior (Sec. 3), so actor and learner use one value; an env just reset has none, and its prior
+queries see the start token only.
 
 Methods (``--method``; the in-process twin is :mod:`lsp_core.highlevel.harness`):
 
 - ``none``: plain SAC; ``explore`` (Sec. 3.1): :class:`~lsp_core.highlevel.integrations.Explore` with the
   prior service as its source; eps is annealed over the *global* sample count, the learner's count
-  broadcast in the weights (``arch["samples"]``) plus this actor's steps since those weights.
+  broadcast in the weights (``schedule["samples"]``) plus this actor's steps since those weights.
 - ``options`` (Sec. 3.3) / ``repeat`` (action-repeat baseline): an
   :class:`~lsp_core.highlevel.integrations.OptionController` of length k (the learner's
-  ``SACConfig.option_length``, broadcast as ``arch["option_length"]``) continues the first latent with
+  ``SACConfig.option_length``, broadcast as ``schedule["option_length"]``) continues the first latent with
   the prior at temperature 0 (or repeats it); transitions are step-conditioned: ``step_index`` i, the
-  reward discounted to the option's end and ``discount`` gamma^(k-i), gamma from ``arch["gamma"]``.
+  reward discounted to the option's end and ``discount`` gamma^(k-i), gamma from ``schedule["gamma"]``.
 - ``regularize`` (Sec. 3.2): plain acting; each transition carries ``context``, the last c executed
-  latents before its observation, for the learner's prior regularizer.
+  latents before its observation, and ``context_len`` (how many are real), for the learner's regularizer.
 
 A prior service that is down makes Explore follow the policy and Options repeat the first latent;
 both are counted (``explore/prior_failures``, ``options/prior_failures``) and the prior is asked
@@ -36,11 +39,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsp_core.highlevel import integrations as integ
-from services.actors.lowlevel import EpisodeStats
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS, method as method_row
+from lsp_core.lowlevel.rollout import EpisodeStats
 
 log = logging.getLogger("lsp.highlevel_actor")
 SAC_ARCH = "sac_tanh_gaussian_d2rl"
-METHODS = ("none", "explore", "options", "repeat", "regularize")
+METHODS = DISTRIBUTED_METHODS
 
 
 @dataclass(frozen=True)
@@ -52,19 +56,21 @@ class HighLevelActorConfig:
     seed: int = 0
     max_batches: int | None = None
     method: str = "none"                 # one of METHODS (Section 3)
-    context: int = 1                     # c: latents conditioning Explore / sent for Regularize (c in {1, 4, 8})
+    context: int | None = None           # c, if given: must equal the learner's prior_context (its schedule)
     explore: integ.ExploreConfig = field(default_factory=integ.ExploreConfig)
 
     def __post_init__(self) -> None:
-        for name in ("envs", "batch_steps", "context"):
+        for name in ("envs", "batch_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HighLevelActorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.context is not None and self.context < 0:
+            raise ValueError(f"HighLevelActorConfig.context must be >= 0, got {self.context}")
         if self.method not in METHODS:
             raise ValueError(f"HighLevelActorConfig.method {self.method!r} is not one of {METHODS}")
 
     @property
     def needs_prior(self) -> bool:
-        return self.method in ("explore", "options")
+        return method_row(self.method).actor_prior
 
 
 def policy_from_weights(msg: dict, reuse=None):
@@ -83,13 +89,30 @@ def policy_from_weights(msg: dict, reuse=None):
     return policy.eval()
 
 
-def learner_schedule(arch: dict, method: str) -> tuple[int, float, int]:
-    """(samples, gamma, option_length) a learner broadcasts; an options/repeat actor needs k > 1 and vice versa."""
-    samples, gamma, k = int(arch.get("samples", 0)), float(arch.get("gamma", 0.99)), int(arch.get("option_length", 1))
-    if (method in ("options", "repeat")) != (k > 1):
-        raise ValueError(f"actor method {method!r} does not match the learner's option_length {k} "
+@dataclass(frozen=True)
+class LearnerSchedule:
+    """What an actor follows from the learner's weights message (its ``schedule`` field; App. C.4, Sec. 3)."""
+
+    samples: int = 0                     # the learner's sample count (eps annealing)
+    gamma: float = 0.99
+    option_length: int = 1               # k of the step-conditioned critic
+    prior_context: int = 1               # c: past latents that condition the prior
+    samples_budget: int | None = None    # None: the learner sets no limit
+
+
+def learner_schedule(msg: dict, cfg: HighLevelActorConfig) -> LearnerSchedule:
+    """The schedule of a weights message; an options/repeat actor needs k > 1 and vice versa, and an actor
+    given ``--context`` must agree with the learner's c (ValueError naming both)."""
+    given = dict(msg.get("schedule") or {})
+    names = {f.name for f in dataclasses.fields(LearnerSchedule)}
+    sched = LearnerSchedule(**{k: v for k, v in given.items() if k in names})
+    if (method_row(cfg.method).option_length > 1) != (sched.option_length > 1):
+        raise ValueError(f"actor method {cfg.method!r} does not match the learner's option_length {sched.option_length} "
                          "(run the learner with --method options/repeat for k > 1)")
-    return samples, gamma, k
+    if cfg.context is not None and cfg.context != sched.prior_context:
+        raise ValueError(f"actor --context {cfg.context} differs from the learner's prior_context {sched.prior_context} "
+                         "(one c for both sides: set it on the learner, --set prior_context=C)")
+    return sched
 
 
 class HighLevelStepper:
@@ -100,19 +123,20 @@ class HighLevelStepper:
     with uniform random latents (warm-up). Rows are emitted when an option (k = 1: every step) ends.
     """
 
-    def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float) -> None:
+    def __init__(self, cfg: HighLevelActorConfig, task, prior_source, option_length: int, gamma: float,
+                 prior_context: int = 1) -> None:
         from lsp_core.highlevel.harness import TransferStepper
         from services.prior.sources import RepeatOnFailure
 
         n, dim = task.n, task.latent_dim
-        self.cfg, self.task, self.k, self.gamma = cfg, task, option_length, gamma
-        self.continuation = RepeatOnFailure(prior_source) if cfg.method == "options" else None
-        opts = integ.OptionsConfig(option_length, "prior" if cfg.method == "options" else "repeat")
-        explore_cfg = dataclasses.replace(cfg.explore, context=cfg.context)
+        row = method_row(cfg.method)
+        self.cfg, self.task, self.k, self.gamma, self.context = cfg, task, option_length, gamma, prior_context
+        self.continuation = RepeatOnFailure(prior_source) if row.continuation == "prior" else None
+        opts = integ.OptionsConfig(option_length, row.continuation)
         explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
-        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if cfg.method == "explore" else None
+        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, explore_seed) if row.integration == "explore" else None
         self.stepper = TransferStepper(task, integ.OptionController(opts, n, dim, self.continuation), self.explore,
-                                       cfg.context, gamma, [cfg.seed * 100_003 + i for i in range(n)])
+                                       prior_context, gamma, [cfg.seed * 100_003 + i for i in range(n)])
         self.episodes = EpisodeStats(n)
         self.rng = np.random.default_rng(cfg.seed)
 
@@ -143,8 +167,9 @@ class HighLevelStepper:
         if self.k > 1:
             out["step_index"] = np.array([r["step_index"] for r in rows], np.int32)
             out["discount"] = np.array([r["discount"] for r in rows], np.float32)
-        if self.cfg.method == "regularize":
+        if method_row(self.cfg.method).learner_prior:
             out["context"] = np.stack([r["context"] for r in rows]).astype(np.float32)
+            out["context_len"] = np.array([r["context_len"] for r in rows], np.int32)
         out["episode_lengths"], out["episode_returns"] = self.episodes.drain()
         return out, steps
 
@@ -175,13 +200,15 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         if newest is not None and newest is not held:      # the source keeps only weights that supersede
             version, held = int(newest["version"]), newest
             policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
-            base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
-            budget = newest["arch"].get("samples_budget")       # None: the learner sets no limit
+            sched = learner_schedule(newest, cfg)
+            base_samples, budget = sched.samples, sched.samples_budget
             own_steps, applied = 0, applied + 1
+            fixed = (sched.option_length, sched.gamma, sched.prior_context)
             if stepper is None:
-                stepper = HighLevelStepper(cfg, task, prior_source, k, gamma)
-            elif (stepper.k, stepper.gamma) != (k, gamma):
-                raise ValueError(f"the learner changed option_length/gamma from {(stepper.k, stepper.gamma)} to {(k, gamma)}")
+                stepper = HighLevelStepper(cfg, task, prior_source, *fixed)
+            elif (stepper.k, stepper.gamma, stepper.context) != fixed:
+                raise ValueError(f"the learner changed option_length/gamma/prior_context from "
+                                 f"{(stepper.k, stepper.gamma, stepper.context)} to {fixed}")
         if version < 0 or not sink.ready():
             stop.wait(0.05)
             continue

@@ -2,12 +2,12 @@
 unrolls of 32 steps (paper App. C.3; DESIGN.md "Actors").
 
 :func:`run_actor` is the loop and knows nothing about processes or Zenoh: it is handed a batched
-env, a :class:`WeightsSource` and a :class:`TrajectorySink`. Tests pass in-memory ones;
+env, a :class:`~lsp_core.interfaces.WeightsSource` and a :class:`~lsp_core.interfaces.TrajectorySink`.
+Tests pass the in-memory ones here;
 :func:`main` (``lsp actor``) passes the Zenoh ones from services/bus/session.py.
 """
 from __future__ import annotations
 
-import abc
 import logging
 import threading
 import time
@@ -16,12 +16,13 @@ from typing import Callable
 
 import numpy as np
 
+from lsp_core.envs.rewards import REWARD_TERMS as REWARD_KEYS
+from lsp_core.interfaces import TrajectorySink, WeightsSource
 from lsp_core.lowlevel.policy import POLICY_KEYS, flatten_obs, load_policy
+from lsp_core.lowlevel.rollout import VALUE_EXTRA_KEYS, EpisodeStats, collect_unroll, reward_terms
 
 log = logging.getLogger("lsp.actor")
-VALUE_EXTRA_KEYS = ("future_root",)                           # the value also sees future root positions
-# The CoMic tracking reward's terms as the tracking env reports them in ``info`` (lsp_core.envs.rewards).
-REWARD_KEYS = ("appendages", "body_quaternions", "center_of_mass", "joints_velocity", "termination")
+__all__ = ["REWARD_KEYS", "VALUE_EXTRA_KEYS", "EpisodeStats", "collect_unroll", "reward_terms", "run_actor", "serve"]
 
 
 @dataclass
@@ -43,25 +44,6 @@ class ActorConfig:
         return self.seed * 100_003 + self.actor_id * 1_009
 
 
-class WeightsSource(abc.ABC):
-    """Where an actor gets parameters. ``latest()`` never blocks: the newest weights message
-    (``{"version", "arch", "params"}``) or None; the same object until weights that supersede it arrive
-    (:func:`services.bus.session.replaces`), so actors apply a message once."""
-
-    @abc.abstractmethod
-    def latest(self) -> dict | None: ...
-
-
-class TrajectorySink(abc.ABC):
-    """Where an actor puts unrolls: ``ready()`` (is a consumer alive?) then ``put(unroll)``."""
-
-    def ready(self) -> bool:
-        return True
-
-    @abc.abstractmethod
-    def put(self, unroll: dict) -> None: ...
-
-
 class InMemoryWeights(WeightsSource):
     def __init__(self) -> None:
         self._latest: dict | None = None
@@ -77,68 +59,11 @@ class InMemorySink(TrajectorySink):
     def __init__(self) -> None:
         self.unrolls: list[dict] = []
 
+    def ready(self) -> bool:
+        return True
+
     def put(self, unroll: dict) -> None:
         self.unrolls.append(unroll)
-
-
-def reward_terms(reward: np.ndarray, info: dict, keys: tuple[str, ...] = REWARD_KEYS) -> tuple[list[str], np.ndarray]:
-    """(names, [n, K] float32): the env's separate reward terms ``info[key]`` (they sum to the reward;
-    the value head predicts each, App. C.3) when all ``keys`` are present, else the reward alone."""
-    if keys and isinstance(info, dict) and all(k in info for k in keys):
-        return list(keys), np.stack([np.asarray(info[k], np.float32) for k in keys], axis=1)
-    return ["reward"], np.asarray(reward, np.float32)[:, None]
-
-
-class EpisodeStats:
-    """Running per-env episode return and length; collects finished episodes."""
-
-    def __init__(self, n: int) -> None:
-        self.ret, self.len = np.zeros(n), np.zeros(n, np.int64)
-        self.lengths: list[int] = []
-        self.returns: list[float] = []
-
-    def step(self, reward: np.ndarray, done: np.ndarray) -> None:
-        self.ret += reward
-        self.len += 1
-        ended = np.flatnonzero(done)
-        self.lengths += self.len[ended].tolist()
-        self.returns += self.ret[ended].tolist()
-        self.ret[ended], self.len[ended] = 0.0, 0
-
-    def drain(self) -> tuple[list[int], list[float]]:
-        out = self.lengths, self.returns
-        self.lengths, self.returns = [], []
-        return out
-
-
-def collect_unroll(cfg: ActorConfig, envs, policy, obs: dict, gen, episodes: EpisodeStats) -> tuple[dict, dict]:
-    """Step ``envs`` for ``cfg.unroll_len`` steps with ``policy``; returns (unroll fields, next obs)."""
-    import torch
-
-    steps = cfg.unroll_len
-    obs_p, obs_v, actions, rewards, term, trunc = [], [], [], [], [], []
-    names = None
-    for _ in range(steps):
-        p = flatten_obs(obs, cfg.policy_keys)
-        obs_p.append(p)
-        obs_v.append(flatten_obs(obs, cfg.value_extra_keys))
-        with torch.no_grad():
-            mean, std = policy(torch.from_numpy(p))
-            action = (mean + std * torch.randn(mean.shape, generator=gen)).numpy()
-        obs, reward, terminated, truncated, info = envs.step(np.clip(action, -1.0, 1.0))
-        names, terms = reward_terms(reward, info)
-        actions.append(action)
-        rewards.append(terms)
-        term.append(np.asarray(terminated, bool))
-        trunc.append(np.asarray(truncated, bool) & ~np.asarray(terminated, bool))
-        episodes.step(np.asarray(reward, np.float64), term[-1] | trunc[-1])
-    obs_p.append(flatten_obs(obs, cfg.policy_keys))
-    obs_v.append(flatten_obs(obs, cfg.value_extra_keys))
-    lengths, returns = episodes.drain()
-    unroll = dict(obs_policy=np.stack(obs_p), obs_value_extra=np.stack(obs_v), actions=np.stack(actions).astype(np.float32),
-                  rewards=np.stack(rewards), terminated=np.stack(term), truncated=np.stack(trunc), reward_names=names,
-                  episode_lengths=lengths, episode_returns=returns)
-    return unroll, obs
 
 
 def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySink, stop: threading.Event,

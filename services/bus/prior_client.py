@@ -3,11 +3,17 @@
 Messages follow the bus wire format (msgpack maps with ``schema``; arrays as dtype/shape/bytes via
 :mod:`lsp_core.wire`). A query is ``{"schema", "kind": "prior_query", "op", ...}`` with ``op``:
 
-- ``explore``: ``context`` [B,c,D], ``n``, ``horizon``, ``temperature`` -> ``latents`` [B,n,h,D] (Sec. 3.1)
+- ``explore``: ``context`` [B,c,D], ``n``, ``horizon``, ``temperature``, ``mixture_temperature`` and optional
+  ``context_len`` [B] (real latents at the end of each row, 0: the start token only; absent: all c) ->
+  ``latents`` [B,n,h,D] (Sec. 3.1; temperature 0 is the Options continuation, Sec. 3.3)
 - ``option``: ``first`` [B,D], ``k`` -> ``latents`` [B,k,D], the first latent then k-1 deterministic ones (Sec. 3.3)
 - ``plan``: ``context``, ``n``, ``horizon``, ``temperature``, ``mixture_temperature`` -> ``latents`` [B,n,h,D] and
   ``root_xy`` [B,n,h,2], the VAE-decoded root paths in the character's frame (App. "Planning")
 - ``score`` (key ``prior/score``): ``z`` [B,T,D] -> ``log_prob`` [B,T]
+
+Every query may carry ``seed``: the service then answers it on its own with a generator seeded by it, so
+the latents are those :class:`~lsp_core.highlevel.integrations.LocalPrior` gives for the same query and seed
+(both call :func:`~lsp_core.highlevel.integrations.sample_ragged`).
 
 A reply is ``{"schema", "kind": "prior_reply", "ok": true, ...arrays}`` or ``{"ok": false, "field", "error"}``;
 :func:`decode_query` raises :class:`~lsp_core.wire.WireError` naming the field. ``PriorClient`` raises
@@ -85,6 +91,18 @@ def _latents(msg: dict, name: str, ndim: int, limits: QueryLimits, allow_empty_t
     return arr
 
 
+def _context_len(msg: dict, shape: tuple) -> np.ndarray | None:
+    """Optional ``context_len`` [B] ints in [0, c]: how many of each context row's last latents are real."""
+    if "context_len" not in msg:
+        return None
+    lengths = wire._unpack_array("context_len", msg["context_len"], wire.Array(("int32", "int64"), 1))
+    if lengths.shape != (shape[0],):
+        raise wire.WireError("context_len", f"shape {lengths.shape}, expected ({shape[0]},) (one per context row)")
+    if lengths.size and (lengths.min() < 0 or lengths.max() > shape[1]):
+        raise wire.WireError("context_len", f"values must lie in [0, {shape[1]}] (the context's time length)")
+    return lengths.astype(np.int64)
+
+
 def decode_query(data: bytes, limits: QueryLimits) -> dict:
     """Validate a prior query; returns {op, ...typed fields}. Raises WireError naming the bad field."""
     if len(data) > MAX_QUERY_BYTES:
@@ -111,6 +129,7 @@ def decode_query(data: bytes, limits: QueryLimits) -> dict:
         out["k"] = _int(msg, "k", 1, limits.max_horizon)
         return out
     out["context"] = _latents(msg, "context", 3, limits, allow_empty_time=True)
+    out["context_len"] = _context_len(msg, out["context"].shape)
     out["n"] = _int(msg, "n", 1, limits.max_sequences)
     out["horizon"] = _int(msg, "horizon", 1, limits.max_horizon)
     out["temperature"] = _float(msg, "temperature", 1.0)
@@ -136,7 +155,7 @@ class PriorClient:
     """
 
     def __init__(self, connect: str | list[str] = "tcp/127.0.0.1:7447", run: str = "default", timeout_s: float = 5.0,
-                 session=None, open_timeout_s: float = 30.0) -> None:
+                 session=None, open_timeout_s: float = 30.0, seed: int | None = None) -> None:
         import time
 
         import zenoh
@@ -158,7 +177,7 @@ class PriorClient:
                         raise PriorUnavailable(f"no Zenoh router at {connect} within {open_timeout_s}s: {exc}") from None
                     time.sleep(0.2)
         self.session = session
-        self._seed = np.random.SeedSequence().entropy % (2**62)
+        self._seed = (np.random.SeedSequence().entropy if seed is None else int(seed)) % (2**62)
 
     def close(self) -> None:
         if self._own and self.session is not None:
@@ -194,10 +213,16 @@ class PriorClient:
             raise PriorQueryError(msg.get("field", "?"), msg.get("error", "unknown error"))
         return {k: wire._unpack_array(k, v, None).copy() if isinstance(v, dict) else v for k, v in msg.items()}
 
-    def explore(self, context, n: int = 1, horizon: int = 5, temperature: float = 1.0) -> np.ndarray:
-        """Sequences continuing each context: [B,c,D] -> [B,n,horizon,D]."""
-        return self._ask("prior/sample", op="explore", context=np.asarray(context, np.float32), n=int(n),
-                         horizon=int(horizon), temperature=float(temperature))["latents"]
+    def explore(self, context, n: int = 1, horizon: int = 5, temperature: float = 1.0, mixture_temperature: float = 1.0,
+                lengths=None, seed: int | None = None) -> np.ndarray:
+        """Sequences continuing each context: [B,c,D] (``lengths`` [B]: real latents per row) -> [B,n,horizon,D]."""
+        fields = {"context": np.asarray(context, np.float32), "n": int(n), "horizon": int(horizon),
+                  "temperature": float(temperature), "mixture_temperature": float(mixture_temperature)}
+        if lengths is not None:
+            fields["context_len"] = np.asarray(lengths, np.int64)
+        if seed is not None:
+            fields["seed"] = int(seed)
+        return self._ask("prior/sample", op="explore", **fields)["latents"]
 
     def option(self, first, k: int = 2) -> np.ndarray:
         """The first latents [B,D] continued deterministically: -> [B,k,D]."""
@@ -214,9 +239,8 @@ class PriorClient:
         """log pi_0(z_t | z_<t) of sequences [B,T,D] -> [B,T]."""
         return self._ask("prior/score", op="score", z=np.asarray(z, np.float32))["log_prob"]
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
-        """Prior-source interface: [B,c,D] -> [B,horizon,D]; temperature 0 uses the option op (deterministic)."""
-        context = np.asarray(context, np.float32)
-        if temperature == 0 and context.shape[1] >= 1:
-            return self.option(context[:, -1], horizon + 1)[:, 1:]
-        return self.explore(context, 1, horizon, temperature)[:, 0]
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
+        """Prior-source interface (:class:`lsp_core.interfaces.PriorSource`): the whole context [B,c,D] with its
+        ``lengths``, both temperatures and a seed (the client's next one when None) -> [B,horizon,D]."""
+        return self.explore(context, 1, horizon, temperature, mixture_temperature, lengths, seed)[:, 0]

@@ -291,10 +291,11 @@ class WeightsServer:
         if data is not None:
             query.reply(self.key, data)
 
-    def publish(self, version: int, arch: dict, params: dict) -> int:
-        """Encode and broadcast; returns the message size in bytes."""
+    def publish(self, version: int, arch: dict, params: dict, schedule: dict | None = None) -> int:
+        """Encode and broadcast (``schedule``: the learner's schedule state, wire field of its own); returns bytes."""
+        extra = {"schedule": schedule} if schedule else {}
         data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params,
-                           incarnation=self.incarnation)
+                           incarnation=self.incarnation, **extra)
         self._latest, self.version = data, int(version)
         self.pub.put(data)
         return len(data)

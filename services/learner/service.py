@@ -24,7 +24,12 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from lsp_core.interfaces import ObsSpec
+from lsp_core.lowlevel.batcher import TrajectoryBatcher
+from lsp_core.lowlevel.presets import VMPO_PRESETS
+
 log = logging.getLogger("lsp.learner")
+__all__ = ["ObsSpec", "TrajectoryBatcher", "VMPO_PRESETS", "LearnerConfig", "LearnerCore", "serve"]
 
 
 class Algorithm(Protocol):
@@ -34,80 +39,6 @@ class Algorithm(Protocol):
     def state_dict(self) -> dict: ...
     def load_state_dict(self, state: dict) -> None: ...
     def policy_weights(self) -> tuple[dict, dict]: ...
-
-
-@dataclass(frozen=True)
-class ObsSpec:
-    """Sizes the networks need: policy/value input dims, action dims, reward term names."""
-    obs_policy_dim: int
-    obs_value_dim: int
-    act_dim: int
-    reward_names: tuple[str, ...]
-
-
-class TrajectoryBatcher:
-    """V-MPO feeder: buffers unroll columns and hands out batches of ``batch_trajectories``.
-
-    Unrolls whose policy version lags the learner by more than ``max_version_lag`` updates are
-    dropped and counted (bounded staleness); lags of used data are kept for min/avg/max metrics.
-    At most ``max_buffered_batches`` batches are held; beyond that the oldest unrolls are dropped
-    and counted (memory stays bounded when actors outpace training).
-    """
-
-    def __init__(self, spec: ObsSpec, batch_trajectories: int, max_version_lag: int, max_buffered_batches: int = 4) -> None:
-        self.spec, self.batch_trajectories, self.max_version_lag = spec, batch_trajectories, max_version_lag
-        self.max_buffered = max_buffered_batches * batch_trajectories     # memory bound when training lags behind
-        self.buffer: collections.deque = collections.deque()
-        self.buffered = 0
-        self.counts = collections.Counter()
-        self.lags: list[int] = []
-
-    def add(self, msg: dict) -> None:
-        value_dim = msg["obs_policy"].shape[2] + msg["obs_value_extra"].shape[2]
-        dims = (msg["obs_policy"].shape[2], value_dim, msg["actions"].shape[2], tuple(msg["reward_names"]))
-        want = (self.spec.obs_policy_dim, self.spec.obs_value_dim, self.spec.act_dim, self.spec.reward_names)
-        if dims != want:
-            self.counts["dropped_shape"] += 1
-            log.warning("dropped unroll from actor %s: dims %s, learner expects %s", msg["actor_id"], dims, want)
-            return
-        self.buffer.append(msg)
-        self.buffered += msg["obs_policy"].shape[1]
-        while self.buffered - self.buffer[0]["obs_policy"].shape[1] >= self.max_buffered:
-            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]      # on-policy: keep the freshest data
-            self.counts["dropped_buffer_full"] += 1
-
-    def next_batch(self, version: int):
-        from lsp_core.lowlevel.vmpo import Unroll
-
-        while self.buffer and version - self.buffer[0]["policy_version"] > self.max_version_lag:
-            self.counts["dropped_stale"] += 1
-            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]
-        if self.buffered < self.batch_trajectories:
-            return None
-        self.buffered -= self.batch_trajectories
-        parts, need = [], self.batch_trajectories
-        while need > 0:
-            msg = self.buffer.popleft()
-            width = msg["obs_policy"].shape[1]
-            if width > need:      # split: the rest of this unroll's columns stay for the next batch
-                self.buffer.appendleft({**msg, **{k: msg[k][:, need:] for k in _COLUMN_KEYS}})
-                msg = {**msg, **{k: msg[k][:, :need] for k in _COLUMN_KEYS}}
-                width = need
-            parts.append(msg)
-            self.lags.append(version - msg["policy_version"])
-            need -= width
-        return Unroll.from_arrays(parts)
-
-
-_COLUMN_KEYS = ("obs_policy", "obs_value_extra", "actions", "rewards", "terminated", "truncated")
-
-VMPO_PRESETS: dict[str, dict] = {
-    "paper": {},
-    "small": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 3e-4, "dual_lr": 1e-3,
-              "target_update_interval": 20},
-    "tiny": {"hidden": 64, "layers": 4, "batch_trajectories": 16, "lr": 1e-3, "dual_lr": 1e-2,
-             "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
-}
 
 
 def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int, seed: int = 0, device: str = "cpu"):
@@ -133,6 +64,12 @@ def _make_sac(*args, **kwargs):
 
 
 ALGORITHMS: dict[str, Callable] = {"vmpo": make_vmpo, "sac": _make_sac}
+
+
+def algorithm_schedule(algo) -> dict:
+    """The schedule state an algorithm broadcasts with its weights (``schedule()``; V-MPO has none)."""
+    schedule = getattr(algo, "schedule", None)
+    return schedule() if schedule is not None else {}
 
 
 def register_algorithm(name: str, factory: Callable) -> None:
@@ -312,7 +249,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
     with StopOnSignal() as stop, Bus(bus_cfg, "learner", ident, stop) as bus:
         inbox = TrajectoryInbox(bus, cfg.inbox_capacity, getattr(core.feeder, "message_kind", "unroll"))
         server = WeightsServer(bus, cfg.policy)
-        server.publish(core.algo.version, *core.algo.policy_weights())
+        server.publish(core.algo.version, *core.algo.policy_weights(), schedule=algorithm_schedule(core.algo))
         last_metrics = last_ckpt = time.monotonic()
         trained = False
         while not stop.is_set() and (cfg.max_updates is None or core.counts["updates"] < cfg.max_updates):
@@ -320,7 +257,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
             trained = core.train_once() is not None
             if (trained and core.algo.version - server.version >= cfg.publish_every) or \
                     (not trained and core.algo.version > server.version):   # idle: actors get the newest weights
-                server.publish(core.algo.version, *core.algo.policy_weights())
+                server.publish(core.algo.version, *core.algo.policy_weights(), schedule=algorithm_schedule(core.algo))
             now = time.monotonic()
             if now - last_metrics >= cfg.metrics_every_s:
                 summary = {**core.summary(), **{f"learner/{k}": v for k, v in inbox.counts.items()}}

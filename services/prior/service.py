@@ -2,8 +2,11 @@
 
 Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a channel;
 ``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups
-explore queries with the same (context length, horizon, temperature) into one batched ``sample`` call
-and answers the rest one by one: plan queries are already one large batch (N candidates, KV-cached
+unseeded explore queries with the same (context length, horizon, temperatures) into one batched call
+and answers the rest one by one; a query with a ``seed`` is answered on its own with a generator seeded
+by it, so its latents are exactly those of the in-process prior for that query and seed (both go through
+:func:`~lsp_core.highlevel.integrations.sample_ragged`, which gives rows with ``context_len`` 0 only the
+prior's start token); plan queries are already one large batch (N candidates, KV-cached
 sampling, one batched decode). A query that fails validation gets an error reply naming the field
 (:func:`services.bus.prior_client.decode_query`); an exception while answering is replied as an error too,
 so the service keeps serving. Metrics (queries, errors, batch sizes, latency) go to ``metrics/prior/0``.
@@ -20,6 +23,7 @@ import numpy as np
 import torch
 
 from lsp_core import wire
+from lsp_core.highlevel.integrations import sample_ragged
 from lsp_core.highlevel.kinematic_lowlevel import rollout_root_paths
 from services.bus.prior_client import QueryLimits, decode_query, encode_msg
 
@@ -35,16 +39,26 @@ class PriorEngine:
         self.generator = torch.Generator().manual_seed(seed)
         self.lock = threading.Lock()  # torch generators are not thread-safe
 
-    def _sample(self, context: np.ndarray, horizon: int, temperature: float, mixture_temperature: float) -> torch.Tensor:
-        with self.lock:
-            g = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
-        return self.prior.sample(torch.as_tensor(context), horizon, temperature, mixture_temperature, g)
+    def _generator(self, seed: int | None) -> torch.Generator:
+        """The query's own generator (``seed`` given), else a fresh one drawn from the service's stream."""
+        if seed is None:
+            with self.lock:
+                seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
+        return torch.Generator().manual_seed(int(seed))
+
+    def _sample(self, context: np.ndarray, horizon: int, temperature: float, mixture_temperature: float,
+                seed: int | None = None) -> torch.Tensor:
+        return self.prior.sample(torch.as_tensor(context), horizon, temperature, mixture_temperature, self._generator(seed))
 
     def explore_group(self, queries: list[dict]) -> list[dict]:
-        """Same-shaped explore queries in one forward pass."""
+        """Explore queries of one shape in one pass (a seeded query comes alone: its answer is its own)."""
         ctx = np.concatenate([np.repeat(q["context"], q["n"], axis=0) for q in queries])
+        width = ctx.shape[1]
+        lengths = np.concatenate([np.repeat(q["context_len"] if q.get("context_len") is not None
+                                            else np.full(len(q["context"]), width), q["n"]) for q in queries])
         q0 = queries[0]
-        z = self._sample(ctx, q0["horizon"], q0["temperature"], q0["mixture_temperature"]).numpy()
+        z = sample_ragged(self.prior, ctx, lengths, q0["horizon"], q0["temperature"], q0["mixture_temperature"],
+                          self._generator(q0["seed"] if len(queries) == 1 else None))
         out, start = [], 0
         for q in queries:
             b, n = q["context"].shape[0], q["n"]
@@ -64,7 +78,7 @@ class PriorEngine:
         ctx, n, h = q["context"], q["n"], q["horizon"]
         b = ctx.shape[0]
         rep = np.repeat(ctx, n, axis=0)
-        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"])
+        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"], q["seed"])
         history = torch.as_tensor(rep) if rep.shape[1] else torch.zeros(b * n, 1, z.shape[-1])
         paths = rollout_root_paths(self.vae, history, z)
         return {"latents": z.numpy().reshape(b, n, h, -1), "root_xy": paths.numpy().reshape(b, n, h, 2)}
@@ -78,7 +92,8 @@ class PriorEngine:
         groups = defaultdict(list)
         for i, q in enumerate(queries):
             if q["op"] == "explore":
-                groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"])].append(i)
+                alone = ("seed", i) if q["seed"] is not None else ()
+                groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"], *alone)].append(i)
         for idx in groups.values():
             for i, r in zip(idx, self.explore_group([queries[i] for i in idx])):
                 results[i] = r

@@ -1,7 +1,7 @@
 """Prior sources for the distributed high level that survive a prior service going away (issue 6 Faults).
 
-A prior source (:mod:`lsp_core.highlevel.integrations`) answers ``sample(context [B,c,D], horizon, temperature,
-mixture_temperature) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
+A prior source (:class:`lsp_core.interfaces.PriorSource`) answers ``sample(context [B,c,D], horizon, temperature,
+mixture_temperature, lengths, seed) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
 (:class:`~services.bus.prior_client.PriorClient`): it opens the client lazily, turns any failure into
 :class:`~lsp_core.highlevel.integrations.PriorUnavailable` (callers fall back to their policy and count it)
 and, after a failure, refuses at once for ``retry_s`` so an actor does not stall a query timeout per
@@ -61,13 +61,14 @@ class ResilientPrior:
                                       session=self.session, open_timeout_s=self.cfg.timeout_s)
         return self.client
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
         if self.clock() < self.retry_at:
             self.counts["prior/skipped"] += 1
             raise PriorUnavailable(f"prior service failed recently; retrying after {self.cfg.retry_s}s")
         self.counts["prior/queries"] += 1
         try:
-            return self._client().sample(context, horizon, temperature, mixture_temperature)
+            return self._client().sample(context, horizon, temperature, mixture_temperature, lengths, seed)
         except PriorUnavailable:
             self.counts["prior/failures"] += 1
             self.retry_at = self.clock() + self.cfg.retry_s
@@ -90,9 +91,10 @@ class RepeatOnFailure:
         self.prior = prior_source
         self.failures = 0
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
         try:
-            return self.prior.sample(context, horizon, temperature, mixture_temperature)
+            return self.prior.sample(context, horizon, temperature, mixture_temperature, lengths, seed)
         except PriorUnavailable:
             self.failures += len(context)
             last = np.asarray(context, np.float32)[:, -1:]

@@ -164,8 +164,8 @@ def test_options_learner_killed_resumes_samples_replay_and_schedule(tiny_models,
         assert first["learner/samples"] >= saved["num_added"] and first["learner/replay_size"] >= saved["replay"]["size"]
         assert first["policy_version"] >= state["version"], (first, state["version"])
         weights = next(r.ok for r in c.session.get("weights/highlevel", timeout=5.0) if r.ok is not None)
-        arch = wire.decode(weights.payload.to_bytes(), expect="weights")["arch"]
-        assert arch["samples"] >= saved["num_added"] and arch["option_length"] == 2, arch
+        schedule = wire.decode(weights.payload.to_bytes(), expect="weights")["schedule"]
+        assert schedule["samples"] >= saved["num_added"] and schedule["option_length"] == 2, schedule
         _wait(lambda: c.get("learner/0", "policy_version") >= state["version"] + 8, 30, [c.procs["learner"]],
               "training after the restart")
     finally:
@@ -176,8 +176,8 @@ def test_regularize_learner_queries_the_prior_service_and_trains_on_without_it(t
     c = _Cluster(tmp_path, tiny_models[0], "sacregularize")
     try:
         c.start_prior()
-        c.start_learner("regularize", "--prior-timeout-s", "0.5")       # prior: the bus endpoint, same run
-        c.start_actor(1, "regularize", "--context", "2")
+        c.start_learner("regularize", "--prior-timeout-s", "0.5", "--set", "prior_context=2")   # prior: bus, same run
+        c.start_actor(1, "regularize", "--context", "2")                   # agrees with the learner's c
         procs = list(c.procs.values())
         _wait(lambda: np.isfinite(c.get("learner/0", "loss/regularize_nll", np.nan))
               and c.get("learner/0", "policy_version") >= 8, 45, procs, "regularized updates")
@@ -260,12 +260,13 @@ def test_regularize_batches_and_resume_skip_warmup(tiny_models, tmp_path):
     assert np.isfinite(metrics["loss/regularize_nll"]) and metrics["regularize/delta"] == pytest.approx(0.35)
     while core.train_once() is not None:
         pass
-    assert core.algo.version == (60 - 40) // 10 * 2 and core.feeder.given == 4
+    # App. C.4 schedule by hand: 2 steps at warm-up's end (40 samples), 2 more at 50 and at 60
+    assert core.algo.version == 6 and core.feeder.given == 6
     core.save()
 
     resumed = LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path, overrides)
     resumed.resume()
-    assert (resumed.feeder.samples, len(resumed.feeder.replay), resumed.feeder.given) == (60, 60, 4)
+    assert (resumed.feeder.samples, len(resumed.feeder.replay), resumed.feeder.given) == (60, 60, 6)
     np.testing.assert_array_equal(resumed.feeder.replay.data["context"][:60], core.feeder.replay.data["context"][:60])
     fresh = LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path / "fresh", overrides)
     for learner in (resumed, fresh):
@@ -312,12 +313,17 @@ def test_mismatched_methods_are_refused_with_named_errors(tmp_path):
         make_sac(spec, "tiny", {"method": "options", "option_length": 1}, 0)
     with pytest.raises(ValueError, match="--prior-checkpoint RUN_DIR or --prior-connect"):
         make_sac(spec, "tiny", {"method": "regularize"}, 0)
-    with pytest.raises(ValueError, match="regularize.context"):
+    with pytest.raises(ValueError, match="prior_context must be >= 1 for regularize"):
         make_sac(spec, "tiny", {"method": "regularize", "context": 0, "prior_connect": "tcp/127.0.0.1:1"}, 0)
     LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path, {"method": "options", "hidden": 8}).save()
     plain = LearnerCore(LearnerConfig(algo="sac", preset="tiny"), spec, tmp_path, {"hidden": 8})
     with pytest.raises(ValueError, match="option_length 2, this learner 1"):
         plain.resume()
-    assert learner_schedule({"samples": 5, "gamma": 0.9, "option_length": 2}, "options") == (5, 0.9, 2)
+    from services.actors.highlevel import HighLevelActorConfig, LearnerSchedule
+
+    got = learner_schedule({"schedule": {"samples": 5, "gamma": 0.9, "option_length": 2}}, HighLevelActorConfig(method="options"))
+    assert got == LearnerSchedule(samples=5, gamma=0.9, option_length=2, prior_context=1)
     with pytest.raises(ValueError, match="does not match the learner's option_length 1"):
-        learner_schedule({"option_length": 1}, "repeat")
+        learner_schedule({"schedule": {"option_length": 1}}, HighLevelActorConfig(method="repeat"))
+    with pytest.raises(ValueError, match="--context 4 differs from the learner's prior_context 1"):
+        learner_schedule({"schedule": {"prior_context": 1}}, HighLevelActorConfig(context=4))

@@ -18,7 +18,8 @@ def test_linear_schedule_hand_computed_and_paper_defaults():
     eps = integ.LinearSchedule(0.1, 0.0, 10_000_000)
     assert eps(0) == 0.1 and eps(5_000_000) == pytest.approx(0.05) and eps(10_000_000) == 0.0 and eps(20_000_000) == 0.0
     cfg = integ.ExploreConfig()
-    assert (cfg.eps_start, cfg.eps_anneal_samples, cfg.poisson_lambda, cfg.context) == (0.1, 10_000_000, 5.0, 1)
+    assert (cfg.eps_start, cfg.eps_anneal_samples, cfg.poisson_lambda) == (0.1, 10_000_000, 5.0)
+    assert harness.HighLevelConfig().prior_context == 1          # Sec. 4 / Fig. 5: c = 1 for every integration
     reg = integ.RegularizeConfig()
     assert (reg.delta_start, reg.delta_anneal_samples) == (0.01, 1_000_000)
     assert integ.OptionsConfig().length == 2
@@ -55,7 +56,7 @@ def test_step_conditioned_transitions_worked_example():
     i=1: R = 0 + 0.5*2 = 1, discount 0.25; i=2: R = 2, discount 0.5; all bootstrap from s_3."""
     pending = harness.OptionSteps(1)
     for i, r in enumerate([1.0, 0.0, 2.0]):
-        pending.add(0, np.array([i], np.float32), np.array([9.0]), i, r, np.zeros((1, 1)))
+        pending.add(0, np.array([i], np.float32), np.array([9.0]), i, r, np.zeros((1, 1)), 0)
     rows = {int(r["step_index"]): r for r in pending.flush(0, np.array([3.0]), False, 0.5)}
     assert [rows[i]["reward"] for i in range(3)] == [1.5, 1.0, 2.0]
     assert [rows[i]["discount"] for i in range(3)] == [0.125, 0.25, 0.5]

@@ -13,15 +13,16 @@ learner sends weights back on ``weights/highlevel``.
 - ``--prior-connect ENDPOINT`` (repeatable): where ``lsp serve prior`` is reachable; default: this
   actor's own bus session (same router, same ``--run``). ``--prior-timeout-s S`` (default 1.0) per
   query; ``--prior-retry-s S`` (default 1.0) fall back without asking after a failure.
-- ``--context C`` (default 1): last C latents that condition Explore's prior samples and that
-  regularize actors send with each transition.
+- ``--context C`` (default: the learner's ``prior_context``, broadcast with its weights): last C latents
+  that condition the prior (Explore, Options) and that regularize actors send; given, it must match.
 - ``--eps-start E``, ``--eps-anneal-samples N``, ``--poisson-lambda L``: Explore (Sec. 3.1); defaults
   from ``--preset`` (paper: 0.1 annealed over 10M samples, lambda 5). eps follows the learner's
   global sample count.
 
 ``lsp learner --algo sac`` adds ``--method`` (the same choices), ``--prior-checkpoint RUN_DIR`` or
 ``--prior-connect ENDPOINT`` (regularize's prior; default the bus endpoint, same run),
-``--prior-timeout-s`` and ``--checkpoint-replay/--no-checkpoint-replay``; ``--set context=C``,
+``--prior-timeout-s`` and ``--checkpoint-replay/--no-checkpoint-replay``; ``--set prior_context=C`` (c for
+every method, sent to the actors; default the preset's, 1),
 ``--set delta_start=D``, ``--set delta_anneal_samples=N`` tune Regularize (Sec. 3.2).
 """
 from __future__ import annotations
@@ -56,7 +57,8 @@ def register(cli) -> None:
                    help="prior service endpoint (default: this actor's bus session, same run)")
     p.add_argument("--prior-timeout-s", type=float, default=1.0, help="per prior query")
     p.add_argument("--prior-retry-s", type=float, default=1.0, help="after a prior failure, fall back this long")
-    p.add_argument("--context", type=int, default=1, help="c: latents conditioning the prior (1, 4, 8)")
+    p.add_argument("--context", type=int, default=None,
+                   help="c: past latents conditioning the prior (1, 4, 8); default: the learner's prior_context")
     p.add_argument("--eps-start", type=float, default=None, help="Explore eps (default: the preset's, 0.1)")
     p.add_argument("--eps-anneal-samples", type=int, default=None, help="eps reaches 0 after this many global samples")
     p.add_argument("--poisson-lambda", type=float, default=None, help="mean prior segment length (default 5)")
@@ -82,8 +84,7 @@ def _explore_config(args):
 
     given = {"eps_start": args.eps_start, "eps_anneal_samples": args.eps_anneal_samples,
              "poisson_lambda": args.poisson_lambda}
-    return dataclasses.replace(preset(args.preset).explore, context=args.context,
-                               **{k: v for k, v in given.items() if v is not None})
+    return dataclasses.replace(preset(args.preset).explore, **{k: v for k, v in given.items() if v is not None})
 
 
 def cmd_actor(args) -> int:

@@ -1,0 +1,23 @@
+"""V-MPO presets (paper App. C.3; a preset changes values, never code paths).
+
+``paper``: the :class:`~lsp_core.lowlevel.vmpo.VMPOConfig` defaults (App. C.3 values); ``small`` and
+``tiny``: narrower networks and smaller batches for one machine and for CI. Names come from
+:data:`lsp_core.training.presets.PRESET_NAMES`, the list every stage shares.
+"""
+from __future__ import annotations
+
+from lsp_core.training.presets import check_preset
+
+VMPO_PRESETS: dict[str, dict] = {
+    "paper": {},
+    "small": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 3e-4, "dual_lr": 1e-3,
+              "target_update_interval": 20},
+    "tiny": {"hidden": 64, "layers": 4, "batch_trajectories": 16, "lr": 1e-3, "dual_lr": 1e-2,
+             "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
+}
+
+
+def vmpo_overrides(name: str) -> dict:
+    """The VMPOConfig fields preset ``name`` changes (ValueError naming the choices)."""
+    check_preset(name, tuple(VMPO_PRESETS), "V-MPO")
+    return dict(VMPO_PRESETS[name])
