@@ -76,20 +76,10 @@ class HighLevelConfig:
 
 
 def preset(name: str, **overrides) -> HighLevelConfig:
-    """``paper`` (App. C.4 values) or ``tiny`` (CPU minutes: 30k samples, schedules scaled to the budget)."""
-    if name == "paper":
-        return HighLevelConfig(**overrides)
-    if name != "tiny":
-        raise ValueError(f"unknown preset {name!r}; choose 'paper' or 'tiny'")
-    total = overrides.pop("total_samples", 30_000)
-    sac = SACConfig(lr=1e-3, gamma=0.95, batch_size=128, replay_size=200_000, samples_per_update=20, grad_steps=10,
-                    warmup_samples=2_000, hidden=64, init_temperature=0.1)
-    base = dict(total_samples=total, eval_every=max(1, total // 6), eval_episodes=20, num_envs=10, sac=sac,
-                explore=integ.ExploreConfig(eps_anneal_samples=total),
-                regularize=integ.RegularizeConfig(delta_anneal_samples=total),
-                task_overrides={"area_m": 4.0, "max_steps": 300, "radius_m": 2.0})
-    base.update(overrides)
-    return HighLevelConfig(**base)
+    """The HighLevelConfig of preset ``name`` (values in :mod:`lsp_core.highlevel.presets`) with ``overrides``."""
+    from lsp_core.highlevel.presets import transfer_values
+
+    return HighLevelConfig(**{**transfer_values(name, overrides.pop("total_samples", None)), **overrides})
 
 
 class OptionSteps:

@@ -16,6 +16,11 @@ VMPO_PRESETS: dict[str, dict] = {
              "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
 }
 
+# ``lsp run lowlevel`` sizes per preset: envs per actor process and how long a run lasts (None: until stopped)
+LOWLEVEL_RUN_SIZES: dict[str, dict] = {"tiny": {"envs_per_actor": 8, "seconds": 150.0},
+                                       "small": {"envs_per_actor": 16, "seconds": 1800.0},
+                                       "paper": {"envs_per_actor": 160, "seconds": None}}
+
 
 def vmpo_overrides(name: str) -> dict:
     """The VMPOConfig fields preset ``name`` changes (ValueError naming the choices)."""

@@ -13,10 +13,11 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS, NO_PRIOR_METHODS
+from lsp_core.highlevel.presets import SAC_PRESETS
 from services.launch.supervisor import ChildSpec, lsp_argv
 
-DISTRIBUTED_METHODS = ("none", "explore", "options", "repeat", "regularize")   # `lsp highlevel actor --method`
-NO_PRIOR_METHODS = ("none", "repeat")     # never query the prior service (Section 3; repeat: App. action repeat)
+__all__ = ["DISTRIBUTED_METHODS", "NO_PRIOR_METHODS", "HighLevelLaunch", "make_children", "up_children", "pool_children"]
 LAUNCH_FILE = "highlevel_launch.json"
 
 
@@ -37,8 +38,8 @@ class HighLevelLaunch:
             raise ValueError(f"--vae-run {self.vae_run!r} holds no vae.pt (train one with `lsp train vae`)")
         if self.method not in DISTRIBUTED_METHODS:
             raise ValueError(f"--method {self.method!r} is not one of {DISTRIBUTED_METHODS}")
-        if self.preset not in ("paper", "tiny"):
-            raise ValueError(f"--preset {self.preset!r}: high-level SAC has presets paper and tiny")
+        if self.preset not in SAC_PRESETS:
+            raise ValueError(f"--preset {self.preset!r}: high-level SAC has presets {', '.join(SAC_PRESETS)}")
         if self.envs_per_actor < 1:
             raise ValueError(f"--envs-per-actor must be >= 1, got {self.envs_per_actor}")
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from lsp_core.lowlevel.policy import weights_from_checkpoint
+from lsp_core.lowlevel.presets import LOWLEVEL_RUN_SIZES
 from lsp_core.runio import save_png
 from services.launch.supervisor import Supervisor, free_port, lsp_argv, make_children, supervise
 
@@ -250,8 +251,7 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
 
 
-LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
-                     "paper": {"envs_per_actor": 160, "seconds": None}}
+LOWLEVEL_DEFAULTS = LOWLEVEL_RUN_SIZES     # per preset: envs per actor and run length (lsp_core.lowlevel.presets)
 EVAL_SEED = 12345
 
 

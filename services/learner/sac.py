@@ -33,22 +33,19 @@ from dataclasses import dataclass, field
 from lsp_core.highlevel import integrations as integ
 from lsp_core.highlevel.feeder import ReplayFeeder
 from lsp_core.highlevel.methods import DISTRIBUTED_METHODS, method as method_row
+from lsp_core.highlevel.presets import SAC_PRESETS, sac_preset
 from services.prior.sources import PriorSourceConfig
 
 log = logging.getLogger("lsp.learner")
 
-SAC_PRESETS = ("paper", "tiny")
-__all__ = ["ReplayFeeder", "SACAlgorithm", "SACPluginConfig", "make_sac"]
+__all__ = ["SAC_PRESETS", "ReplayFeeder", "SACAlgorithm", "SACPluginConfig", "make_sac"]
 
 
 def sac_config(preset: str, overrides: dict):
     """SACConfig of ``preset`` (paper: App. C.4 values; tiny: the transfer harness's CPU preset) with overrides."""
-    from lsp_core.highlevel.harness import preset as harness_preset
     from lsp_core.highlevel.sac import SACConfig
 
-    if preset not in SAC_PRESETS:
-        raise ValueError(f"unknown SAC preset {preset!r}; choose from {list(SAC_PRESETS)}")
-    base = SACConfig() if preset == "paper" else harness_preset("tiny").sac
+    base = sac_preset(preset)
     names = {f.name for f in dataclasses.fields(SACConfig)}
     unknown = sorted(set(overrides) - names)
     if unknown:

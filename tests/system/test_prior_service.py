@@ -92,6 +92,30 @@ def test_service_answers_match_the_checkpoint(service):
     assert latents.shape == (1, 16, 8, 32) and paths.shape == (1, 16, 8, 2) and np.isfinite(paths).all()
 
 
+def test_seeded_query_matches_the_in_process_prior(service):
+    """The same seeded query (ragged context: row 0 just reset, others with 1 and 3 real latents; both
+    temperatures) returns identical latents from ``lsp serve prior`` and from LocalPrior; the seed, the
+    mixture temperature and every context latent change the answer, so each is honoured."""
+    client, _, (_, _, prior) = service
+    local = integ.LocalPrior(prior, seed=123)
+    rng = np.random.default_rng(3)
+    context = np.tanh(rng.normal(size=(3, 3, 32))).astype(np.float32)
+    context[0] = 0.0
+    lengths = np.array([0, 1, 3])
+    for temperature, mix in ((1.0, 1.0), (0.7, 0.3), (0.0, 1.0)):
+        remote = client.sample(context, 4, temperature, mix, lengths=lengths, seed=77)
+        mine = local.sample(context, 4, temperature, mix, lengths=lengths, seed=77)
+        assert remote.shape == (3, 4, 32)
+        np.testing.assert_array_equal(remote, mine)
+    other_seed = client.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=78)
+    assert np.abs(other_seed - local.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=77)).max() > 1e-3
+    other_mix = client.sample(context, 4, 1.0, 0.0, lengths=lengths, seed=77)
+    assert np.abs(other_mix - local.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=77)).max() > 1e-3
+    last_only = client.sample(context[:, -1:], 4, 0.0, lengths=np.minimum(lengths, 1), seed=77)   # temperature 0:
+    whole = client.sample(context, 4, 0.0, lengths=lengths, seed=77)                              # the whole context
+    assert np.abs(whole[2] - last_only[2]).max() > 1e-4 and np.array_equal(whole[:2], last_only[:2])
+
+
 def _raw_query(client: PriorClient, key: str, payload: bytes) -> dict:
     for reply in client.session.get(key, payload=payload, timeout=3.0):
         return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)

@@ -321,7 +321,8 @@ def test_mismatched_methods_are_refused_with_named_errors(tmp_path):
         plain.resume()
     from services.actors.highlevel import HighLevelActorConfig, LearnerSchedule
 
-    got = learner_schedule({"schedule": {"samples": 5, "gamma": 0.9, "option_length": 2}}, HighLevelActorConfig(method="options"))
+    got = learner_schedule({"schedule": {"samples": 5, "gamma": 0.9, "option_length": 2}},
+                           HighLevelActorConfig(method="options"))
     assert got == LearnerSchedule(samples=5, gamma=0.9, option_length=2, prior_context=1)
     with pytest.raises(ValueError, match="does not match the learner's option_length 1"):
         learner_schedule({"schedule": {"option_length": 1}}, HighLevelActorConfig(method="repeat"))

@@ -31,6 +31,7 @@ import argparse
 import json
 import logging
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
 
 
@@ -51,7 +52,7 @@ def register(cli) -> None:
     p.add_argument("--seed", type=int, default=None, help="default: the actor id")
     p.add_argument("--policy", default="highlevel", help="weights/<policy> to follow")
     p.add_argument("--max-batches", type=int, default=None)
-    p.add_argument("--method", default="none", choices=["none", "explore", "options", "repeat", "regularize"],
+    p.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
                    help="prior integration (Section 3); the learner must run the same --method")
     p.add_argument("--prior-connect", action="append", default=None,
                    help="prior service endpoint (default: this actor's bus session, same run)")
@@ -117,7 +118,7 @@ def cmd_spec(args) -> int:
 def add_sac_learner_flags(p) -> None:
     """``lsp learner --algo sac`` flags of the prior integrations (Section 3; see services.learner.sac)."""
     g = p.add_argument_group("high-level SAC (--algo sac)")
-    g.add_argument("--method", default=None, choices=["none", "explore", "options", "repeat", "regularize"],
+    g.add_argument("--method", default=None, choices=DISTRIBUTED_METHODS,
                    help="prior integration, as the actors' --method (options/repeat: step-conditioned critic, "
                    "k = --set option_length=K, default 2; regularize: prior term on the policy loss)")
     g.add_argument("--prior-checkpoint", default=None, help="regularize: run dir with prior.pt, used in-process")

@@ -245,8 +245,6 @@ def cmd_prior_sample(args) -> int:
     return 0
 
 
-PLAN_PRESETS = {"paper": {"goals": 50, "candidates": 1024, "horizon": 64},
-                "tiny": {"goals": 10, "candidates": 128, "horizon": 32}}
 
 
 def run_plan(args, models, out: Path, log=print) -> dict:
@@ -255,6 +253,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     from lsp_core.highlevel.physics_tasks import make_physics_task
     from lsp_core.highlevel.integrations import LocalPrior
     from lsp_core.highlevel.planning import MPCPlanner, PlanConfig, plot_planning, run_planning
+    from lsp_core.highlevel.presets import PLAN_PRESETS
     from lsp_core.runio import write_json
 
     if args.task != "gotosphere":
