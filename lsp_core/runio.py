@@ -10,10 +10,24 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterator
+
+# Learner checkpoints: ``learner_<version>.pt``, version zero-padded to 9 digits (the one naming rule)
+LEARNER_CHECKPOINT = re.compile(r"^learner_(\d+)\.pt$")
+
+
+def learner_checkpoint_name(version: int) -> str:
+    return f"learner_{int(version):09d}.pt"
+
+
+def learner_checkpoints(folder: str | os.PathLike) -> list[tuple[int, Path]]:
+    """(version, path) of every ``learner_<version>.pt`` in ``folder``, newest first."""
+    found = [(int(m.group(1)), p) for p in Path(folder).glob("learner_*.pt") if (m := LEARNER_CHECKPOINT.match(p.name))]
+    return sorted(found, reverse=True)
 
 
 @contextlib.contextmanager

@@ -7,13 +7,13 @@ written by ``lsp learner --algo vmpo``) carry the policy's architecture (``polic
 """
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 
+from lsp_core.runio import learner_checkpoints
+
 POLICY_KEYS = ("proprio", "latent", "ref_offset_xy")        # paper App. C.3: proprio + z_{t+k} + X/Y offset
-_CKPT = re.compile(r"^learner_(\d+)\.pt$")
 
 
 def flatten_obs(obs: dict, keys: tuple[str, ...]) -> np.ndarray:
@@ -59,9 +59,9 @@ def newest_checkpoint(run: str | Path) -> Path:
     if run.is_file():
         return run
     for folder in (run / "checkpoints", run):
-        found = [(int(m.group(1)), p) for p in folder.glob("learner_*.pt") if (m := _CKPT.match(p.name))]
+        found = learner_checkpoints(folder)
         if found:
-            return max(found)[1]
+            return found[0][1]
     raise FileNotFoundError(f"no low-level checkpoint learner_<version>.pt under {run} or {run / 'checkpoints'} "
                             f"(train one with `lsp train lowlevel` or `lsp up --algo vmpo`)")
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +24,9 @@ from typing import Callable, Protocol
 import numpy as np
 
 from lsp_core.interfaces import ObsSpec
+from lsp_core.runio import learner_checkpoint_name, learner_checkpoints
 from lsp_core.lowlevel.batcher import TrajectoryBatcher
-from lsp_core.lowlevel.presets import VMPO_PRESETS
+from lsp_core.lowlevel.presets import VMPO_PRESETS, vmpo_overrides
 
 log = logging.getLogger("lsp.learner")
 __all__ = ["ObsSpec", "TrajectoryBatcher", "VMPO_PRESETS", "LearnerConfig", "LearnerCore", "serve"]
@@ -48,9 +48,7 @@ def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int,
     from lsp_core.models.d2rl import GaussianPolicy, MultiHeadValue
     from lsp_core.lowlevel.vmpo import VMPOConfig, VMPOLearner
 
-    if preset not in VMPO_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(VMPO_PRESETS)}")
-    cfg = VMPOConfig.from_dict({**VMPO_PRESETS[preset], **overrides})
+    cfg = VMPOConfig.from_dict({**vmpo_overrides(preset), **overrides})
     torch.manual_seed(seed)
     policy = GaussianPolicy(spec.obs_policy_dim, spec.act_dim, cfg.hidden, cfg.layers)
     critic = MultiHeadValue(spec.obs_value_dim, len(spec.reward_names), cfg.hidden, cfg.layers)
@@ -105,8 +103,7 @@ class LearnerConfig:
             raise ValueError(f"LearnerConfig.max_version_lag must be >= 0, got {self.max_version_lag}")
 
 
-_CKPT = re.compile(r"^learner_(\d+)\.pt$")
-BASELINE_NAME = "learner_000000000.pt"
+BASELINE_NAME = learner_checkpoint_name(0)
 
 
 class Checkpoints:
@@ -116,13 +113,12 @@ class Checkpoints:
         self.directory, self.keep = Path(directory), keep
 
     def paths(self) -> list[Path]:
-        found = [(int(m.group(1)), p) for p in self.directory.glob("learner_*.pt") if (m := _CKPT.match(p.name))]
-        return [p for _, p in sorted(found, reverse=True)]
+        return [p for _, p in learner_checkpoints(self.directory)]
 
     def save(self, state: dict, version: int) -> Path:
         from lsp_core.runio import save_torch
 
-        path = self.directory / f"learner_{version:09d}.pt"
+        path = self.directory / learner_checkpoint_name(version)
         save_torch(path, state)
         for old in [p for p in self.paths() if p.name != BASELINE_NAME][self.keep:]:
             old.unlink(missing_ok=True)          # version 0 stays: the untrained baseline of learning checks

@@ -113,7 +113,8 @@ def test_seeded_query_matches_the_in_process_prior(service):
     assert np.abs(other_mix - local.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=77)).max() > 1e-3
     last_only = client.sample(context[:, -1:], 4, 0.0, lengths=np.minimum(lengths, 1), seed=77)   # temperature 0:
     whole = client.sample(context, 4, 0.0, lengths=lengths, seed=77)                              # the whole context
-    assert np.abs(whole[2] - last_only[2]).max() > 1e-4 and np.array_equal(whole[:2], last_only[:2])
+    assert np.abs(whole[2] - last_only[2]).max() > 1e-4       # the latents before the last one reached the prior
+    np.testing.assert_allclose(whole[:2], last_only[:2], atol=1e-5)   # rows 0, 1 had no more (batching: float noise)
 
 
 def _raw_query(client: PriorClient, key: str, payload: bytes) -> dict:
