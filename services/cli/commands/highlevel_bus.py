@@ -13,15 +13,16 @@ learner sends weights back on ``weights/highlevel``.
 - ``--prior-connect ENDPOINT`` (repeatable): where ``lsp serve prior`` is reachable; default: this
   actor's own bus session (same router, same ``--namespace``). ``--prior-timeout-s S`` (default 1.0) per
   query; ``--prior-retry-s S`` (default 1.0) fall back without asking after a failure.
-- ``--context C`` (default 1): last C latents that condition Explore's prior samples and that
-  regularize actors send with each transition.
+- ``--context C`` (default: the learner's ``prior_context``, broadcast with its weights): last C latents
+  that condition the prior (Explore, Options) and that regularize actors send; given, it must match.
 - ``--eps-start E``, ``--eps-anneal-samples N``, ``--poisson-lambda L``: Explore (Sec. 3.1); defaults
   from ``--preset`` (paper: 0.1 annealed over 10M samples, lambda 5). eps follows the learner's
   global sample count.
 
 ``lsp learner --algo sac`` adds ``--method`` (the same choices), ``--prior-run-dir DIR`` or
 ``--prior-connect ENDPOINT`` (regularize's prior; default the bus endpoint, same run),
-``--prior-timeout-s`` and ``--checkpoint-replay/--no-checkpoint-replay``; ``--set context=C``,
+``--prior-timeout-s`` and ``--checkpoint-replay/--no-checkpoint-replay``; ``--set prior_context=C`` (c for
+every method, sent to the actors; default the preset's, 1),
 ``--set delta_start=D``, ``--set delta_anneal_samples=N`` tune Regularize (Sec. 3.2).
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ import argparse
 import json
 import logging
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
 from services.cli.common import STAGE_PRESETS, add_preset_flag
 
@@ -53,13 +55,14 @@ def register(cli) -> None:
     p.add_argument("--seed", type=int, default=None, help="env and policy sampling seed (default: the actor id)")
     p.add_argument("--policy", default="highlevel", help="weights/<policy> to follow")
     p.add_argument("--max-batches", type=int, default=None, help="stop after this many messages (default: never)")
-    p.add_argument("--method", default="none", choices=["none", "explore", "options", "repeat", "regularize"],
+    p.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
                    help="prior integration (Section 3); the learner must run the same --method")
     p.add_argument("--prior-connect", action="append", default=None,
                    help="prior service endpoint, repeatable (default: this actor's bus session, same namespace)")
     p.add_argument("--prior-timeout-s", type=float, default=1.0, help="per prior query")
     p.add_argument("--prior-retry-s", type=float, default=1.0, help="after a prior failure, fall back this long")
-    p.add_argument("--context", type=int, default=1, help="c: latents conditioning the prior (1, 4, 8)")
+    p.add_argument("--context", type=int, default=None,
+                   help="c: past latents conditioning the prior (1, 4, 8); default: the learner's prior_context")
     p.add_argument("--eps-start", type=float, default=None, help="Explore eps (default: the preset's, 0.1)")
     p.add_argument("--eps-anneal-samples", type=int, default=None,
                    help="eps reaches 0 after this many global samples (default: the preset's)")
@@ -87,8 +90,7 @@ def _explore_config(args):
 
     given = {"eps_start": args.eps_start, "eps_anneal_samples": args.eps_anneal_samples,
              "poisson_lambda": args.poisson_lambda}
-    return dataclasses.replace(preset(args.preset).explore, context=args.context,
-                               **{k: v for k, v in given.items() if v is not None})
+    return dataclasses.replace(preset(args.preset).explore, **{k: v for k, v in given.items() if v is not None})
 
 
 def cmd_actor(args) -> int:
@@ -121,7 +123,7 @@ def cmd_spec(args) -> int:
 def add_sac_learner_flags(p) -> None:
     """``lsp learner --algo sac`` flags of the prior integrations (Section 3; see services.learner.sac)."""
     g = p.add_argument_group("high-level SAC (--algo sac)", "the prior integrations on the learner side (paper Sec. 3)")
-    g.add_argument("--method", default=None, choices=["none", "explore", "options", "repeat", "regularize"],
+    g.add_argument("--method", default=None, choices=DISTRIBUTED_METHODS,
                    help="prior integration, as the actors' --method (options/repeat: step-conditioned critic, "
                    "k = --set option_length=K, default 2; regularize: prior term on the policy loss; default: none)")
     g.add_argument("--prior-run-dir", "--prior-checkpoint", dest="prior_run_dir", default=None, metavar="DIR",
