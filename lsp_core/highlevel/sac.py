@@ -114,6 +114,16 @@ def tanh_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.T
     return (normal - log_det).sum(-1)
 
 
+def soft_q_target(reward: torch.Tensor, done: torch.Tensor, discount: torch.Tensor, next_q1: torch.Tensor,
+                  next_q2: torch.Tensor, next_log_prob: torch.Tensor, alpha: torch.Tensor | float) -> torch.Tensor:
+    """Soft TD target (Haarnoja et al. 2018, Eq. 3 with twin critics): r + (1 - done) discount (min(Q1', Q2') - alpha log pi').
+
+    All [B]: ``done`` 1 = no bootstrap; ``discount`` per row (gamma, or gamma^(k-i) for an option step, Sec. 3.3).
+    """
+    value = torch.min(next_q1, next_q2) - alpha * next_log_prob
+    return reward + (1.0 - done) * discount * value
+
+
 class TwinCritic(nn.Module):
     """Q_1, Q_2 (s, z[, i]) -> [B] each; i one-hot over the option length when k > 1."""
 
@@ -158,15 +168,19 @@ class SACLearner:
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp())
 
-    def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
-        alpha = self.log_alpha.exp().detach()
+    @torch.no_grad()
+    def td_target(self, batch) -> torch.Tensor:
+        """The value the critics regress to, [B]: :func:`soft_q_target` with z' ~ pi(. | s') (one sample drawn from
+        ``self.generator``), the target critics at (s', z', 0) (a new option starts, Sec. 3.3), per-row
+        ``discount`` (gamma when absent) and the current temperature."""
         discount = batch.get("discount")
         discount = torch.full_like(batch["reward"], self.cfg.gamma) if discount is None else discount
-        with torch.no_grad():
-            next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
-            tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
-            value = torch.min(tq1, tq2) - alpha * next_logp
-            target = batch["reward"] + (1.0 - batch["done"]) * discount * value
+        next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
+        tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
+        return soft_q_target(batch["reward"], batch["done"], discount, tq1, tq2, next_logp, self.log_alpha.exp())
+
+    def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
+        target = self.td_target(batch)
         q1, q2 = self.critic(batch["obs"], batch["action"], batch.get("step_index"))
         loss = 0.5 * ((q1 - target).square().mean() + (q2 - target).square().mean())
         return loss, {"loss/critic": loss.item(), "sac/q_mean": q1.mean().item(), "sac/target_mean": target.mean().item()}

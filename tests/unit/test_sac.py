@@ -107,3 +107,59 @@ def test_replay_rejects_wrong_shapes_and_missing_fields():
         replay.add(obs=np.zeros((3, 2)))
     replay.add(obs=np.arange(10).reshape(5, 2), reward=np.arange(5))  # wraps: capacity 4
     assert len(replay) == 4 and replay.num_added == 5 and replay.data["reward"][0] == 4
+
+
+def test_soft_q_target_hand_worked():
+    """Rows: bootstrap with discount 0.9 / 0.5, a terminal row, alpha 0.5:
+    row 0: 1 + 0.9 * (min(2, 3) - 0.5 * -1) = 1 + 0.9 * 2.5 = 3.25; row 1: 0 + 0.5 * (min(4, 1) - 0.5 * 2) = 0;
+    row 2 (done): 2."""
+    from lsp_core.highlevel.sac import soft_q_target
+
+    target = soft_q_target(torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.0]), torch.tensor([0.9, 0.5, 0.7]),
+                           torch.tensor([2.0, 4.0, 9.0]), torch.tensor([3.0, 1.0, 9.0]), torch.tensor([-1.0, 2.0, 5.0]),
+                           0.5)
+    assert torch.allclose(target, torch.tensor([3.25, 0.0, 2.0]))
+
+
+def _constant_head(net, bias: float, index_bonus: float = 0.0, option_length: int = 1):
+    """Make a D2RL net output ``bias`` everywhere (+ ``index_bonus`` when the step index one-hot says i = 0)."""
+    with torch.no_grad():
+        net.output.weight.zero_()
+        net.output.bias.fill_(bias)
+        if option_length > 1:  # the input skip carries the one-hot last; its column for i = 0
+            net.output.weight[:, -option_length] = index_bonus
+
+
+def test_learner_critic_target_and_loss_hand_worked():
+    """SAC's critic regresses to r + (1 - done) discount_row (min(Q1', Q2') - alpha log pi(z'|s')) with the target
+    critics at step index 0 (Sec. 3.3). Fixed nets: target Q1' = 1 + 4 [i = 0], Q2' = 2 + 4 [i = 0] (so min is Q1' = 5),
+    online Q1 = 0.5, Q2 = -1; policy pi(z'|s') = tanh N(0.3, 0.2^2) per dimension; alpha 0.5; discounts 0.9, 0.6,
+    0.3 != gamma; row 2 is terminal. log pi(z'|s') comes from torch.distributions at the z' the learner draws."""
+    cfg = SACConfig(hidden=8, layers=2, init_temperature=0.5, option_length=3, gamma=0.99)
+    learner = SACLearner(cfg, obs_dim=3, act_dim=2, seed=0)
+    _constant_head(learner.critic_target.q1, 1.0, 4.0, 3)
+    _constant_head(learner.critic_target.q2, 2.0, 4.0, 3)
+    _constant_head(learner.critic.q1, 0.5)
+    _constant_head(learner.critic.q2, -1.0)
+    with torch.no_grad():
+        learner.policy.trunk.output.weight.zero_()
+        learner.policy.trunk.output.bias.copy_(torch.tensor([0.3, 0.3, math.log(0.2), math.log(0.2)]))
+    batch = {"obs": torch.randn(3, 3), "action": torch.rand(3, 2), "reward": torch.tensor([1.0, -2.0, 0.5]),
+             "next_obs": torch.randn(3, 3), "done": torch.tensor([0.0, 0.0, 1.0]),
+             "discount": torch.tensor([0.9, 0.6, 0.3]), "step_index": torch.tensor([2.0, 1.0, 0.0])}
+    replay_gen = torch.Generator().manual_seed(0)
+    replay_gen.set_state(learner.generator.get_state())
+    eps = torch.randn((3, 2), generator=replay_gen)  # the noise the learner's policy sample draws
+    z_next = torch.tanh(0.3 + 0.2 * eps)
+    dist = torch.distributions.TransformedDistribution(torch.distributions.Normal(torch.tensor(0.3), torch.tensor(0.2)),
+                                                       [torch.distributions.TanhTransform()])
+    log_pi = dist.log_prob(z_next).sum(-1)
+    bootstrap = torch.tensor([0.9, 0.6, 0.0]) * (5.0 - 0.5 * log_pi)
+    expected = torch.tensor([1.0, -2.0, 0.5]) + bootstrap
+    state = learner.generator.get_state()
+    assert torch.allclose(learner.td_target(batch), expected, atol=1e-4), (learner.td_target(batch), expected)
+    learner.generator.set_state(state)
+    loss, metrics = learner._critic_loss(batch)
+    expected_loss = 0.5 * ((0.5 - expected).square().mean() + (-1.0 - expected).square().mean())
+    assert loss.item() == pytest.approx(float(expected_loss), rel=1e-4)
+    assert metrics["sac/target_mean"] == pytest.approx(float(expected.mean()), rel=1e-4)
