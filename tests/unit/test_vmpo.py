@@ -108,8 +108,8 @@ def _bandit(batch, gen, w):
 
 def _learner(seed=0, **overrides):
     torch.manual_seed(seed)
-    cfg = VMPOConfig(hidden=32, layers=2, lr=3e-3, dual_lr=1e-2, target_update_interval=10, eps_alpha_sigma=1e-3,
-                     **overrides)
+    cfg = VMPOConfig(**{"hidden": 32, "layers": 2, "lr": 3e-3, "dual_lr": 1e-2, "target_update_interval": 10,
+                        "eps_alpha_sigma": 1e-3, **overrides})
     return VMPOLearner(cfg, GaussianPolicy(4, 2, 32, 2, init_std=0.5), MultiHeadValue(4, 2, 32, 2))
 
 
@@ -188,3 +188,68 @@ def test_policy_weights_rebuild_the_same_policy():
     assert all(torch.allclose(a, b) for a, b in zip(learner.policy(x), clone(x)))
     with pytest.raises(ValueError, match="in_dim"):
         policy_from_arch({k: v for k, v in arch.items() if k != "in_dim"})
+
+
+def _displaced(learner, scale=0.3, seed=5):
+    """Move the target policy (the KL anchor) away from the online policy, so the KL term has a gradient."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in learner.target_policy.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=gen))
+    return learner
+
+
+def test_vmpo_update_gradient_is_the_sum_of_its_losses():
+    """The learner's total loss is L_pi + L_alpha + L_eta + L_V (Song et al. Sec. 4): the gradients it leaves on the
+    policy, the critic and the duals equal those of the parts computed here from the module's loss functions. On a
+    one-step terminal bandit the returns are the rewards; the target policy is displaced so L_alpha's gradient is not 0."""
+    gen = torch.Generator().manual_seed(3)
+    w = torch.randn(4, 2, generator=gen)
+    learner = _displaced(_learner(seed=1, max_grad_norm=1e9, init_alpha_mu=2.0, init_alpha_sigma=3.0))
+    batch = _bandit_batch(learner, gen, w)
+    policy, critic = copy.deepcopy(learner.policy), copy.deepcopy(learner.critic)
+    log_duals = learner.log_duals.detach().clone().requires_grad_(True)
+    cfg = learner.cfg
+    learner.step(batch)
+
+    values = critic(batch.obs_value)
+    returns = batch.rewards                                  # terminal one-step unroll: G_0 = r_0
+    value_loss = cfg.value_loss_scale * ((returns - values[:-1]) ** 2).sum(-1).mean()
+    adv = (returns - values[:-1].detach()).sum(-1)
+    weights, mask = top_half_weights(adv, log_duals[0], cfg.top_fraction)
+    eta_loss = temperature_loss(adv, mask, log_duals[0], cfg.eps_eta)
+    mean, std = policy(batch.obs_policy[:-1])
+    with torch.no_grad():
+        mean_old, std_old = learner.target_policy(batch.obs_policy[:-1])
+    pi_loss = weighted_log_prob_loss(gaussian_log_prob(mean, std, batch.actions), weights)
+    kl_loss, stats = gaussian_kl_loss((mean_old.reshape(-1, 2), std_old.reshape(-1, 2)), (mean.reshape(-1, 2), std.reshape(-1, 2)),
+                                      (log_duals[1], log_duals[2]), (cfg.eps_alpha_mu, cfg.eps_alpha_sigma))
+    assert stats["kl/mu"] > 1e-3 and stats["kl/sigma"] > 1e-3
+    params = [*policy.parameters(), *critic.parameters(), log_duals]
+    expected = torch.autograd.grad(pi_loss + kl_loss + eta_loss + value_loss, params, retain_graph=True)
+    got = [p.grad for p in (*learner.policy.parameters(), *learner.critic.parameters())] + [learner.log_duals.grad]
+    for exp, actual in zip(expected, got):
+        assert torch.allclose(actual, exp, rtol=1e-4, atol=1e-6)
+    without_kl = torch.autograd.grad(pi_loss + eta_loss + value_loss, [*policy.parameters()])
+    assert max((a - b).abs().max() for a, b in zip(without_kl, expected)) > 1e-3  # the KL term does move the policy
+
+
+def test_vmpo_trust_region_pulls_the_policy_back_to_a_displaced_target():
+    """With large KL duals (alpha 100) the update is dominated by the KL term: ten updates from a displaced target
+    policy shrink KL(target || policy) on the batch states to under half of its start (measured: 0.26 -> 0.02;
+    without the KL term the same updates leave it at 0.26)."""
+    gen = torch.Generator().manual_seed(8)
+    w = torch.randn(4, 2, generator=gen)
+    learner = _displaced(_learner(seed=2, lr=1e-3, init_alpha_mu=100.0, init_alpha_sigma=100.0,
+                                  target_update_interval=1000), scale=0.1)
+    batch = _bandit_batch(learner, gen, w)
+    obs = batch.obs_policy[:-1]
+
+    def kl():
+        with torch.no_grad():
+            return float(diag_gaussian_kl(*learner.target_policy(obs), *learner.policy(obs)).mean())
+
+    start = kl()
+    for _ in range(10):
+        learner.step(batch)
+    assert kl() < 0.5 * start, (start, kl())
