@@ -222,7 +222,8 @@ def test_vmpo_update_gradient_is_the_sum_of_its_losses():
     with torch.no_grad():
         mean_old, std_old = learner.target_policy(batch.obs_policy[:-1])
     pi_loss = weighted_log_prob_loss(gaussian_log_prob(mean, std, batch.actions), weights)
-    kl_loss, stats = gaussian_kl_loss((mean_old.reshape(-1, 2), std_old.reshape(-1, 2)), (mean.reshape(-1, 2), std.reshape(-1, 2)),
+    kl_loss, stats = gaussian_kl_loss((mean_old.reshape(-1, 2), std_old.reshape(-1, 2)),
+                                      (mean.reshape(-1, 2), std.reshape(-1, 2)),
                                       (log_duals[1], log_duals[2]), (cfg.eps_alpha_mu, cfg.eps_alpha_sigma))
     assert stats["kl/mu"] > 1e-3 and stats["kl/sigma"] > 1e-3
     params = [*policy.parameters(), *critic.parameters(), log_duals]
