@@ -30,6 +30,21 @@ def test_gmm_log_prob_matches_torch_distributions():
     assert torch.allclose(gmm.gmm_log_prob(mix, u), expected, atol=1e-6)
 
 
+def test_gmm_log_prob_normalises_raw_logits_like_torch():
+    """Head outputs are raw logits (any offset, not log-probabilities): three components in 2-D, batch of 4."""
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.tensor([[2.0, -1.0, 0.5], [5.0, 5.0, 5.0], [-3.0, 4.0, 1.0], [10.0, 0.0, -10.0]])
+    mix = gmm.Mixture(logits, torch.randn(4, 3, 2, generator=gen), 0.4 * torch.randn(4, 3, 2, generator=gen))
+    u = torch.randn(4, 2, generator=gen)
+    assert not torch.allclose(logits.logsumexp(-1), torch.zeros(4))
+    assert torch.allclose(gmm.gmm_log_prob(mix, u), _reference(mix).log_prob(u), atol=1e-5)
+    shifted = gmm.Mixture(logits + 7.0, mix.means, mix.log_stds)  # softmax is shift-invariant
+    assert torch.allclose(gmm.gmm_log_prob(shifted, u), gmm.gmm_log_prob(mix, u), atol=1e-5)
+    ref = td.TransformedDistribution(_reference(mix), [td.TanhTransform()])
+    z = torch.tanh(u)
+    assert torch.allclose(gmm.squashed_log_prob(mix, z), ref.log_prob(z), atol=1e-4)
+
+
 def test_gmm_log_prob_hand_computed_single_component():
     mix = gmm.Mixture(torch.zeros(1, 1), torch.zeros(1, 1, 1), torch.zeros(1, 1, 1))
     # standard normal at u = 1: -0.5 - 0.5 log(2 pi)

@@ -58,11 +58,25 @@ def test_hinges_map_by_name(amc_dir):
         assert np.abs(a - b).max() < 0.05, name  # same angles; resampling differs (spline vs linear)
 
 
-def test_split_is_deterministic_and_about_15_percent():
+# The held-out clips among subjects 01-39, trials 01-10 (sha1(id) mod 100 < 15), pinned when the rule was chosen:
+# a change of the rule, its salt or its threshold moves clips between train and valid and must be deliberate.
+PINNED_VALID = ["01_05", "02_01", "02_04", "02_06", "05_03", "07_01", "07_08", "08_04", "10_01", "10_08", "11_01", "11_03",
+                "11_06", "13_03", "13_04", "15_05", "15_06", "16_03", "16_05", "20_04", "20_08", "21_06", "21_10", "22_05",
+                "23_01", "23_04", "23_07", "24_04", "25_02", "25_06", "26_02", "26_03", "27_10", "28_06", "30_02", "30_03",
+                "30_08", "32_02", "32_07", "33_09", "34_03", "35_04", "36_02", "37_07", "37_10", "38_05", "39_08", "39_10"]
+
+
+def test_split_ids_are_pinned_and_about_15_percent():
+    import hashlib
+
     ids = [f"{s:02d}_{t:02d}" for s in range(1, 40) for t in range(1, 11)]
     valid = [i for i in ids if split_of(i) == "valid"]
-    assert split_of("02_01") == split_of("02_01")
+    assert valid == PINNED_VALID
     assert 0.10 < len(valid) / len(ids) < 0.20
+    # by hand: sha1("02_01") mod 100 and sha1("09_10") mod 100 against the 15 % threshold
+    assert int(hashlib.sha1(b"02_01").hexdigest(), 16) % 100 < 15 <= int(hashlib.sha1(b"09_10").hexdigest(), 16) % 100
+    assert (split_of("02_01"), split_of("09_10"), split_of("118_01")) == ("valid", "train", "train")
+    assert split_of("09_10", valid_percent=100) == "valid" and split_of("02_01", valid_percent=0) == "train"
 
 
 def write_bad_clips(src_dir, tmp_path):
