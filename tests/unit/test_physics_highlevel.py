@@ -144,6 +144,20 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
     code = cli.main(["plan", "--run", str(run), "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--goals", "2",
                      "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--out", str(tmp_path), "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2 and 0 <= last["success_12"] <= 1
-    assert 0 < last["mean_closest_distance_m"] <= 4.0 + 1e-6  # goals start 4 m away; the closest point over the episode
+    assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2
     assert (tmp_path / "plots" / "planning.png").stat().st_size > 1000
+    # the command's numbers are those of MPC with this pi_lo on the same fixed goals, run here in-process
+    from lsp_core.highlevel.planning import run_planning
+
+    again_task = make_physics_task("gotosphere", 2, pi_lo, max_steps=12)
+    again = MPCPlanner(vae, LocalPrior(prior, 0), PlanConfig(candidates=8, horizon=8, max_steps=12,
+                                                             latent_offset=last["latent_offset"]))
+    expected, trace = run_planning(again_task, again, [2_000_000, 2_000_001], keep_paths=True)
+    for key in ("success_500", "success_12", "mean_closest_distance_m"):
+        assert last[key] == pytest.approx(expected[key], abs=1e-9), key
+    # baseline from the same episodes: the start distance (goals 4 m away) and the humanoid did move under pi_lo
+    xy = np.array(trace["xy"])
+    start = np.linalg.norm(xy[0] - trace["goals"], axis=-1)
+    assert start == pytest.approx(np.full(2, 4.0), abs=0.1)
+    assert last["mean_closest_distance_m"] <= start.mean() + 1e-6
+    assert np.nanmax(np.linalg.norm(xy - xy[:1], axis=-1)) > 1e-3
