@@ -2,7 +2,7 @@
 never code paths).
 
 ``paper``: the paper's values (the config defaults). ``tiny``: CPU minutes (30k samples, schedules
-scaled to the budget, a narrower SAC). Names come from :data:`lsp_core.training.presets.PRESET_NAMES`,
+scaled to the budget, a narrower SAC). Names come from :data:`lsp_core.preset_names.PRESET_NAMES`,
 the list every stage shares; :func:`lsp_core.highlevel.harness.preset` builds a ``HighLevelConfig`` from
 :func:`transfer_values`, ``services/learner/sac.py`` takes :func:`sac_preset`, ``lsp plan`` :data:`PLAN_PRESETS`.
 """

@@ -2,7 +2,7 @@
 
 ``paper``: the :class:`~lsp_core.lowlevel.vmpo.VMPOConfig` defaults (App. C.3 values); ``small`` and
 ``tiny``: narrower networks and smaller batches for one machine and for CI. Names come from
-:data:`lsp_core.training.presets.PRESET_NAMES`, the list every stage shares.
+:data:`lsp_core.preset_names.PRESET_NAMES`, the list every stage shares.
 """
 from __future__ import annotations
 

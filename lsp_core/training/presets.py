@@ -10,6 +10,8 @@ prior train in a few minutes on 2 CPU cores; the same classes and loops run.
 """
 from __future__ import annotations
 
+from lsp_core.preset_names import PRESET_NAMES, STAGE_PRESETS  # noqa: F401  (re-exported)
+
 import dataclasses
 from dataclasses import dataclass
 
@@ -19,8 +21,7 @@ from lsp_core.models.vae import VAEConfig
 from lsp_core.training.prior_trainer import PriorTrainConfig
 from lsp_core.training.vae_trainer import VAETrainConfig
 
-PRESET_NAMES = ("paper", "small", "tiny")  # paper: the paper's values; small: one machine; tiny: CI minutes
-PRESETS = ("paper", "tiny")                 # what the demonstration models offer
+PRESETS = STAGE_PRESETS["models"]  # what the demonstration models offer
 
 
 def check_preset(name: str, offered: tuple[str, ...], stage: str) -> str:

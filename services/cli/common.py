@@ -6,6 +6,8 @@ import json
 import os
 from pathlib import Path
 
+from lsp_core.preset_names import PRESET_NAMES, STAGE_PRESETS  # noqa: F401  (STAGE_PRESETS re-exported)
+
 DATA_ENV = "LSP_DATA"
 
 
@@ -13,18 +15,9 @@ def add_data_flag(parser, help: str = "clip store or raw mocap folder (default: 
     parser.add_argument("--data", default=None, help=help)
 
 
-PRESETS = ("paper", "small", "tiny")
-"""The preset names every ``--preset`` takes (docs/DESIGN.md: a preset changes values, never code paths): ``paper``
-is the paper's values, ``tiny`` the CPU smoke-run sizes, ``small`` a middle size that only the low level
-(V-MPO) defines so far; a stage without a value set for a name refuses it at parse time, naming its own."""
-STAGE_PRESETS = {
-    "models": ("paper", "tiny"),           # lsp_core.training.presets.PRESETS (VAE and prior)
-    "lowlevel": ("paper", "small", "tiny"),  # services.learner.service.VMPO_PRESETS
-    "highlevel": ("paper", "tiny"),        # lsp_core.highlevel.harness.preset, services.learner.sac.SAC_PRESETS
-    "plan": ("paper", "tiny"),             # services.cli.commands.transfer.PLAN_PRESETS
-}
-"""Which of :data:`PRESETS` each stage defines; kept here so that ``lsp --help`` imports no torch
-(tests/unit/test_cli_vocabulary.py checks these against the stages' own tables)."""
+PRESETS = PRESET_NAMES
+"""The preset names every ``--preset`` takes (:mod:`lsp_core.preset_names`); a stage without a value set for a
+name refuses it at parse time, naming its own (:data:`STAGE_PRESETS`)."""
 
 
 class _PresetAction(argparse.Action):

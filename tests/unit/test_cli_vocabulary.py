@@ -113,9 +113,8 @@ def test_every_preset_flag_has_the_same_choices():
 def test_stage_presets_agree_with_the_stages_own_tables():
     from lsp_core.highlevel import harness
     from lsp_core.training import presets as model_presets
-    from services.cli.commands.transfer import PLAN_PRESETS
-    from services.learner.sac import SAC_PRESETS
-    from services.learner.service import VMPO_PRESETS
+    from lsp_core.highlevel.presets import PLAN_PRESETS, SAC_PRESETS
+    from lsp_core.lowlevel.presets import VMPO_PRESETS
 
     assert set(STAGE_PRESETS["models"]) == set(model_presets.PRESETS)
     assert set(STAGE_PRESETS["lowlevel"]) == set(VMPO_PRESETS)
