@@ -2,7 +2,9 @@
 
 ``compare(methods, seeds, ...)`` trains every (method, seed) with :class:`~lsp_core.highlevel.harness.HighLevelTrainer`
 and summarises: per method the seeds' final evaluation returns (``mean_return`` is their mean),
-their spread, and the mean over every evaluation point (``auc_return``, area under the curve).
+their spread, and the mean over every evaluation point (``auc_return``, area under the curve); every method
+beside ``none`` gets its paired difference to ``none`` over seeds with a t- and a bootstrap interval
+(:func:`paired_difference`), and ``_budget`` says what each run spent.
 ``plot_curves`` writes the PNG (one curve per method, shaded +-1 std over seeds).
 """
 from __future__ import annotations
@@ -30,15 +32,64 @@ def prior_sources_for(method: str, models: dict, seed: int):
     return integ.LocalPrior(models[key], seed)
 
 
-def summarise(curves: dict[str, list[list[dict]]]) -> dict:
+def paired_difference(returns, baseline, level: float = 0.95, num_resamples: int = 10_000, seed: int = 0) -> dict:
+    """A method's per-seed returns [S] minus the baseline's on the same seeds [S] (same task and evaluation seeds).
+
+    Returns the per-seed differences, their mean, a Student-t interval (mean +- t_{S-1} sd / sqrt(S)) and a
+    bootstrap percentile interval over seeds (``num_resamples`` resamples of the S differences), both at
+    ``level``, and ``significant``: the t-interval excludes 0. With one seed there is no interval (None).
+    The bootstrap interval is narrower than the t-interval at small S; the verdict uses the t-interval.
+    """
+    from scipy import stats
+
+    returns, baseline = np.asarray(returns, float), np.asarray(baseline, float)
+    if returns.ndim != 1 or returns.shape != baseline.shape or len(returns) == 0:
+        raise ValueError(f"paired_difference needs two equal-length lists of per-seed returns, got {len(returns)} "
+                         f"and {len(baseline)}")
+    diff = returns - baseline
+    out = {"per_seed": [float(d) for d in diff], "mean": float(diff.mean()), "seeds": len(diff), "level": level,
+           "t_interval": None, "bootstrap_interval": None, "significant": False}
+    if len(diff) < 2:
+        return out
+    half = float(stats.t.ppf(0.5 + level / 2, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff)))
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(0, len(diff), size=(num_resamples, len(diff)))].mean(axis=1)
+    tail = (1 - level) / 2
+    out["t_interval"] = [out["mean"] - half, out["mean"] + half]
+    out["bootstrap_interval"] = [float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))]
+    out["significant"] = bool(out["t_interval"][0] > 0 or out["t_interval"][1] < 0)
+    return out
+
+
+def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none") -> dict:
+    """Per method: final returns per seed, their mean and spread, the mean over the curve (AUC) and the
+    samples per run; with ``baseline`` among the methods, every other method also gets ``vs_<baseline>``,
+    the :func:`paired_difference` of its final returns (and ``auc_vs_<baseline>`` of its AUCs), seed by seed."""
     out = {}
     for method, runs in curves.items():
         finals = [run[-1]["mean_return"] for run in runs]
         auc = [np.mean([p["mean_return"] for p in run]) for run in runs]
         out[method] = {"mean_return": float(np.mean(finals)), "std_return": float(np.std(finals)),
                        "seed_returns": [float(f) for f in finals], "auc_return": float(np.mean(auc)),
-                       "samples": int(runs[0][-1]["samples"])}
+                       "seed_auc": [float(a) for a in auc], "samples": int(runs[0][-1]["samples"])}
+    if baseline in out:
+        base = out[baseline]
+        for method, row in out.items():
+            if method != baseline and len(row["seed_returns"]) == len(base["seed_returns"]):
+                row[f"vs_{baseline}"] = paired_difference(row["seed_returns"], base["seed_returns"])
+                row[f"auc_vs_{baseline}"] = paired_difference(row["seed_auc"], base["seed_auc"])
     return out
+
+
+def describe_difference(method: str, baseline: str, diff: dict) -> str:
+    """One line for the terminal: mean paired difference, its intervals and the verdict."""
+    if diff["t_interval"] is None:
+        return f"{method} - {baseline}: {diff['mean']:+.3f} on 1 seed (no interval)"
+    lo, hi = diff["t_interval"]
+    blo, bhi = diff["bootstrap_interval"]
+    verdict = "excludes 0" if diff["significant"] else "not significant"
+    return (f"{method} - {baseline}: {diff['mean']:+.3f} over {diff['seeds']} paired seeds, {diff['level']:.0%} t-interval "
+            f"[{lo:+.3f}, {hi:+.3f}] ({verdict}), bootstrap [{blo:+.3f}, {bhi:+.3f}]")
 
 
 def plot_curves(curves: dict[str, list[list[dict]]], path: str | Path, title: str) -> Path:
@@ -63,11 +114,21 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: str | Path, title: st
     return save_png(fig, path)
 
 
+def budget_of(cfg, seeds: list[int]) -> dict:
+    """What one comparison spent per method: seeds, samples and gradient steps per run, evaluation protocol."""
+    from lsp_core.highlevel.sac import grad_steps_due
+
+    return {"seeds": list(seeds), "samples_per_run": cfg.total_samples, "grad_steps_per_run": grad_steps_due(
+        cfg.total_samples, cfg.sac), "eval_every": cfg.eval_every, "eval_episodes": cfg.eval_episodes,
+        "num_envs": cfg.num_envs}
+
+
 def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: dict, log=print) -> tuple[dict, dict]:
-    """Train each method on each seed; returns (summary by method, raw curves by method).
+    """Train each method on each seed; returns (summary by method plus ``_budget``, raw curves by method).
 
     ``make_task(num_envs, method)`` builds the task a method runs on (``raw`` needs the physics task
-    without pi_lo; every other method the same task with it).
+    without pi_lo; every other method the same task with it). Seed s of every method sees the same training
+    and evaluation task instances, so the summary's differences to ``none`` are paired by seed.
     """
     curves: dict[str, list[list[dict]]] = {}
     for method in methods:
@@ -76,4 +137,4 @@ def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: d
             trainer = harness.HighLevelTrainer(cfg, lambda n, m=method: make_task(n, m), seed,
                                                prior_sources_for(method, models, seed), log)
             curves.setdefault(method, []).append(trainer.run())
-    return summarise(curves), curves
+    return {**summarise(curves), "_budget": budget_of(make_cfg(methods[0]), seeds)}, curves

@@ -21,13 +21,46 @@ def test_summarise_hand_computed():
     assert row["mean_return"] == 3.0 and row["std_return"] == 1.0 and row["auc_return"] == 1.75 and row["samples"] == 10
 
 
+def test_summarise_pairs_each_method_with_none_by_seed():
+    curves = {"none": [[{"samples": 10, "mean_return": r}] for r in (1.0, 2.0, 3.0)],
+              "explore": [[{"samples": 10, "mean_return": r}] for r in (2.0, 4.0, 6.0)]}
+    summary = summarise(curves)
+    assert "vs_none" not in summary["none"]
+    assert summary["explore"]["vs_none"]["per_seed"] == [1.0, 2.0, 3.0] and summary["explore"]["vs_none"]["mean"] == 2.0
+
+
+def test_paired_difference_hand_computed():
+    """Differences 1, 2, 3: mean 2, sd 1, 95% t-interval 2 +- t_{0.975, 2} / sqrt(3) = 2 +- 4.3027 / 1.7321
+    = [-0.484, 4.484] (not significant); differences 1, 1.1, 0.9, 1, 1: the interval excludes 0."""
+    from lsp_core.highlevel.compare import describe_difference, paired_difference
+
+    diff = paired_difference([2.0, 4.0, 6.0], [1.0, 2.0, 3.0])
+    assert diff["mean"] == 2.0 and diff["seeds"] == 3
+    assert diff["t_interval"] == pytest.approx([2 - 2.4842, 2 + 2.4842], abs=1e-3) and not diff["significant"]
+    low, high = diff["bootstrap_interval"]
+    assert 1.0 <= low < 2.0 < high <= 3.0  # resampled means of {1, 2, 3} lie in [1, 3]
+    sure = paired_difference([1.0, 1.1, 0.9, 1.0, 1.0], [0.0] * 5)
+    assert sure["significant"] and sure["t_interval"][0] > 0.8
+    worse = paired_difference([0.0] * 5, [1.0, 1.1, 0.9, 1.0, 1.0])
+    assert worse["significant"] and worse["t_interval"][1] < -0.8
+    one = paired_difference([1.0], [0.0])
+    assert one["t_interval"] is None and not one["significant"] and "no interval" in describe_difference("a", "b", one)
+    assert "not significant" in describe_difference("explore", "none", diff)
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_difference([1.0, 2.0], [1.0])
+
+
 def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     run = tiny_models[0]
     code = cli.main(["compare", "--vae-run-dir", str(run), "--task", "gototargets", "--methods", "none,explore",
                      "--seeds", "1", "--samples", "2100", "--run-dir", str(tmp_path), "--json"])
     assert code == 0
-    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr().out
+    last = json.loads(printed.strip().splitlines()[-1])
     assert set(last) >= {"none", "explore"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "explore"))
+    assert last["_budget"]["samples_per_run"] == 2100 and last["_budget"]["seeds"] == [0]
+    assert last["_low_level"] == "kinematic" and "budget per method: 1 seeds x 2100 samples" in printed
+    assert last["explore"]["vs_none"]["per_seed"] == [last["explore"]["seed_returns"][0] - last["none"]["seed_returns"][0]]
     assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "curves.json").read_text())
     assert saved["curves"]["explore"][0][-1]["explore/prior_steps"] > 0

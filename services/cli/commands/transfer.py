@@ -170,7 +170,7 @@ def _makers(args, models):
 
 
 def cmd_compare(args) -> int:
-    from lsp_core.highlevel.compare import compare, plot_curves
+    from lsp_core.highlevel.compare import compare, describe_difference, plot_curves
     from lsp_core.runio import write_json
 
     models = _load(args)
@@ -180,10 +180,20 @@ def cmd_compare(args) -> int:
     out = Path(args.run_dir or Path(args.vae_run_dir or args.lowlevel_run_dir) / "compare")
     png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
     write_json(out / "curves.json", {"summary": summary, "curves": curves})
-    summary_out = {**summary, "_plot": str(png)}
-    for method, row in summary.items():
+    summary_out = {**summary, "_plot": str(png), "_low_level": args.low_level, "_preset": args.preset,
+                   "_task": args.task}
+    budget = summary["_budget"]
+    print(f"budget per method: {len(budget['seeds'])} seeds x {budget['samples_per_run']} samples "
+          f"({budget['grad_steps_per_run']} gradient steps per run), evaluation {budget['eval_episodes']} fixed "
+          f"instances every {budget['eval_every']} samples; {args.low_level} low level, preset {args.preset}")
+    for method in methods:
+        row = summary[method]
+        seeds = ", ".join(f"{r:.3f}" for r in row["seed_returns"])
         print(f"{method}: mean return {row['mean_return']:.3f} +- {row['std_return']:.3f} over {args.seeds} seeds "
-              f"(auc {row['auc_return']:.3f})")
+              f"[{seeds}] (auc {row['auc_return']:.3f})")
+    for method in methods:
+        if "vs_none" in summary[method]:
+            print(describe_difference(method, "none", summary[method]["vs_none"]))
     if args.json:
         print_json(summary_out)
     return 0
