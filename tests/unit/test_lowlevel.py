@@ -179,6 +179,36 @@ def test_lowlevel_train_command_short_run(small_store, tmp_path):
     assert (tmp_path / "run" / "config.json").exists() and (tmp_path / "run" / "logs" / "actor-1.log").exists()
 
 
+def test_vmpo_in_process_improves_tracking_over_the_untrained_policy(spec, small_store):
+    """Short learning check (CI): the tiny V-MPO learner fed by an in-process actor loop (real tracking envs, the
+    actors' own collect_unroll) for 80 updates of 16 envs x 8 steps (10k samples, about 35 s on 2 loaded cores)
+    tracks better than its own untrained policy on the fixed evaluation seeds: longer episodes before early
+    termination and a higher per-step reward on the steps both lived. Measured for learner seeds 0 / 1 / 2
+    (loaded): episode length 5.69 -> 7.44, 5.19 -> 5.56, 7.06 -> 7.63; paired reward per step +0.019, +0.023,
+    +0.021; the test runs seed 0 and asks for half of the smallest gain. (Unrolls of 8 steps, not App. C.3's 32:
+    more updates for the same samples.)"""
+    from lsp_core.lowlevel.rollout import EpisodeStats, collect_unroll
+
+    store, kwargs, n = str(small_store.path), {"use_latents": False}, 16
+    learner, _ = make_vmpo(spec, "tiny", {"batch_trajectories": n, "unroll_len": 8}, 10, seed=0)
+
+    def weights():
+        arch, params = learner.policy_weights()
+        return {"version": learner.version, "arch": arch, "params": params}
+
+    before = weights()
+    cfg = ActorConfig(envs_per_actor=n, unroll_len=8)
+    envs = make_envs("tracking", n, cfg.env_seed, store, **kwargs)
+    obs, gen, episodes = envs.reset(), torch.Generator().manual_seed(0), EpisodeStats(n)
+    while learner.version < 80:
+        unroll, obs = collect_unroll(cfg, envs, learner.policy, obs, gen, episodes)
+        learner.step(Unroll.from_arrays([unroll]))
+    result = compare_policies(before, weights(), store, kwargs, max_steps=100, num_envs=16)
+    b, a = result["before"], result["after"]
+    assert a["episode_length"] > b["episode_length"], result
+    assert a["reward_per_step_paired"] >= b["reward_per_step_paired"] + 0.01, result
+
+
 @pytest.mark.slow
 def test_lowlevel_vmpo_improves_tracking_over_the_untrained_policy(small_store, tmp_path):
     out, result = _train(small_store, tmp_path, "--seconds", "150")
