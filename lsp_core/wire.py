@@ -24,6 +24,22 @@ Kinds:
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
   of ints/floats/strings that rebuilds the network).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
+- ``prior_query``: one query to the prior service, ``op`` plus the op's fields (:data:`PRIOR_OPS`), optional
+  ``seed``. ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), ``n``, ``horizon``, ``temperature``,
+  ``mixture_temperature``; ``option``: ``first`` [B,D], ``k``; ``score``: ``z`` [B,T,D]. Latents lie in [-1, 1]
+  (tanh-squashed). :class:`QueryLimits` bounds every size and the work of one query (see its docstring).
+- ``prior_reply``: ``ok`` true with the op's arrays (``latents``, ``root_xy``, ``log_prob``), or ``ok`` false with
+  ``field`` and ``error`` strings.
+
+Value bounds (:data:`BOUNDS`, checked on decode; a learner re-checks with :func:`check_bounds`): beyond being
+finite, every float field of an unroll or transitions batch has a magnitude cap, so that a well-formed message
+cannot overflow float32 arithmetic in a learner (squares, sums over a batch, n-step returns):
+observations (``obs_policy``, ``obs_value_extra``, ``obs``, ``next_obs``) |x| <= 1e5; V-MPO actions (Gaussian
+samples before the env's clip) |a| <= 1e3; SAC actions and ``context`` (latents, tanh) |a| <= 1; rewards
+|r| <= 1e5; ``episode_returns`` |R| <= 1e9 and ``episode_lengths`` in [0, 1e9]; ids, versions and ``seq`` in
+[0, 2**53]. Prior replies: latents in [-1, 1], ``root_xy`` |x| <= 1e5, ``log_prob`` |l| <= 1e6.
+Array sizes are computed with Python integers (no int64 wrap-around), and every failure while decoding,
+whatever raised it, comes out as a :class:`WireError`.
 
 Schema rule: a field is added without a version bump only as an *optional* field (:data:`OPTIONAL`)
 that old decoders never see from old senders and new decoders validate when present; changing or
@@ -31,6 +47,7 @@ removing a field bumps :data:`SCHEMA_VERSION`.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -38,7 +55,20 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAX_BYTES = {"unroll": 16 << 20, "transitions": 16 << 20, "weights": 512 << 20, "metrics": 1 << 20}
+MAX_BYTES = {"unroll": 16 << 20, "transitions": 16 << 20, "weights": 512 << 20, "metrics": 1 << 20,
+             "prior_query": 8 << 20, "prior_reply": 64 << 20}
+MAX_NDIM = 8                      # no message needs more dimensions
+MAX_INT = 2 ** 53                 # ids, versions, counters: exact in a float64 and far beyond any real run
+OBS_BOUND, REWARD_BOUND, VMPO_ACTION_BOUND, LATENT_BOUND = 1e5, 1e5, 1e3, 1.0
+RETURN_BOUND, LOG_PROB_BOUND = 1e9, 1e6
+# |value| caps per float field (see the module docstring); a field absent from a kind is not checked there
+BOUNDS: dict[str, dict[str, float]] = {
+    "unroll": {"obs_policy": OBS_BOUND, "obs_value_extra": OBS_BOUND, "actions": VMPO_ACTION_BOUND,
+               "rewards": REWARD_BOUND},
+    "transitions": {"obs": OBS_BOUND, "next_obs": OBS_BOUND, "actions": LATENT_BOUND, "rewards": REWARD_BOUND,
+                    "context": LATENT_BOUND},
+    "prior_reply": {"latents": LATENT_BOUND, "root_xy": OBS_BOUND, "log_prob": LOG_PROB_BOUND},
+}
 _ALLOWED_DTYPES = {"float32", "float64", "int32", "int64", "uint8", "bool"}
 
 
@@ -53,7 +83,7 @@ class WireError(ValueError):
 
 @dataclass(frozen=True)
 class Array:
-    """Field spec for a numpy array: allowed dtypes and number of dimensions."""
+    """Field spec for a numpy array: allowed dtypes and number of dimensions (-1: checked by the caller)."""
     dtypes: tuple[str, ...]
     ndim: int
 
@@ -66,6 +96,15 @@ def _scalar(kind: type | tuple) -> Callable[[str, Any], Any]:
     return check
 
 
+def _count(name: str, value: Any) -> int:
+    """An id, version or sequence number: an integer in [0, MAX_INT]."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise WireError(name, f"expected int, got {type(value).__name__}")
+    if not 0 <= value <= MAX_INT:
+        raise WireError(name, f"{value} is outside [0, 2**53]")
+    return value
+
+
 def _flat_map(name: str, value: Any) -> dict:
     if not isinstance(value, dict):
         raise WireError(name, f"expected a map, got {type(value).__name__}")
@@ -74,6 +113,8 @@ def _flat_map(name: str, value: Any) -> dict:
             raise WireError(name, "map keys must be strings")
         if isinstance(item, bool) or not isinstance(item, (int, float, str)):
             raise WireError(f"{name}.{key}", f"expected a number or string, got {type(item).__name__}")
+        if isinstance(item, float) and not math.isfinite(item):
+            raise WireError(f"{name}.{key}", f"{item} is not finite")
     return value
 
 
@@ -86,12 +127,16 @@ def _str_list(name: str, value: Any) -> list:
 def _int_list(name: str, value: Any) -> list:
     if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
         raise WireError(name, "expected a list of integers")
+    if not all(0 <= v <= RETURN_BOUND for v in value):
+        raise WireError(name, f"entries must lie in [0, {RETURN_BOUND:g}]")
     return value
 
 
 def _float_list(name: str, value: Any) -> list:
     if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise WireError(name, "expected a list of numbers")
+    if not all(math.isfinite(v) and abs(v) <= RETURN_BOUND for v in value):
+        raise WireError(name, f"entries must be finite with |x| <= {RETURN_BOUND:g}")
     return value
 
 
@@ -99,20 +144,21 @@ _F32 = Array(("float32",), 3)
 _BOOL2 = Array(("bool",), 2)
 _F32_2, _F32_1, _BOOL1 = Array(("float32",), 2), Array(("float32",), 1), Array(("bool",), 1)
 FIELDS: dict[str, dict[str, Any]] = {
-    "unroll": {"actor_id": _scalar(int), "policy_version": _scalar(int), "seq": _scalar(int),
+    "unroll": {"actor_id": _count, "policy_version": _count, "seq": _count,
                "obs_policy": _F32, "obs_value_extra": _F32, "actions": _F32, "rewards": _F32,
                "terminated": _BOOL2, "truncated": _BOOL2, "reward_names": _str_list,
                "episode_lengths": _int_list, "episode_returns": _float_list},
-    "transitions": {"actor_id": _scalar(int), "policy_version": _scalar(int), "seq": _scalar(int),
+    "transitions": {"actor_id": _count, "policy_version": _count, "seq": _count,
                     "obs": _F32_2, "actions": _F32_2, "rewards": _F32_1, "next_obs": _F32_2, "terminated": _BOOL1,
                     "episode_lengths": _int_list, "episode_returns": _float_list},
-    "weights": {"policy": _scalar(str), "version": _scalar(int), "arch": _flat_map, "params": dict},
+    "weights": {"policy": _scalar(str), "version": _count, "arch": _flat_map, "params": dict},
     "metrics": {"role": _scalar(str), "id": _scalar(str), "values": _flat_map},
 }
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {
     "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
-    "weights": {"incarnation": _scalar(str)},   # one id per learner process: actors follow a restarted learner
+    "weights": {"incarnation": _scalar(str),    # one id per learner process
+                "learner_id": _scalar(str)},    # the run's learner identity (runs/<name>/learner_id)
 }
 
 
@@ -134,25 +180,79 @@ def _unpack_array(name: str, value: Any, spec: Array | None) -> np.ndarray:
         raise WireError(name, f"dtype {dtype!r} not in {list(allowed)}")
     if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
         raise WireError(name, f"shape {shape!r} is not a list of non-negative integers")
-    if spec is not None and len(shape) != spec.ndim:
+    if len(shape) > MAX_NDIM:
+        raise WireError(name, f"{len(shape)} dimensions; at most {MAX_NDIM} travel on the bus")
+    if spec is not None and spec.ndim >= 0 and len(shape) != spec.ndim:
         raise WireError(name, f"expected {spec.ndim} dimensions, got shape {shape}")
     if not isinstance(data, bytes):
         raise WireError(name, "data is not raw bytes")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    expected = math.prod(shape) * np.dtype(dtype).itemsize      # Python ints: [2**32, 2**32] does not wrap to 0
     if len(data) != expected:
         raise WireError(name, f"{len(data)} data bytes for shape {shape} {dtype} (expected {expected})")
-    return np.frombuffer(data, dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
+    except (ValueError, TypeError, OverflowError) as exc:   # e.g. more dimensions than numpy allows
+        raise WireError(name, f"cannot view {len(data)} bytes as shape {shape}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class QueryLimits:
+    """What the prior service refuses as absurd: sizes per field and the work of one query.
+
+    The work of a query is the number of latents the prior runs over: B x n x (c + horizon) for explore and
+    plan (the context is repeated for each of the n sequences), B x k for option, B x T for score; a
+    paper-sized plan query (n 1024, horizon 64, App. "Planning") is 1024 x (c + 64), about 2**17 for c <= 64.
+    """
+
+    latent_dim: int = 32
+    max_batch: int = 4096
+    max_sequences: int = 4096  # n
+    max_horizon: int = 1024    # horizon, k
+    max_context: int = 1024    # c, T
+    max_work: int = 1 << 18    # latents per query, every op (see above)
+
+
+_LATENT2, _LATENT3 = Array(("float32",), 2), Array(("float32",), 3)
+# op -> {field: required?}; the values are checked by _decode_prior_query
+PRIOR_OPS: dict[str, dict[str, bool]] = {
+    "explore": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False},
+    "plan": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False},
+    "option": {"first": True, "k": True},
+    "score": {"z": True},
+}
+PRIOR_REPLY_ARRAYS = ("latents", "root_xy", "log_prob")
+_REPLY_SPECS = {"latents": Array(("float32",), -1), "root_xy": Array(("float32",), 4), "log_prob": _F32_2}
+
+
+def _encode_prior(kind: str, fields: dict) -> None:
+    """Field-set checks of the prior kinds (the values are checked by the receiver's :func:`decode`)."""
+    if kind == "prior_query":
+        op = fields.get("op")
+        if op not in PRIOR_OPS:
+            raise WireError("op", f"unknown op {op!r}; expected one of {sorted(PRIOR_OPS)}")
+        allowed = {**PRIOR_OPS[op], "op": True, "seed": False}
+    else:
+        ok = fields.get("ok")
+        allowed = ({"ok": True, **{k: False for k in PRIOR_REPLY_ARRAYS}} if ok is True
+                   else {"ok": True, "field": True, "error": True})
+    missing = sorted(k for k, required in allowed.items() if required and k not in fields)
+    extra = sorted(set(fields) - set(allowed))
+    if missing or extra:
+        raise WireError((missing or extra)[0], "missing" if missing else "not part of this message kind")
 
 
 def encode(kind: str, **fields: Any) -> bytes:
     """Pack a message of ``kind``; arrays (also inside ``params``) become dtype/shape/bytes maps."""
-    if kind not in FIELDS:
+    if kind in ("prior_query", "prior_reply"):
+        _encode_prior(kind, fields)
+    elif kind not in FIELDS:
         raise WireError("kind", f"unknown kind {kind!r}")
-    missing = set(FIELDS[kind]) - set(fields)
-    extra = set(fields) - set(FIELDS[kind]) - set(OPTIONAL.get(kind, {}))
-    if missing or extra:
-        name = sorted(missing or extra)[0]
-        raise WireError(name, "missing" if missing else "not part of this message kind")
+    else:
+        missing = set(FIELDS[kind]) - set(fields)
+        extra = set(fields) - set(FIELDS[kind]) - set(OPTIONAL.get(kind, {}))
+        if missing or extra:
+            name = sorted(missing or extra)[0]
+            raise WireError(name, "missing" if missing else "not part of this message kind")
     packed: dict[str, Any] = {"schema": SCHEMA_VERSION, "kind": kind}
     for name, value in fields.items():
         if isinstance(value, np.ndarray):
@@ -165,12 +265,27 @@ def encode(kind: str, **fields: Any) -> bytes:
     return msgpack.packb(packed, use_bin_type=True)
 
 
-def decode(data: bytes | bytearray | memoryview, expect: str | None = None, max_bytes: int | None = None) -> dict:
+KINDS = (*FIELDS, "prior_query", "prior_reply")
+
+
+def decode(data: bytes | bytearray | memoryview, expect: str | None = None, max_bytes: int | None = None,
+           limits: QueryLimits | None = None) -> dict:
     """Validate and unpack one bus message; raises :class:`WireError` naming the bad field.
 
-    ``expect`` is the kind the caller accepts; ``max_bytes`` overrides the kind's size cap.
-    Arrays come back as read-only numpy views on the message bytes.
+    ``expect`` is the kind the caller accepts; ``max_bytes`` overrides the kind's size cap; ``limits`` are the
+    prior service's :class:`QueryLimits` for ``prior_query`` (default: ``QueryLimits()``).
+    Arrays come back as read-only numpy views on the message bytes. Whatever goes wrong inside (a corrupt
+    map, an absurd shape), the caller sees a :class:`WireError` and nothing else.
     """
+    try:
+        return _decode(data, expect, max_bytes, limits)
+    except WireError:
+        raise
+    except Exception as exc:  # any other failure on hostile bytes is still a bad message, never a crash
+        raise WireError("message", f"undecodable ({type(exc).__name__}: {exc})") from None
+
+
+def _decode(data, expect: str | None, max_bytes: int | None, limits: QueryLimits | None) -> dict:
     size = len(data)
     cap = max_bytes if max_bytes is not None else (MAX_BYTES[expect] if expect in MAX_BYTES else max(MAX_BYTES.values()))
     if size > cap:
@@ -184,16 +299,35 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None, max_
     if msg.get("schema") != SCHEMA_VERSION:
         raise WireError("schema", f"schema version {msg.get('schema')!r}, this build speaks {SCHEMA_VERSION}")
     kind = msg.get("kind")
-    if kind not in FIELDS or (expect is not None and kind != expect):
-        raise WireError("kind", f"got kind {kind!r}, expected {expect or sorted(FIELDS)!r}")
+    if kind not in KINDS or (expect is not None and kind != expect):
+        raise WireError("kind", f"got kind {kind!r}, expected {expect or sorted(KINDS)!r}")
     if max_bytes is None and size > MAX_BYTES[kind]:
         raise WireError("size", f"{size} bytes exceeds the {kind} cap of {MAX_BYTES[kind]}")
+    if kind == "prior_query":
+        return _decode_prior_query(msg, limits or QueryLimits())
+    if kind == "prior_reply":
+        return _decode_prior_reply(msg)
     out = _decode_fields(kind, msg)
     if kind == "unroll":
         _check_unroll_shapes(out)
     elif kind == "transitions":
         _check_transition_shapes(out)
+    check_bounds(out)
     return out
+
+
+def check_bounds(msg: dict) -> None:
+    """Raise :class:`WireError` when a float field of a decoded message exceeds its :data:`BOUNDS` (or is not
+    finite). :func:`decode` calls it; a learner calls it again on what it trains on (defence in depth)."""
+    for name, bound in BOUNDS.get(msg.get("kind"), {}).items():
+        arr = msg.get(name)
+        if arr is None or not isinstance(arr, np.ndarray) or arr.size == 0:
+            continue
+        if not np.isfinite(arr).all():
+            raise WireError(name, "holds NaN or inf")
+        peak = float(np.abs(arr).max())
+        if peak > bound:
+            raise WireError(name, f"|value| up to {peak:.3g} exceeds the bound {bound:g}")
 
 
 def _decode_fields(kind: str, msg: dict) -> dict:
@@ -214,6 +348,95 @@ def _decode_fields(kind: str, msg: dict) -> dict:
             out[name] = {key: _unpack_array(f"params.{key}", arr, None) for key, arr in value.items()}
         else:
             out[name] = check(name, value)
+    return out
+
+
+def _bounded_int(msg: dict, name: str, low: int, high: int) -> int:
+    value = msg.get(name)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise WireError(name, f"expected an integer, got {type(value).__name__}")
+    if not low <= value <= high:
+        raise WireError(name, f"{value} is outside [{low}, {high}]")
+    return value
+
+
+def _bounded_float(msg: dict, name: str, default: float, high: float = 100.0) -> float:
+    value = msg.get(name, default)
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or not 0 <= value <= high:
+        raise WireError(name, f"expected a finite number in [0, {high}], got {value!r}")
+    return float(value)
+
+
+def _latents(msg: dict, name: str, spec: Array, limits: QueryLimits, allow_empty_time: bool = False) -> np.ndarray:
+    if name not in msg:
+        raise WireError(name, "missing")
+    arr = _unpack_array(name, msg[name], spec)
+    if arr.shape[-1] != limits.latent_dim:
+        raise WireError(name, f"latent size {arr.shape[-1]}, the prior's latents have {limits.latent_dim}")
+    if arr.shape[0] < 1 or arr.shape[0] > limits.max_batch:
+        raise WireError(name, f"batch {arr.shape[0]} is outside [1, {limits.max_batch}]")
+    if spec.ndim == 3 and (arr.shape[1] > limits.max_context or (arr.shape[1] == 0 and not allow_empty_time)):
+        low = 0 if allow_empty_time else 1
+        raise WireError(name, f"time length {arr.shape[1]} is outside [{low}, {limits.max_context}]")
+    if not np.isfinite(arr).all():
+        raise WireError(name, "contains NaN or infinite values")
+    if np.abs(arr).max(initial=0.0) > LATENT_BOUND:
+        raise WireError(name, "latents must lie in [-1, 1] (tanh-squashed)")
+    return arr
+
+
+def _work_cap(name: str, work: int, limits: QueryLimits, what: str) -> None:
+    if work > limits.max_work:
+        raise WireError(name, f"{what} = {work} latents exceeds the per-query work cap of {limits.max_work}")
+
+
+def _decode_prior_query(msg: dict, limits: QueryLimits) -> dict:
+    """{op, seed, ...typed fields} of a ``prior_query``; every size and the work (QueryLimits) bounded."""
+    op = msg.get("op")
+    if op not in PRIOR_OPS:
+        raise WireError("op", f"unknown op {op!r}; expected explore, option, plan or score")
+    unexpected = sorted(set(msg) - {"schema", "kind", "op", "seed"} - set(PRIOR_OPS[op]))
+    if unexpected:
+        raise WireError(unexpected[0], f"not a field of op {op!r}")
+    out = {"kind": "prior_query", "op": op, "seed": _bounded_int(msg, "seed", 0, 2**62) if "seed" in msg else None}
+    if op == "score":
+        out["z"] = _latents(msg, "z", _LATENT3, limits)
+        _work_cap("z", out["z"].shape[0] * out["z"].shape[1], limits, "B x T")
+        return out
+    if op == "option":
+        out["first"] = _latents(msg, "first", _LATENT2, limits)
+        out["k"] = _bounded_int(msg, "k", 1, limits.max_horizon)
+        _work_cap("k", out["first"].shape[0] * out["k"], limits, "B x k")
+        return out
+    out["context"] = _latents(msg, "context", _LATENT3, limits, allow_empty_time=True)
+    out["n"] = _bounded_int(msg, "n", 1, limits.max_sequences)
+    out["horizon"] = _bounded_int(msg, "horizon", 1, limits.max_horizon)
+    out["temperature"] = _bounded_float(msg, "temperature", 1.0)
+    out["mixture_temperature"] = _bounded_float(msg, "mixture_temperature", 1.0)
+    batch, context = out["context"].shape[:2]
+    _work_cap("n", batch * out["n"] * (context + out["horizon"]), limits, "B x n x (c + horizon)")
+    return out
+
+
+def _decode_prior_reply(msg: dict) -> dict:
+    """``{"ok": True, arrays...}`` (float32, bounded by :data:`BOUNDS`) or ``{"ok": False, "field", "error"}``."""
+    ok = msg.get("ok")
+    if not isinstance(ok, bool):
+        raise WireError("ok", f"expected a bool, got {type(ok).__name__}")
+    keys = set(msg) - {"schema", "kind", "ok"}
+    if not ok:
+        if keys != {"field", "error"} or not all(isinstance(msg[k], str) for k in keys):
+            raise WireError("error", "an error reply carries exactly the strings field and error")
+        return {"kind": "prior_reply", "ok": False, "field": msg["field"][:200], "error": msg["error"][:2000]}
+    unexpected = sorted(keys - set(PRIOR_REPLY_ARRAYS))
+    if unexpected or not keys:
+        raise WireError(unexpected[0] if unexpected else "ok", "unexpected field" if unexpected else "a reply without arrays")
+    out: dict[str, Any] = {"kind": "prior_reply", "ok": True}
+    for name in sorted(keys):
+        out[name] = _unpack_array(name, msg[name], _REPLY_SPECS[name])
+    if "latents" in out and out["latents"].ndim not in (3, 4):
+        raise WireError("latents", f"expected [B,k,D] or [B,n,h,D], got shape {out['latents'].shape}")
+    check_bounds(out)
     return out
 
 

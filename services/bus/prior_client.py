@@ -1,7 +1,7 @@
 """Querying the prior service over Zenoh (``prior/sample``, ``prior/score``; DESIGN.md key table).
 
-Messages follow the bus wire format (msgpack maps with ``schema``; arrays as dtype/shape/bytes via
-:mod:`lsp_core.wire`). A query is ``{"schema", "kind": "prior_query", "op", ...}`` with ``op``:
+Queries and replies are the wire kinds ``prior_query`` and ``prior_reply`` of :mod:`lsp_core.wire` (encoded
+and validated there, on both sides). A query's ``op`` is one of:
 
 - ``explore``: ``context`` [B,c,D], ``n``, ``horizon``, ``temperature`` -> ``latents`` [B,n,h,D] (Sec. 3.1)
 - ``option``: ``first`` [B,D], ``k`` -> ``latents`` [B,k,D], the first latent then k-1 deterministic ones (Sec. 3.3)
@@ -9,115 +9,33 @@ Messages follow the bus wire format (msgpack maps with ``schema``; arrays as dty
   ``root_xy`` [B,n,h,2], the VAE-decoded root paths in the character's frame (App. "Planning")
 - ``score`` (key ``prior/score``): ``z`` [B,T,D] -> ``log_prob`` [B,T]
 
-A reply is ``{"schema", "kind": "prior_reply", "ok": true, ...arrays}`` or ``{"ok": false, "field", "error"}``;
-:func:`decode_query` raises :class:`~lsp_core.wire.WireError` naming the field. ``PriorClient`` raises
-:class:`PriorQueryError` for an error reply and :class:`~lsp_core.highlevel.integrations.PriorUnavailable`
+A reply is ``{"schema", "kind": "prior_reply", "ok": true, ...arrays}`` or ``{"ok": false, "field", "error"}``.
+``PriorClient`` checks each reply (wire bounds, and shapes against its query) and raises
+:class:`PriorQueryError` for an error reply or a malformed one and :class:`~lsp_core.highlevel.integrations.PriorUnavailable`
 when no service answers in time, so actors can fall back to their policy.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
 from lsp_core import wire
 from lsp_core.highlevel.integrations import PriorUnavailable
 
-MAX_QUERY_BYTES = 64 << 20
 
-
-@dataclass(frozen=True)
-class QueryLimits:
-    """What the service refuses as absurd (issue 6: oversized queries get an error reply)."""
-
-    latent_dim: int = 32
-    max_batch: int = 4096
-    max_sequences: int = 4096  # n
-    max_horizon: int = 1024
-    max_latents: int = 1 << 21  # B * n * horizon (a paper-sized plan query is 1 << 16): caps work per query
-    max_context: int = 1024
-
-
-def pack_array(array: np.ndarray) -> dict:
-    return wire._pack_array(np.asarray(array))
-
-
-def encode_msg(kind: str, **fields) -> bytes:
-    out = {"schema": wire.SCHEMA_VERSION, "kind": kind}
-    for key, value in fields.items():
-        out[key] = pack_array(value) if isinstance(value, np.ndarray) else value
-    return msgpack.packb(out, use_bin_type=True)
-
-
-def _int(msg: dict, name: str, low: int, high: int) -> int:
-    value = msg.get(name)
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise wire.WireError(name, f"expected an integer, got {type(value).__name__}")
-    if not low <= value <= high:
-        raise wire.WireError(name, f"{value} is outside [{low}, {high}]")
-    return value
-
-
-def _float(msg: dict, name: str, default: float, high: float = 100.0) -> float:
-    value = msg.get(name, default)
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not np.isfinite(value) or not 0 <= value <= high:
-        raise wire.WireError(name, f"expected a finite number in [0, {high}], got {value!r}")
-    return float(value)
-
-
-def _latents(msg: dict, name: str, ndim: int, limits: QueryLimits, allow_empty_time: bool = False) -> np.ndarray:
-    if name not in msg:
-        raise wire.WireError(name, "missing")
-    arr = wire._unpack_array(name, msg[name], wire.Array(("float32",), ndim))
-    if arr.shape[-1] != limits.latent_dim:
-        raise wire.WireError(name, f"latent size {arr.shape[-1]}, the prior's latents have {limits.latent_dim}")
-    if arr.shape[0] < 1 or arr.shape[0] > limits.max_batch:
-        raise wire.WireError(name, f"batch {arr.shape[0]} is outside [1, {limits.max_batch}]")
-    if ndim == 3 and (arr.shape[1] > limits.max_context or (arr.shape[1] == 0 and not allow_empty_time)):
-        low = 0 if allow_empty_time else 1
-        raise wire.WireError(name, f"time length {arr.shape[1]} is outside [{low}, {limits.max_context}]")
-    if not np.isfinite(arr).all():
-        raise wire.WireError(name, "contains NaN or infinite values")
-    if np.abs(arr).max(initial=0.0) > 1.0:
-        raise wire.WireError(name, "latents must lie in [-1, 1] (tanh-squashed)")
-    return arr
-
-
-def decode_query(data: bytes, limits: QueryLimits) -> dict:
-    """Validate a prior query; returns {op, ...typed fields}. Raises WireError naming the bad field."""
-    if len(data) > MAX_QUERY_BYTES:
-        raise wire.WireError("size", f"{len(data)} bytes exceeds the cap of {MAX_QUERY_BYTES}")
-    try:
-        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, max_bin_len=MAX_QUERY_BYTES)
-    except Exception as exc:
-        raise wire.WireError("msgpack", f"not a msgpack message ({type(exc).__name__})") from None
-    if not isinstance(msg, dict):
-        raise wire.WireError("msgpack", "top level is not a map")
-    if msg.get("schema") != wire.SCHEMA_VERSION:
-        raise wire.WireError("schema", f"schema version {msg.get('schema')!r}, this service speaks {wire.SCHEMA_VERSION}")
-    if msg.get("kind") != "prior_query":
-        raise wire.WireError("kind", f"got kind {msg.get('kind')!r}, expected 'prior_query'")
-    op = msg.get("op")
-    if op not in ("explore", "option", "plan", "score"):
-        raise wire.WireError("op", f"unknown op {op!r}; expected explore, option, plan or score")
-    out = {"op": op, "seed": _int(msg, "seed", 0, 2**62) if "seed" in msg else None}
+def _reply_shapes(query: dict) -> dict[str, tuple]:
+    """The arrays (name -> shape) a valid reply to ``query`` (the fields :meth:`PriorClient._ask` sent) holds."""
+    op = query["op"]
     if op == "score":
-        out["z"] = _latents(msg, "z", 3, limits)
-        return out
+        return {"log_prob": query["z"].shape[:2]}
     if op == "option":
-        out["first"] = _latents(msg, "first", 2, limits)
-        out["k"] = _int(msg, "k", 1, limits.max_horizon)
-        return out
-    out["context"] = _latents(msg, "context", 3, limits, allow_empty_time=True)
-    out["n"] = _int(msg, "n", 1, limits.max_sequences)
-    out["horizon"] = _int(msg, "horizon", 1, limits.max_horizon)
-    out["temperature"] = _float(msg, "temperature", 1.0)
-    out["mixture_temperature"] = _float(msg, "mixture_temperature", 1.0)
-    total = out["context"].shape[0] * out["n"] * out["horizon"]
-    if total > limits.max_latents:
-        raise wire.WireError("n", f"B x n x horizon = {total} latents exceeds the cap of {limits.max_latents}")
+        b, d = query["first"].shape
+        return {"latents": (b, query["k"], d)}
+    b, _, d = query["context"].shape
+    out = {"latents": (b, query["n"], query["horizon"], d)}
+    if op == "plan":
+        out["root_xy"] = (b, query["n"], query["horizon"], 2)
     return out
 
 
@@ -132,11 +50,13 @@ class PriorQueryError(ValueError):
 class PriorClient:
     """``PriorClient(connect=ENDPOINT, run=NAME)``: explore / option / plan / score -> numpy arrays.
 
+    ``zenoh_config`` is a Zenoh json5 file (TLS, user/password: deploy/README.md) applied before the endpoints.
+
     Also a prior source for :mod:`lsp_core.highlevel.integrations` (``sample(context, horizon, ...)``).
     """
 
     def __init__(self, connect: str | list[str] = "tcp/127.0.0.1:7447", run: str = "default", timeout_s: float = 5.0,
-                 session=None, open_timeout_s: float = 30.0) -> None:
+                 session=None, open_timeout_s: float = 30.0, zenoh_config: str | None = None) -> None:
         import time
 
         import zenoh
@@ -144,7 +64,7 @@ class PriorClient:
         self.timeout_s = timeout_s
         self._own = session is None
         if session is None:
-            zc = zenoh.Config()
+            zc = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()   # TLS, identity
             zc.insert_json5("mode", json.dumps("client"))
             zc.insert_json5("scouting/multicast/enabled", "false")
             zc.insert_json5("connect/endpoints", json.dumps([connect] if isinstance(connect, str) else list(connect)))
@@ -174,13 +94,13 @@ class PriorClient:
     def _ask(self, key: str, **fields) -> dict:
         self._seed = (self._seed + 1) % (2**62)
         fields.setdefault("seed", int(self._seed))
-        payload = encode_msg("prior_query", **fields)
+        payload = wire.encode("prior_query", **fields)
         try:
             replies = self.session.get(key, payload=payload, timeout=self.timeout_s)
             for reply in replies:
                 if reply.ok is None:
                     continue
-                return self._parse(reply.ok.payload.to_bytes())
+                return self._parse(reply.ok.payload.to_bytes(), fields)
         except PriorQueryError:
             raise
         except Exception as exc:  # a closed or broken session reads as "unavailable"
@@ -188,11 +108,19 @@ class PriorClient:
         raise PriorUnavailable(f"no prior service answered on {key} within {self.timeout_s}s")
 
     @staticmethod
-    def _parse(data: bytes) -> dict:
-        msg = msgpack.unpackb(data, raw=False)
-        if not msg.get("ok"):
-            raise PriorQueryError(msg.get("field", "?"), msg.get("error", "unknown error"))
-        return {k: wire._unpack_array(k, v, None).copy() if isinstance(v, dict) else v for k, v in msg.items()}
+    def _parse(data: bytes, query: dict) -> dict:
+        try:
+            msg = wire.decode(data, expect="prior_reply")
+        except wire.WireError as exc:            # a buggy or forged reply is refused, never handed on
+            raise PriorQueryError(f"reply.{exc.field}", exc.reason) from None
+        if not msg["ok"]:
+            raise PriorQueryError(msg["field"], msg["error"])
+        want = _reply_shapes(query)
+        for name, shape in want.items():
+            if name not in msg or msg[name].shape != shape:
+                got = msg[name].shape if name in msg else "nothing"
+                raise PriorQueryError(f"reply.{name}", f"shape {got}, the query asks for {shape}")
+        return {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in msg.items()}
 
     def explore(self, context, n: int = 1, horizon: int = 5, temperature: float = 1.0) -> np.ndarray:
         """Sequences continuing each context: [B,c,D] -> [B,n,horizon,D]."""

@@ -78,6 +78,7 @@ class SACPluginConfig:
 
 
 PLUGIN_KEYS = ("method", "checkpoint_replay", "prior_checkpoint", "prior_connect", "prior_run", "prior_timeout_s",
+               "prior_zenoh_config",
                "delta_start", "delta_anneal_samples", "context", "samples_ahead")
 
 
@@ -88,6 +89,8 @@ def plugin_config(preset: str, options: dict) -> SACPluginConfig:
     reg = {k: options[k] for k in ("delta_start", "delta_anneal_samples", "context") if k in options}
     connect = options.get("prior_connect") or ()
     prior = {"connect": (connect,) if isinstance(connect, str) else tuple(connect), "run": options.get("prior_run", "default")}
+    if options.get("prior_zenoh_config"):        # the prior session takes the service's identity (TLS, login)
+        prior["zenoh_config"] = str(options["prior_zenoh_config"])
     if "prior_timeout_s" in options:
         prior["timeout_s"] = float(options["prior_timeout_s"])
     return SACPluginConfig(method=options.get("method", "none"), checkpoint_replay=options.get("checkpoint_replay"),

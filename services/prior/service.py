@@ -1,12 +1,19 @@
 """``lsp serve prior``: the latent space prior as a Zenoh queryable (DESIGN.md "Prior service").
 
-Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a channel;
-``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups
+Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a bounded
+channel; ``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups
 explore queries with the same (context length, horizon, temperature) into one batched ``sample`` call
 and answers the rest one by one: plan queries are already one large batch (N candidates, KV-cached
-sampling, one batched decode). A query that fails validation gets an error reply naming the field
-(:func:`services.bus.prior_client.decode_query`); an exception while answering is replied as an error too,
-so the service keeps serving. Metrics (queries, errors, batch sizes, latency) go to ``metrics/prior/0``.
+sampling, one batched decode). Metrics (queries, errors, busy, deadline, batch sizes, latency) go to
+``metrics/prior/0``.
+
+What keeps the service serving (:class:`ServiceLimits`): a query that fails validation (the ``prior_query``
+wire kind, :func:`lsp_core.wire.decode`, whose per-query work cap covers every op) gets an error reply naming
+the field; when ``max_queued`` queries or ``max_queued_bytes`` are waiting a new one gets a ``busy`` error reply
+at once (memory stays bounded under a flood); a query not answered ``deadline_s`` after it arrived gets a
+``deadline`` error reply (inference runs in chunks of ``chunk_work`` latents and the deadline is checked between
+them); an exception while answering one query is that query's error reply; and nothing a query does ends a
+worker thread (a failure outside any query is logged and counted as ``prior/worker_errors``).
 """
 from __future__ import annotations
 
@@ -15,36 +22,68 @@ import queue
 import threading
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from lsp_core import wire
 from lsp_core.highlevel.kinematic_lowlevel import rollout_root_paths
-from services.bus.prior_client import QueryLimits, decode_query, encode_msg
 
 log = logging.getLogger("lsp.prior")
 
 
-class PriorEngine:
-    """Answers decoded queries with a frozen prior and VAE (no bus); ``answer_batch(list) -> list[dict]``."""
+class DeadlineExceeded(RuntimeError):
+    """A query ran past its deadline (:attr:`ServiceLimits.deadline_s`)."""
 
-    def __init__(self, vae, prior, seed: int = 0) -> None:
+
+@dataclass(frozen=True)
+class ServiceLimits:
+    """How much the service takes on at once (``lsp serve prior --max-queued --deadline-s``)."""
+
+    max_queued: int = 256              # queries waiting or being answered; beyond: a "busy" reply at once
+    max_queued_bytes: int = 64 << 20   # their payload bytes; beyond: "busy" (memory stays flat under a flood)
+    deadline_s: float = 10.0           # from arrival; past it a query gets a "deadline" reply instead of its answer
+    chunk_work: int = 1 << 14          # latents per inference chunk; the deadline is checked between chunks
+
+    def __post_init__(self) -> None:
+        if self.max_queued < 1 or self.max_queued_bytes < 1 or self.deadline_s <= 0 or self.chunk_work < 1:
+            raise ValueError(f"ServiceLimits needs max_queued, max_queued_bytes, chunk_work >= 1 and deadline_s > 0, "
+                             f"got {self}")
+
+
+class PriorEngine:
+    """Answers decoded queries with a frozen prior and VAE (no bus); ``answer_batch(list) -> list[dict | Exception]``."""
+
+    def __init__(self, vae, prior, seed: int = 0, chunk_work: int = ServiceLimits.chunk_work) -> None:
         self.vae, self.prior = vae, prior
-        self.limits = QueryLimits(latent_dim=prior.latent_dim)
+        self.limits = wire.QueryLimits(latent_dim=prior.latent_dim)
+        self.chunk_work = chunk_work
         self.generator = torch.Generator().manual_seed(seed)
         self.lock = threading.Lock()  # torch generators are not thread-safe
 
-    def _sample(self, context: np.ndarray, horizon: int, temperature: float, mixture_temperature: float) -> torch.Tensor:
+    def _rows(self, n_rows: int, per_row: int, deadline: float):
+        """Row slices of at most ``chunk_work`` latents each; raises DeadlineExceeded between chunks."""
+        step = max(1, self.chunk_work // max(1, per_row))
+        for start in range(0, n_rows, step):
+            if time.monotonic() > deadline:
+                raise DeadlineExceeded(f"not answered within the deadline ({start} of {n_rows} rows done)")
+            yield slice(start, min(n_rows, start + step))
+
+    def _sample(self, context: np.ndarray, horizon: int, temperature: float, mixture_temperature: float,
+                deadline: float = float("inf")) -> torch.Tensor:
         with self.lock:
             g = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
-        return self.prior.sample(torch.as_tensor(context), horizon, temperature, mixture_temperature, g)
+        ctx = torch.as_tensor(context)
+        parts = [self.prior.sample(ctx[rows], horizon, temperature, mixture_temperature, g)
+                 for rows in self._rows(ctx.shape[0], ctx.shape[1] + horizon, deadline)]
+        return torch.cat(parts)
 
-    def explore_group(self, queries: list[dict]) -> list[dict]:
+    def explore_group(self, queries: list[dict], deadline: float = float("inf")) -> list[dict]:
         """Same-shaped explore queries in one forward pass."""
         ctx = np.concatenate([np.repeat(q["context"], q["n"], axis=0) for q in queries])
         q0 = queries[0]
-        z = self._sample(ctx, q0["horizon"], q0["temperature"], q0["mixture_temperature"]).numpy()
+        z = self._sample(ctx, q0["horizon"], q0["temperature"], q0["mixture_temperature"], deadline).numpy()
         out, start = [], 0
         for q in queries:
             b, n = q["context"].shape[0], q["n"]
@@ -52,61 +91,84 @@ class PriorEngine:
             start += b * n
         return out
 
-    def option(self, q: dict) -> dict:
+    def option(self, q: dict, deadline: float = float("inf")) -> dict:
         first = q["first"]
         if q["k"] == 1:
             return {"latents": first[:, None].copy()}
-        rest = self._sample(first[:, None], q["k"] - 1, 0.0, 1.0).numpy()
+        rest = self._sample(first[:, None], q["k"] - 1, 0.0, 1.0, deadline).numpy()
         return {"latents": np.concatenate([first[:, None], rest], axis=1)}
 
     @torch.no_grad()
-    def plan(self, q: dict) -> dict:
+    def plan(self, q: dict, deadline: float = float("inf")) -> dict:
         ctx, n, h = q["context"], q["n"], q["horizon"]
         b = ctx.shape[0]
         rep = np.repeat(ctx, n, axis=0)
-        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"])
+        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"], deadline)
         history = torch.as_tensor(rep) if rep.shape[1] else torch.zeros(b * n, 1, z.shape[-1])
-        paths = rollout_root_paths(self.vae, history, z)
+        paths = torch.cat([rollout_root_paths(self.vae, history[rows], z[rows])
+                           for rows in self._rows(z.shape[0], history.shape[1] + h, deadline)])
         return {"latents": z.numpy().reshape(b, n, h, -1), "root_xy": paths.numpy().reshape(b, n, h, 2)}
 
     @torch.no_grad()
-    def score(self, q: dict) -> dict:
-        return {"log_prob": self.prior.log_prob(torch.as_tensor(q["z"])).numpy()}
+    def score(self, q: dict, deadline: float = float("inf")) -> dict:
+        z = torch.as_tensor(q["z"])
+        parts = [self.prior.log_prob(z[rows]) for rows in self._rows(z.shape[0], z.shape[1], deadline)]
+        return {"log_prob": torch.cat(parts).numpy()}
 
-    def answer_batch(self, queries: list[dict]) -> list[dict]:
-        results: list[dict | None] = [None] * len(queries)
+    def answer_batch(self, queries: list[dict], deadlines: list[float] | None = None) -> list:
+        """One result per query: the reply's arrays, or the exception that query raised (the others still answer)."""
+        deadlines = deadlines or [float("inf")] * len(queries)
+        results: list = [None] * len(queries)
         groups = defaultdict(list)
         for i, q in enumerate(queries):
             if q["op"] == "explore":
                 groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"])].append(i)
         for idx in groups.values():
-            for i, r in zip(idx, self.explore_group([queries[i] for i in idx])):
+            try:
+                answers = self.explore_group([queries[i] for i in idx], min(deadlines[i] for i in idx))
+            except Exception as exc:  # noqa: BLE001 -- the group's queries get this as their error reply
+                answers = [exc] * len(idx)
+            for i, r in zip(idx, answers):
                 results[i] = r
         for i, q in enumerate(queries):
             if results[i] is None:
-                results[i] = getattr(self, q["op"])(q)
+                try:
+                    results[i] = getattr(self, q["op"])(q, deadlines[i])
+                except Exception as exc:  # noqa: BLE001
+                    results[i] = exc
         return results
 
 
 def reply_bytes(ok: bool, **fields) -> bytes:
-    return encode_msg("prior_reply", ok=ok, **fields)
+    return wire.encode("prior_reply", ok=ok, **fields)
+
+
+def _error_field(exc: Exception) -> str:
+    return "deadline" if isinstance(exc, DeadlineExceeded) else "query"
 
 
 class PriorService:
-    """Queue + worker threads around a :class:`PriorEngine`; ``attach(session)`` declares the queryables."""
+    """Bounded queue + worker threads around a :class:`PriorEngine`; ``attach(session)`` declares the queryables."""
 
-    def __init__(self, engine: PriorEngine, workers: int = 2, max_batch_queries: int = 64) -> None:
+    COUNTS = ("prior/queries", "prior/errors", "prior/busy", "prior/deadline", "prior/worker_errors",
+              "prior/reply_failures", "prior/batches", "prior/latency_ms_sum", "prior/queued")
+
+    def __init__(self, engine: PriorEngine, workers: int = 2, max_batch_queries: int = 64,
+                 limits: ServiceLimits | None = None) -> None:
         self.engine, self.max_batch = engine, max_batch_queries
+        self.limits = limits or ServiceLimits()
         self.channel: queue.Queue = queue.Queue()
         self.stop = threading.Event()
-        self.counts = {"prior/queries": 0, "prior/errors": 0, "prior/batches": 0, "prior/latency_ms_sum": 0.0}
+        self.counts = dict.fromkeys(self.COUNTS, 0)
+        self.counts["prior/latency_ms_sum"] = 0.0
         self.count_lock = threading.Lock()
+        self._queued_bytes = 0
         self.threads = [threading.Thread(target=self._work, name=f"prior-worker-{i}", daemon=True) for i in range(workers)]
         self.entities: list = []
 
     def attach(self, declare, session) -> None:
         for key in ("prior/sample", "prior/score"):
-            declare(session.declare_queryable(key, lambda query, key=key: self.channel.put((time.monotonic(), key, query))))
+            declare(session.declare_queryable(key, lambda query, key=key: self.enqueue(key, query)))
         for t in self.threads:
             t.start()
 
@@ -114,6 +176,47 @@ class PriorService:
         self.stop.set()
         for t in self.threads:
             t.join(timeout=5)
+
+    def _count(self, **deltas) -> None:
+        with self.count_lock:
+            for name, delta in deltas.items():
+                self.counts[f"prior/{name}"] += delta
+
+    def _reply(self, query, key: str, data: bytes) -> None:
+        try:
+            query.reply(key, data)
+        except Exception as exc:  # noqa: BLE001 -- the querier may be gone; the service goes on
+            self._count(reply_failures=1)
+            log.debug("reply on %s failed: %s", key, exc)
+
+    def enqueue(self, key: str, query) -> None:
+        """The queryable's callback: admit the query, or reply ``busy`` at once when the queue is full."""
+        try:
+            payload = query.payload
+            data = b"" if payload is None else payload.to_bytes()
+        except Exception as exc:  # noqa: BLE001
+            self._count(queries=1, errors=1)
+            self._reply(query, key, reply_bytes(False, field="payload", error=f"unreadable payload: {exc}"))
+            return
+        if len(data) > wire.MAX_BYTES["prior_query"]:       # refused before it takes any queue memory
+            self._count(queries=1, errors=1)
+            self._reply(query, key, reply_bytes(False, field="size", error=f"{len(data)} bytes exceeds the cap of "
+                                                f"{wire.MAX_BYTES['prior_query']}"))
+            return
+        with self.count_lock:
+            waiting = self.counts["prior/queued"]
+            busy = waiting >= self.limits.max_queued or self._queued_bytes + len(data) > self.limits.max_queued_bytes
+            if busy:
+                self.counts["prior/busy"] += 1
+                self.counts["prior/queries"] += 1
+            else:
+                self.counts["prior/queued"] += 1
+                self._queued_bytes += len(data)
+        if busy:
+            self._reply(query, key, reply_bytes(False, field="busy", error=f"the prior service is busy ({waiting} "
+                                                "queries waiting); retry later"))
+            return
+        self.channel.put((time.monotonic(), key, query, data))
 
     def _drain(self) -> list:
         try:
@@ -127,42 +230,58 @@ class PriorService:
                 break
         return items
 
+    def _release(self, items: list) -> None:
+        """The queue budget of ``items`` is free again once they are answered (not when drained)."""
+        with self.count_lock:
+            self.counts["prior/queued"] -= len(items)
+            self._queued_bytes -= sum(len(item[3]) for item in items)
+
     def _work(self) -> None:
         torch.set_num_threads(1)
         while not self.stop.is_set():
             items = self._drain()
-            if items:
+            if not items:
+                continue
+            try:
                 self._serve(items)
+            except Exception:  # noqa: BLE001 -- a worker never dies: log, count, take the next queries
+                log.exception("prior worker: failure outside any query")
+                self._count(worker_errors=1)
+            finally:
+                self._release(items)
             del items  # a zenoh query is finalised when its last reference goes
 
     def _serve(self, items: list) -> None:
-        good, errors = [], 0
-        for arrived, key, query in items:
+        good, errors, expired = [], 0, 0
+        for arrived, key, query, data in items:
             try:
-                payload = query.payload
-                decoded = decode_query(b"" if payload is None else payload.to_bytes(), self.engine.limits)
+                if time.monotonic() - arrived > self.limits.deadline_s:
+                    raise DeadlineExceeded("waited past the deadline before a worker was free")
+                decoded = wire.decode(data, expect="prior_query", limits=self.engine.limits)
                 if (key == "prior/score") != (decoded["op"] == "score"):
                     raise wire.WireError("op", f"op {decoded['op']!r} is not served on {key}")
                 good.append((arrived, key, query, decoded))
             except wire.WireError as exc:
                 errors += 1
-                query.reply(key, reply_bytes(False, field=exc.field, error=exc.reason))
-        try:
-            results = self.engine.answer_batch([d for *_, d in good]) if good else []
-        except Exception as exc:  # answer every waiting query, keep serving
-            log.exception("prior batch failed")
-            results = None
-            for _, key, query, _ in good:
-                errors += 1
-                query.reply(key, reply_bytes(False, field="query", error=f"{type(exc).__name__}: {exc}"))
-        now = time.monotonic()
-        for (arrived, key, query, _), result in zip(good, results or []):
-            query.reply(key, reply_bytes(True, **result))
-        with self.count_lock:
-            self.counts["prior/queries"] += len(items)
-            self.counts["prior/errors"] += errors
-            self.counts["prior/batches"] += 1
-            self.counts["prior/latency_ms_sum"] += sum(1000 * (now - a) for a, *_ in good)
+                self._reply(query, key, reply_bytes(False, field=exc.field, error=exc.reason))
+            except DeadlineExceeded as exc:
+                expired += 1
+                self._reply(query, key, reply_bytes(False, field="deadline", error=str(exc)))
+        deadlines = [arrived + self.limits.deadline_s for arrived, *_ in good]
+        results = self.engine.answer_batch([d for *_, d in good], deadlines) if good else []
+        now, latency = time.monotonic(), 0.0
+        for (arrived, key, query, _), result in zip(good, results):
+            if isinstance(result, Exception):
+                expired += isinstance(result, DeadlineExceeded)
+                errors += not isinstance(result, DeadlineExceeded)
+                if not isinstance(result, DeadlineExceeded):
+                    log.warning("prior query failed: %s: %s", type(result).__name__, result)
+                self._reply(query, key, reply_bytes(False, field=_error_field(result),
+                                                    error=f"{type(result).__name__}: {result}"))
+            else:
+                latency += 1000 * (now - arrived)
+                self._reply(query, key, reply_bytes(True, **result))
+        self._count(queries=len(items), errors=errors, deadline=expired, batches=1, latency_ms_sum=latency)
 
 
 def main(args) -> int:
@@ -173,7 +292,8 @@ def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     torch.set_num_threads(max(1, args.threads))
     vae, prior = load_models(args.checkpoint, args.prior_name)
-    service = PriorService(PriorEngine(vae, prior, args.seed), workers=args.workers)
+    limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)
+    service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
         service.attach(bus.declare, bus.session)
         print(f"prior service ready: run {args.run!r}, checkpoint {args.checkpoint}, {args.workers} workers", flush=True)
@@ -184,8 +304,8 @@ def main(args) -> int:
                 with service.count_lock:
                     counts = dict(service.counts)
                 bus.publish_metrics(counts)
-                log.info("queries %d errors %d batches %d", counts["prior/queries"], counts["prior/errors"],
-                         counts["prior/batches"])
+                log.info("queries %d errors %d busy %d deadline %d batches %d", counts["prior/queries"],
+                         counts["prior/errors"], counts["prior/busy"], counts["prior/deadline"], counts["prior/batches"])
         service.close()
     return 0
 

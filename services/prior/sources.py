@@ -31,6 +31,7 @@ class PriorSourceConfig:
     run: str = "default"
     timeout_s: float = 1.0       # an explore query answers in milliseconds (issue 6 targets)
     retry_s: float = 1.0         # after a failure, fall back without asking for this long
+    zenoh_config: str | None = None   # the Zenoh json5 file (TLS, identity) of the client's own session
 
     def __post_init__(self) -> None:
         if self.timeout_s <= 0 or self.retry_s < 0:
@@ -58,7 +59,8 @@ class ResilientPrior:
     def _client(self):
         if self.client is None:
             self.client = PriorClient(connect=list(self.cfg.connect), run=self.cfg.run, timeout_s=self.cfg.timeout_s,
-                                      session=self.session, open_timeout_s=self.cfg.timeout_s)
+                                      session=self.session, open_timeout_s=self.cfg.timeout_s,
+                                      zenoh_config=self.cfg.zenoh_config)
         return self.client
 
     def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from lsp_core import wire
-from services.bus.prior_client import PriorClient, PriorQueryError, encode_msg
+from services.bus.prior_client import PriorClient, PriorQueryError
 from lsp_core.highlevel import integrations as integ
 
 torch.set_num_threads(1)
@@ -114,7 +114,7 @@ def test_bad_queries_get_error_replies_naming_the_field(service):
     wrong_version = msgpack.packb({"schema": wire.SCHEMA_VERSION + 7, "kind": "prior_query", "op": "explore"})
     assert _raw_query(client, "prior/sample", wrong_version)["field"] == "schema"
     assert _raw_query(client, "prior/sample", b"\xc1garbage")["field"] == "msgpack"
-    misrouted = encode_msg("prior_query", op="explore", context=ctx, n=1, horizon=2)
+    misrouted = wire.encode("prior_query", op="explore", context=ctx, n=1, horizon=2)
     assert _raw_query(client, "prior/score", misrouted)["field"] == "op"
     assert client.explore(ctx, 1, 2).shape == (1, 1, 2, 32)  # still serving
 

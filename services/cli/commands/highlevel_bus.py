@@ -98,7 +98,8 @@ def cmd_actor(args) -> int:
                                    seed=args.id if args.seed is None else args.seed, max_batches=args.max_batches,
                                    method=args.method, context=args.context, explore=_explore_config(args))
         prior_cfg = PriorSourceConfig(connect=tuple(args.prior_connect or ()), run=bus_cfg.run,
-                                      timeout_s=args.prior_timeout_s, retry_s=args.prior_retry_s)
+                                      timeout_s=args.prior_timeout_s, retry_s=args.prior_retry_s,
+                                      zenoh_config=bus_cfg.config_file)
     except ValueError as exc:
         raise SystemExit(f"lsp highlevel actor: {exc}") from None
     return serve(cfg, bus_cfg, args.vae_run, args.policy, _task_overrides(args), prior_cfg)
@@ -141,4 +142,6 @@ def sac_learner_overrides(args) -> dict:
     bus_cfg = bus_config_from_args(args)
     given.setdefault("prior_connect", list(bus_cfg.connect))
     given["prior_run"] = bus_cfg.run
+    if bus_cfg.config_file:
+        given["prior_zenoh_config"] = bus_cfg.config_file    # the prior session needs the same TLS identity
     return given

@@ -45,6 +45,10 @@ def register(cli) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--metrics-every-s", type=float, default=5.0)
+    p.add_argument("--max-queued", type=int, default=256,
+                   help="queries waiting for a worker before new ones get a 'busy' reply (default 256)")
+    p.add_argument("--deadline-s", type=float, default=10.0,
+                   help="a query not answered this long after it arrived gets a 'deadline' reply (default 10)")
     add_bus_flags(p)
 
     p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer")
@@ -221,7 +225,7 @@ def cmd_prior_sample(args) -> int:
 
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     ctx = np.zeros((args.batch, args.context, args.latent_dim), np.float32)
-    with PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s) as client:
+    with PriorClient(connect=connect, run=args.run, timeout_s=args.timeout_s, zenoh_config=args.zenoh_config) as client:
         start = time.perf_counter()
         if args.op == "explore":
             arrays = {"latents": client.explore(ctx, args.n, args.horizon, args.temperature)}
