@@ -1,7 +1,8 @@
 """Run directories and atomic files (DESIGN.md "Stages and the artifacts between them").
 
 A run directory holds ``config.json`` (the full typed config), checkpoints written
-atomically (temp file + ``os.replace``), ``metrics.jsonl`` (one flat dict per line, keys
+atomically (temp file + ``os.replace``; learner checkpoints with a SHA-256 beside them, :func:`save_checked`),
+``metrics.jsonl`` (one flat dict per line, keys
 namespaced like ``loss/recons``) and ``plots/*.png``.
 """
 from __future__ import annotations
@@ -57,6 +58,72 @@ def load_torch(path: str | os.PathLike) -> Any:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+class CorruptCheckpoint(ValueError):
+    """A checkpoint whose bytes do not match its checksum, that does not load, or that holds non-finite tensors."""
+
+
+def nonfinite_tensors(obj: Any, prefix: str = "") -> list[str]:
+    """Names (``a.b.c``) of the floating-point tensors/arrays in a nested dict/list with NaN or inf values."""
+    import numpy as np
+    import torch
+
+    if isinstance(obj, dict):
+        return [n for k, v in obj.items() for n in nonfinite_tensors(v, f"{prefix}{k}.")]
+    if isinstance(obj, (list, tuple)):
+        return [n for i, v in enumerate(obj) for n in nonfinite_tensors(v, f"{prefix}{i}.")]
+    if isinstance(obj, torch.Tensor) and obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+        return [prefix.rstrip(".")]
+    if isinstance(obj, np.ndarray) and obj.dtype.kind == "f" and not np.isfinite(obj).all():
+        return [prefix.rstrip(".")]
+    return []
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def checksum_path(path: str | os.PathLike) -> Path:
+    return Path(f"{path}.sha256")
+
+
+def save_checked(path: str | os.PathLike, obj: Any) -> None:
+    """``torch.save`` atomically with the file's SHA-256 beside it (``<path>.sha256``, written first), refusing
+    state with non-finite tensors (ValueError): a checkpoint is sound when written."""
+    import torch
+
+    bad = nonfinite_tensors(obj)
+    if bad:
+        raise ValueError(f"refusing to checkpoint non-finite tensors: {bad[:5]}")
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+        with atomic_path(checksum_path(path)) as sum_tmp:
+            sum_tmp.write_text(file_sha256(tmp) + "\n")
+
+
+def load_checked(path: str | os.PathLike) -> Any:
+    """Load a :func:`save_checked` file: the checksum must match (a file without one, from before checksums,
+    loads with only the finite check) and every tensor must be finite; else :class:`CorruptCheckpoint`."""
+    side = checksum_path(path)
+    if side.exists():
+        want, got = side.read_text().strip(), file_sha256(path)
+        if want != got:
+            raise CorruptCheckpoint(f"{path}: SHA-256 {got[:12]}... does not match the stored {want[:12]}...")
+    try:
+        state = load_torch(path)
+    except Exception as exc:  # torch raises many types for damaged zip archives
+        raise CorruptCheckpoint(f"{path} does not load: {type(exc).__name__}: {exc}") from None
+    bad = nonfinite_tensors(state)
+    if bad:
+        raise CorruptCheckpoint(f"{path} holds non-finite tensors: {bad[:5]}")
+    return state
+
+
 def save_png(fig, path: str | os.PathLike, dpi: int = 100, **savefig_kwargs) -> Path:
     """Write a matplotlib figure as PNG atomically (parents created) and close it; returns the path."""
     import matplotlib.pyplot as plt
@@ -66,6 +133,22 @@ def save_png(fig, path: str | os.PathLike, dpi: int = 100, **savefig_kwargs) -> 
         fig.savefig(tmp, format="png", dpi=dpi, **savefig_kwargs)
     plt.close(fig)
     return path
+
+
+def run_identity(run_dir: str | os.PathLike, name: str = "learner_id") -> str:
+    """The identity a service of this run announces (e.g. the learner's id in its weights, DESIGN.md "Trust"):
+    ``<run_dir>/<name>``, a random hex id written once (atomically) and read back on every restart."""
+    import uuid
+
+    path = Path(run_dir) / name
+    if path.exists():
+        value = path.read_text().strip()
+        if value and all(c in "0123456789abcdef" for c in value):
+            return value
+    value = uuid.uuid4().hex
+    with atomic_path(path) as tmp:
+        tmp.write_text(value + "\n")
+    return value
 
 
 def config_to_dict(cfg: Any) -> dict:

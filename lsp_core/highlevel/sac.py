@@ -133,6 +133,16 @@ class TwinCritic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
+def _finite_step(loss: torch.Tensor, params, optimizer) -> bool:
+    """``optimizer.step()`` when ``loss`` and every gradient are finite, else clear the gradients; whether it stepped."""
+    params = list(params)
+    if bool(torch.isfinite(loss)) and all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params):
+        optimizer.step()
+        return True
+    optimizer.zero_grad(set_to_none=True)
+    return False
+
+
 class SACLearner:
     """``step(batch) -> metrics``; ``state_dict`` / ``load_state_dict`` cover nets, optimisers, alpha and counters.
 
@@ -185,21 +195,28 @@ class SACLearner:
         return loss, logp.detach(), metrics
 
     def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One gradient step on critics, policy and temperature; returns flat metrics."""
+        """One gradient step on critics, policy and temperature; returns flat metrics.
+
+        Each of the three updates happens only when its loss and gradients are finite; otherwise the step stops
+        there (version unchanged) and returns ``{"train/skipped_nonfinite": 1}`` (DESIGN.md "Trust")."""
+        skipped = {"train/skipped_nonfinite": 1.0, "sac/version": float(self.version)}
         critic_loss, metrics = self._critic_loss(batch)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        if not _finite_step(critic_loss, self.critic.parameters(), self.critic_opt):
+            return skipped
         self.critic.requires_grad_(False)
         policy_loss, logp, pol_metrics = self._policy_loss(batch)
         self.policy_opt.zero_grad(set_to_none=True)
         policy_loss.backward()
-        self.policy_opt.step()
         self.critic.requires_grad_(True)
+        if not _finite_step(policy_loss, self.policy.parameters(), self.policy_opt):
+            return skipped
         alpha_loss = -(self.log_alpha * (logp + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        if not _finite_step(alpha_loss, [self.log_alpha], self.alpha_opt):
+            return skipped
         with torch.no_grad():
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
                 tp.lerp_(p, self.cfg.tau)

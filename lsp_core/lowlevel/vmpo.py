@@ -180,6 +180,11 @@ def gaussian_log_prob(mean: torch.Tensor, std: torch.Tensor, actions: torch.Tens
     return (-0.5 * z ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
+def grads_finite(params) -> bool:
+    """True when every gradient of ``params`` (tensors with ``.grad``) is finite (None counts as finite)."""
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+
+
 class VMPOLearner:
     """V-MPO learner. Call sequence: ``step(batch)`` repeatedly; ``policy_weights()`` whenever the
     caller wants to broadcast; ``state_dict()`` / ``load_state_dict()`` to checkpoint and resume.
@@ -201,7 +206,10 @@ class VMPOLearner:
         self.version = 0
 
     def step(self, batch: Unroll) -> dict[str, float]:
-        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``)."""
+        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``).
+
+        A batch whose loss or gradients are not finite changes nothing (no optimiser step, same version) and
+        returns ``{"train/skipped_nonfinite": 1}`` (DESIGN.md "Trust": never adopt non-finite weights)."""
         cfg = self.cfg
         batch = batch.to(self.device)
         values = self.critic(batch.obs_value)                                   # [T+1, B, K]
@@ -226,6 +234,10 @@ class VMPOLearner:
         self.dual_optimizer.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = nn.utils.clip_grad_norm_([*self.policy.parameters(), *self.critic.parameters()], cfg.max_grad_norm)
+        if not (torch.isfinite(total) and torch.isfinite(grad_norm) and grads_finite([self.log_duals])):
+            self.optimizer.zero_grad(set_to_none=True)      # a batch that would poison the networks: skipped
+            self.dual_optimizer.zero_grad(set_to_none=True)
+            return {"train/skipped_nonfinite": 1.0, "train/version": self.version}
         self.optimizer.step()
         self.dual_optimizer.step()
         with torch.no_grad():

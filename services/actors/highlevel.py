@@ -32,9 +32,11 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
+from lsp_core import wire
 from lsp_core.highlevel import integrations as integ
 from services.actors.lowlevel import EpisodeStats
 
@@ -81,6 +83,26 @@ def policy_from_weights(msg: dict, reuse=None):
     policy.shape = shape
     policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in msg["params"].items()})
     return policy.eval()
+
+
+def weights_validator(task, method: str) -> Callable[[dict], None]:
+    """``validate(msg)`` for :class:`~services.bus.session.ZenohWeightsSource`: a SAC policy for this task's
+    observation and latent sizes (:func:`services.actors.weights_check.check_weights`) with a schedule
+    (:func:`learner_schedule`) this actor's method can follow."""
+    from lsp_core.highlevel.sac import TanhGaussianPolicy
+    from services.actors.weights_check import WeightsRefused, check_weights
+
+    expect = {"net": SAC_ARCH, "obs_dim": int(task.obs_dim), "act_dim": int(task.latent_dim)}
+
+    def validate(msg: dict) -> None:
+        check_weights(msg, expect, lambda a: TanhGaussianPolicy(a["obs_dim"], a["act_dim"], a["hidden"], a["layers"]))
+        samples, gamma, k = learner_schedule(msg["arch"], method)
+        budget = msg["arch"].get("samples_budget", 0)
+        if not (0 <= samples <= wire.MAX_INT and 0 < gamma <= 1 and 1 <= k <= 1024) or \
+                isinstance(budget, bool) or not isinstance(budget, int) or budget < 0:
+            raise WeightsRefused("arch", f"schedule samples {samples}, gamma {gamma}, option_length {k}, "
+                                 f"samples_budget {budget!r} out of range")
+    return validate
 
 
 def learner_schedule(arch: dict, method: str) -> tuple[int, float, int]:
@@ -169,19 +191,27 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
     gen = torch.Generator().manual_seed(cfg.seed)
     stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
     base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
-    held = None
+    held, refused = None, 0
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
         if newest is not None and newest is not held:      # the source keeps only weights that supersede
-            version, held = int(newest["version"]), newest
-            policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
-            base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
+            held = newest
+            try:
+                base_samples, gamma, k = learner_schedule(newest["arch"], cfg.method)
+                if stepper is not None and (stepper.k, stepper.gamma) != (k, gamma):
+                    raise ValueError(f"the learner changed option_length/gamma from {(stepper.k, stepper.gamma)} "
+                                     f"to {(k, gamma)}")
+                policy = policy_from_weights(newest, reuse=policy) if newest["version"] > 0 else None   # 0: warm-up
+            except (ValueError, RuntimeError, KeyError) as exc:   # keep acting with the current weights
+                refused += 1
+                log.warning("actor %d: weights version %s refused, keeping version %d: %s", cfg.actor_id,
+                            newest.get("version"), version, exc)
+                continue
+            version = int(newest["version"])
             budget = newest["arch"].get("samples_budget")       # None: the learner sets no limit
             own_steps, applied = 0, applied + 1
             if stepper is None:
                 stepper = HighLevelStepper(cfg, task, prior_source, k, gamma)
-            elif (stepper.k, stepper.gamma) != (k, gamma):
-                raise ValueError(f"the learner changed option_length/gamma from {(stepper.k, stepper.gamma)} to {(k, gamma)}")
         if version < 0 or not sink.ready():
             stop.wait(0.05)
             continue
@@ -198,6 +228,7 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         if report is not None:
             stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
                      "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
+                     "weights_refused": refused + getattr(weights, "refused", 0),
                      **stepper.counts(base_samples + own_steps)}
             report({**stats, **getattr(prior_source, "counts", {})})
     return sent
@@ -217,7 +248,7 @@ def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "
     vae = load_vae(vae_run).requires_grad_(False).eval()
     task = make_kinematic_task(cfg.task, vae, cfg.envs, **(task_overrides or {}))
     with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:
-        source = ZenohWeightsSource(bus, policy_name)
+        source = ZenohWeightsSource(bus, policy_name, weights_validator(task, cfg.method))
         sink = ZenohTrajectorySink(bus, cfg.actor_id, kind="transitions")
         prior = ResilientPrior(prior_cfg or PriorSourceConfig(run=bus_cfg.run), bus.session) if cfg.needs_prior else None
         while not stop.is_set() and source.latest() is None:

@@ -152,10 +152,17 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
     obs = envs.reset()
     episodes = EpisodeStats(cfg.envs_per_actor)
     policy, version, sent, env_steps, start, waiting, held = None, -1, 0, 0, time.monotonic(), False, None
+    refused = 0
     while not stop.is_set() and (cfg.max_unrolls is None or sent < cfg.max_unrolls):
         newest = weights.latest()
         if newest is not None and newest is not held:      # the source keeps only weights that supersede
-            policy, version, held = load_policy(newest, reuse=policy), int(newest["version"]), newest
+            held = newest
+            try:
+                policy, version = load_policy(newest, reuse=policy), int(newest["version"])
+            except (ValueError, RuntimeError, KeyError) as exc:   # keep acting with the current weights
+                refused += 1
+                log.warning("actor %d: weights version %s refused, keeping version %d: %s", cfg.actor_id,
+                            newest.get("version"), version, exc)
         if policy is None or not sink.ready():
             if policy is not None and not waiting:
                 log.info("actor %d: no learner alive; waiting (unrolls paused)", cfg.actor_id)
@@ -170,7 +177,8 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
         if report is not None:
             elapsed = max(time.monotonic() - start, 1e-9)
             report({"unrolls": sent, "env_steps": env_steps, "env_steps_per_s": env_steps / elapsed,
-                    "policy_version": version, "episodes": unroll["episode_lengths"],
+                    "policy_version": version, "weights_refused": refused + getattr(weights, "refused", 0),
+                    "episodes": unroll["episode_lengths"],
                     "episode_returns": unroll["episode_returns"]})
     return sent
 
@@ -214,14 +222,25 @@ class _ThrottledReport:
                      stats["env_steps"], stats["env_steps_per_s"], stats["policy_version"])
 
 
+def weights_validator(envs, policy_keys: tuple[str, ...] = POLICY_KEYS) -> Callable[[dict], None]:
+    """``validate(msg)`` for :class:`~services.bus.session.ZenohWeightsSource`: the weights must describe a
+    D2RL Gaussian policy for this env's policy input and actuators (:func:`services.actors.weights_check.check_weights`)."""
+    from lsp_core.models.d2rl import policy_from_arch
+    from services.actors.weights_check import check_weights
+
+    expect = {"net": "gaussian_d2rl", "in_dim": int(flatten_obs(envs.reset(), policy_keys).shape[1]),
+              "act_dim": len(envs.actuator_names)}
+    return lambda msg: check_weights(msg, expect, policy_from_arch)
+
+
 def serve(cfg: ActorConfig, bus_cfg, env_factory: Callable[[], object], policy_name: str = "lowlevel") -> int:
     """``lsp actor`` (STYLE.md shape C): join the bus, fetch the learner's weights, unroll until stopped."""
     from services.bus.session import Bus, StopOnSignal, ZenohTrajectorySink, ZenohWeightsSource
 
     with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:
-        source = ZenohWeightsSource(bus, policy_name)
-        sink = ZenohTrajectorySink(bus, cfg.actor_id)
         envs = env_factory()
+        source = ZenohWeightsSource(bus, policy_name, weights_validator(envs, cfg.policy_keys))
+        sink = ZenohTrajectorySink(bus, cfg.actor_id)
         while not stop.is_set() and source.latest() is None:
             if not source.fetch(timeout_s=2.0):
                 log.info("actor %d: waiting for weights on weights/%s", cfg.actor_id, policy_name)

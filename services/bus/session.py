@@ -20,6 +20,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Callable
 
 from lsp_core import wire
 
@@ -203,39 +204,91 @@ class AliveSet:
         bus.declare(bus.session.liveliness().declare_subscriber(pattern, on_change, history=True))
 
 
-def replaces(current: dict | None, offered: dict) -> bool:
-    """Whether weights ``offered`` supersede ``current``: a higher version of the same learner process, or any
-    version of another one (a learner restarted from its checkpoint resumes at a lower version than it had
-    published; its actors follow it instead of waiting for it to pass their old version)."""
-    return (current is None or offered.get("incarnation") != current.get("incarnation")
-            or offered["version"] > current["version"])
+def replaces(current: dict | None, offered: dict, restarted: bool = False) -> bool:
+    """Whether weights ``offered`` supersede ``current`` (DESIGN.md "Trust").
+
+    Weights come from one learner identity (``learner_id``, persisted in the run directory: the first weights an
+    actor takes fix it; another identity never replaces them). Within one learner process (``incarnation``) only
+    a higher version supersedes. A new incarnation of the same learner -- restarted from its checkpoint, so
+    usually at a lower version -- supersedes only once the learner's liveliness token has changed since the held
+    weights were taken (``restarted``): a restart always declares a new token, a peer that merely claims a new
+    incarnation does not make the running learner's token change.
+    """
+    if current is None:
+        return True
+    if offered.get("learner_id") != current.get("learner_id"):
+        return False
+    if offered.get("incarnation") == current.get("incarnation"):
+        return offered["version"] > current["version"]
+    return restarted
 
 
 class ZenohWeightsSource:
     """WeightsSource on the bus: a subscriber on ``weights/<policy>`` plus a query to the learner's
-    queryable for late joiners. ``latest()`` never blocks; ``fetch(timeout_s)`` asks the queryable."""
+    queryable for late joiners. ``latest()`` never blocks; ``fetch(timeout_s)`` asks the queryable.
 
-    def __init__(self, bus: Bus, policy: str = "lowlevel") -> None:
-        self.bus, self.key = bus, f"weights/{policy}"
+    ``validate(msg)`` (e.g. :func:`services.actors.weights_check.check_weights` for the actor's network) runs on
+    every decoded message before it may supersede the held weights; a ValueError refuses it. ``counts`` holds
+    ``refused_wire`` (not a valid message), ``refused_arch`` (does not fit the network), ``refused_identity``
+    (another learner id) and ``held_back`` (a new incarnation waiting for the learner's liveliness to change).
+    """
+
+    def __init__(self, bus: Bus, policy: str = "lowlevel", validate: Callable[[dict], None] | None = None) -> None:
+        import zenoh
+
+        self.bus, self.key, self.validate = bus, f"weights/{policy}", validate
         self._lock = threading.Lock()
         self._latest: dict | None = None
-        self.refused = 0
+        self._pending: dict | None = None
+        self._events, self._events_at_adoption = 0, 0
+        self.counts: collections.Counter = collections.Counter()
         self._log = _RateLimitedLog()
+        self._kind_put = zenoh.SampleKind.PUT
+        bus.declare(bus.session.liveliness().declare_subscriber("alive/learner/*", self._on_learner, history=True))
         bus.declare(bus.session.declare_subscriber(self.key, lambda sample: self._offer(sample.payload.to_bytes(), "put")))
+
+    @property
+    def refused(self) -> int:
+        """Weights messages refused for any reason."""
+        return self.counts["refused_wire"] + self.counts["refused_arch"] + self.counts["refused_identity"]
+
+    def _on_learner(self, sample) -> None:
+        with self._lock:
+            self._events += 1
+            pending, self._pending = self._pending, None
+            if pending is not None and replaces(self._latest, pending, restarted=True):
+                self._adopt(pending)
+
+    def _adopt(self, msg: dict) -> None:
+        if self._latest is not None and msg["version"] <= self._latest["version"]:
+            log.info("%s: a restarted learner (resumed at version %d, held %d); following it", self.key,
+                     msg["version"], self._latest["version"])
+        self._latest, self._events_at_adoption = msg, self._events
 
     def _offer(self, data: bytes, origin: str) -> None:
         try:
             msg = wire.decode(data, expect="weights")
         except wire.WireError as exc:
-            self.refused += 1
+            self.counts["refused_wire"] += 1
             self._log.warning(origin, "refused weights from %s (%s): %s", self.key, origin, exc)
             return
+        try:
+            if self.validate is not None:
+                self.validate(msg)
+        except ValueError as exc:
+            self.counts["refused_arch"] += 1
+            self._log.warning(f"{origin}:arch", "refused weights from %s (%s): %s", self.key, origin, exc)
+            return
         with self._lock:
-            if replaces(self._latest, msg):
-                if self._latest is not None and msg["version"] <= self._latest["version"]:
-                    log.info("%s: a new learner process (resumed at version %d, held %d); following it", self.key,
-                             msg["version"], self._latest["version"])
-                self._latest = msg
+            if self._latest is not None and msg.get("learner_id") != self._latest.get("learner_id"):
+                self.counts["refused_identity"] += 1
+                self._log.warning(f"{origin}:id", "refused weights on %s from learner id %r (following %r)", self.key,
+                                  msg.get("learner_id"), self._latest.get("learner_id"))
+            elif replaces(self._latest, msg, restarted=self._events > self._events_at_adoption):
+                self._adopt(msg)
+            elif msg.get("incarnation") != self._latest.get("incarnation"):
+                self.counts["held_back"] += 1          # adopted if the learner's liveliness changes (a restart)
+                self._pending = msg
 
     def fetch(self, timeout_s: float = 2.0) -> bool:
         """Query the learner for its current weights; True when a valid reply arrived."""
@@ -278,11 +331,12 @@ class ZenohTrajectorySink:
 class WeightsServer:
     """Learner side of ``weights/<policy>``: publishes new versions and answers queries with the latest."""
 
-    def __init__(self, bus: Bus, policy: str = "lowlevel") -> None:
+    def __init__(self, bus: Bus, policy: str = "lowlevel", learner_id: str | None = None) -> None:
         self.key = f"weights/{policy}"
         self._latest: bytes | None = None
         self.version = -1
         self.incarnation = uuid.uuid4().hex         # this learner process (see :func:`replaces`)
+        self.learner_id = learner_id                # this run's learner (runs/<name>/learner_id)
         self.pub = bus.declare(bus.session.declare_publisher(self.key))
         bus.declare(bus.session.declare_queryable(self.key, self._answer))
 
@@ -293,8 +347,9 @@ class WeightsServer:
 
     def publish(self, version: int, arch: dict, params: dict) -> int:
         """Encode and broadcast; returns the message size in bytes."""
+        ident = {"learner_id": self.learner_id} if self.learner_id else {}
         data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params,
-                           incarnation=self.incarnation)
+                           incarnation=self.incarnation, **ident)
         self._latest, self.version = data, int(version)
         self.pub.put(data)
         return len(data)

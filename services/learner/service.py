@@ -173,32 +173,51 @@ BASELINE_NAME = "learner_000000000.pt"
 
 
 class Checkpoints:
-    """``<dir>/learner_<version>.pt`` written atomically; keeps the newest N; loads the newest loadable one."""
+    """``<dir>/learner_<version>.pt`` written atomically with a SHA-256 beside it (``.pt.sha256``); keeps the newest
+    N; loads the newest sound one.
+
+    Loading verifies the checksum and that every tensor is finite (:func:`lsp_core.runio.load_checked`); a corrupt
+    file is moved aside to ``<name>.corrupt`` with a warning (so it is neither resumed nor counted by the
+    rotation) and the next older one is tried. The rotation never deletes the file it just wrote, so the last
+    sound checkpoint always stays.
+    """
 
     def __init__(self, directory: Path, keep: int) -> None:
         self.directory, self.keep = Path(directory), keep
+        self.moved_aside: list[Path] = []
 
     def paths(self) -> list[Path]:
         found = [(int(m.group(1)), p) for p in self.directory.glob("learner_*.pt") if (m := _CKPT.match(p.name))]
         return [p for _, p in sorted(found, reverse=True)]
 
     def save(self, state: dict, version: int) -> Path:
-        from lsp_core.runio import save_torch
+        from lsp_core.runio import checksum_path, save_checked
 
         path = self.directory / f"learner_{version:09d}.pt"
-        save_torch(path, state)
-        for old in [p for p in self.paths() if p.name != BASELINE_NAME][self.keep:]:
+        save_checked(path, state)              # refuses non-finite state (ValueError)
+        for old in [p for p in self.paths() if p.name not in (BASELINE_NAME, path.name)][self.keep - 1:]:
             old.unlink(missing_ok=True)          # version 0 stays: the untrained baseline of learning checks
+            checksum_path(old).unlink(missing_ok=True)
         return path
 
+    def _move_aside(self, path: Path, why: Exception) -> None:
+        from lsp_core.runio import checksum_path
+
+        target = path.with_name(f"{path.name}.corrupt")
+        log.warning("checkpoint %s is not sound (%s); moved aside to %s, trying an older one", path, why, target.name)
+        path.replace(target)
+        if checksum_path(path).exists():
+            checksum_path(path).replace(checksum_path(target))
+        self.moved_aside.append(target)
+
     def load_latest(self) -> tuple[dict, Path] | None:
-        from lsp_core.runio import load_torch
+        from lsp_core.runio import load_checked
 
         for path in self.paths():
             try:
-                return load_torch(path), path
+                return load_checked(path), path
             except Exception as exc:  # a checkpoint damaged outside our atomic writes: fall back to an older one
-                log.warning("checkpoint %s unreadable (%s); trying an older one", path, exc)
+                self._move_aside(path, exc)
         return None
 
 
@@ -226,7 +245,15 @@ class LearnerCore:
         return self.algo.version
 
     def ingest(self, unrolls: list[dict]) -> None:
+        from lsp_core import wire
+
         for msg in unrolls:
+            try:
+                wire.check_bounds(msg)          # the wire bounds again: messages may come from anywhere in-process
+            except wire.WireError as exc:
+                self.counts["dropped_bounds"] += 1
+                log.warning("dropped %s from actor %s: %s", msg.get("kind"), msg.get("actor_id"), exc)
+                continue
             transitions = msg.get("kind") == "transitions"      # SAC: [N] rows; V-MPO unroll: [T, B] steps
             self.counts["unrolls"] += 1
             self.counts["env_steps"] += len(msg["actions"]) if transitions else int(np.prod(msg["actions"].shape[:2]))
@@ -242,12 +269,38 @@ class LearnerCore:
         batch = self.feeder.next_batch(self.algo.version)
         if batch is None:
             return None
-        self.last_metrics = self.algo.step(batch)
+        metrics = self.algo.step(batch)
+        if metrics.get("train/skipped_nonfinite"):     # the algorithm refused a batch with non-finite loss/gradients
+            self.counts["skipped_nonfinite"] += 1
+            return metrics
+        self.last_metrics = metrics
         self.counts["updates"] += 1
         return self.last_metrics
 
-    def save(self) -> Path:
-        return self.checkpoints.save(self.algo.state_dict(), self.algo.version)
+    def weights_sound(self) -> bool:
+        """Whether the policy's parameters are all finite (checked before every broadcast)."""
+        _, params = self.algo.policy_weights()
+        return all(np.isfinite(np.asarray(v)).all() for v in params.values())
+
+    def rollback(self) -> bool:
+        """Non-finite weights: count, and go back to the newest sound checkpoint (True when one loaded)."""
+        self.counts["rollbacks_nonfinite"] += 1
+        found = self.checkpoints.load_latest()
+        if found is None:
+            log.error("policy weights are not finite and no sound checkpoint exists; not publishing them")
+            return False
+        self.algo.load_state_dict(found[0])
+        log.error("policy weights are not finite; rolled back to %s (version %d)", found[1], self.algo.version)
+        return True
+
+    def save(self) -> Path | None:
+        """Checkpoint the current state; non-finite state is never written (rolled back instead; returns None)."""
+        try:
+            return self.checkpoints.save(self.algo.state_dict(), self.algo.version)
+        except ValueError as exc:
+            log.error("%s", exc)
+            self.rollback()
+            return None
 
     def summary(self) -> dict:
         lags = getattr(self.feeder, "lags", [])
@@ -297,7 +350,7 @@ class _Rates:
 
 def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: dict | None = None, ident: str = "0") -> int:
     """Service main (STYLE.md shape C): resume, publish weights, then drain/train/publish/checkpoint until stopped."""
-    from lsp_core.runio import MetricsWriter, write_json
+    from lsp_core.runio import MetricsWriter, run_identity, write_json
     from services.bus.session import Bus, StopOnSignal, TrajectoryInbox, WeightsServer
 
     run_dir = Path(run_dir)
@@ -311,7 +364,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
     rates = _Rates()
     with StopOnSignal() as stop, Bus(bus_cfg, "learner", ident, stop) as bus:
         inbox = TrajectoryInbox(bus, cfg.inbox_capacity, getattr(core.feeder, "message_kind", "unroll"))
-        server = WeightsServer(bus, cfg.policy)
+        server = WeightsServer(bus, cfg.policy, run_identity(run_dir))    # actors follow this learner across restarts
         server.publish(core.algo.version, *core.algo.policy_weights())
         last_metrics = last_ckpt = time.monotonic()
         trained = False
@@ -320,7 +373,10 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
             trained = core.train_once() is not None
             if (trained and core.algo.version - server.version >= cfg.publish_every) or \
                     (not trained and core.algo.version > server.version):   # idle: actors get the newest weights
-                server.publish(core.algo.version, *core.algo.policy_weights())
+                if core.weights_sound():                 # never broadcast non-finite weights
+                    server.publish(core.algo.version, *core.algo.policy_weights())
+                else:
+                    core.rollback()
             now = time.monotonic()
             if now - last_metrics >= cfg.metrics_every_s:
                 summary = {**core.summary(), **{f"learner/{k}": v for k, v in inbox.counts.items()}}
@@ -334,6 +390,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
                 last_ckpt = now
         if cfg.train:
             path = core.save()
-            log.info("final checkpoint %s (version %d)", path, core.algo.version)
+            if path is not None:
+                log.info("final checkpoint %s (version %d)", path, core.algo.version)
     writer.close()
     return 0

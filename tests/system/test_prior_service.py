@@ -154,3 +154,63 @@ def test_dead_service_means_fallback_then_recovery(service):
         if from_prior.any():
             break
     assert from_prior.any() and (np.abs(z[from_prior]) < 1).all()
+
+
+# --- hostile clients (DESIGN.md "Trust"): overflow shapes, work caps, a flood, deadlines ---
+
+def _overflow_query(op: str) -> bytes:
+    name = "z" if op == "score" else "context"
+    fields = {"z": np.zeros((1, 1, 32), np.float32)} if op == "score" else \
+        {"context": np.zeros((1, 1, 32), np.float32), "n": 1, "horizon": 2}
+    raw = msgpack.unpackb(wire.encode("prior_query", op=op, **fields), raw=False)
+    raw[name] = {"dtype": "float32", "shape": [2**32, 2**32, 0], "data": b""}   # int64 size arithmetic wraps to 0
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+def test_overflow_shapes_on_every_queryable_leave_every_worker_serving(service):
+    client = service[0]
+    for _ in range(3):                                   # more than the service's 2 workers
+        assert _raw_query(client, "prior/sample", _overflow_query("explore"))["field"] == "context"
+        assert _raw_query(client, "prior/sample", _overflow_query("plan"))["field"] == "context"
+        assert _raw_query(client, "prior/score", _overflow_query("score"))["field"] == "z"
+    with pytest.raises(PriorQueryError, match="'k'.*work cap"):
+        client.option(np.zeros((4096, 32), np.float32), 1000)      # B x k is capped like every op
+    shapes = [client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape for _ in range(10)]
+    assert shapes == [(1, 1, 2, 32)] * 10
+
+
+def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
+    import psutil
+
+    client, state, _ = service
+    proc = psutil.Process(state["proc"].pid)
+    rss_before = proc.memory_info().rss
+    big = wire.encode("prior_query", op="explore", context=np.zeros((4096, 14, 32), np.float32), n=1, horizon=1)
+    assert len(big) > 7 << 20                          # 40 of them: 290 MB offered at once
+    handlers = [client.session.get("prior/sample", payload=big, timeout=60.0) for _ in range(40)]
+    replies = []
+    for handler in handlers:
+        for reply in handler:
+            assert reply.ok is not None, f"error reply: {reply.err.payload.to_string()}"
+            replies.append(wire.decode(reply.ok.payload.to_bytes(), expect="prior_reply"))
+    busy = [r for r in replies if not r["ok"] and r["field"] == "busy"]
+    answered = [r for r in replies if r["ok"]]
+    assert len(replies) == 40 and busy and answered and len(busy) + len(answered) == 40
+    growth_mb = (proc.memory_info().rss - rss_before) / 2**20
+    assert growth_mb < 400, f"the service grew {growth_mb:.0f} MB under the flood"
+    assert client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape == (1, 1, 2, 32)
+
+
+def test_engine_deadlines_and_chunking(tiny_models):
+    from services.prior.service import DeadlineExceeded, PriorEngine
+
+    _, vae, prior = tiny_models
+    first = np.tanh(np.random.default_rng(0).normal(size=(6, 32))).astype(np.float32)
+    whole = PriorEngine(vae, prior).option({"first": first, "k": 5})["latents"]
+    chunked = PriorEngine(vae, prior, chunk_work=5).option({"first": first, "k": 5})["latents"]   # one row a chunk
+    assert np.allclose(whole, chunked, atol=1e-5)      # deterministic option: chunks change nothing
+    plan = {"op": "plan", "context": np.zeros((1, 1, 32), np.float32), "n": 64, "horizon": 8, "temperature": 1.0,
+            "mixture_temperature": 1.0}
+    results = PriorEngine(vae, prior, chunk_work=9).answer_batch([plan, {"op": "option", "first": first, "k": 2}],
+                                                                 [time.monotonic() - 1.0, float("inf")])
+    assert isinstance(results[0], DeadlineExceeded) and results[1]["latents"].shape == (6, 2, 32)
