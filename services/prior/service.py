@@ -115,6 +115,19 @@ class PriorEngine:
         parts = [self.prior.log_prob(z[rows]) for rows in self._rows(z.shape[0], z.shape[1], deadline)]
         return {"log_prob": torch.cat(parts).numpy()}
 
+    def _split(self, queries: list[dict], group: list[int]) -> list[list[int]]:
+        """A group of explore queries in parts of at most ``limits.max_work`` latents (memory per call bounded)."""
+        parts, work = [[]], 0
+        for i in group:
+            q = queries[i]
+            cost = q["context"].shape[0] * q["n"] * (q["context"].shape[1] + q["horizon"])
+            if parts[-1] and work + cost > self.limits.max_work:
+                parts.append([])
+                work = 0
+            parts[-1].append(i)
+            work += cost
+        return parts
+
     def answer_batch(self, queries: list[dict], deadlines: list[float] | None = None) -> list:
         """One result per query: the reply's arrays, or the exception that query raised (the others still answer)."""
         deadlines = deadlines or [float("inf")] * len(queries)
@@ -123,11 +136,11 @@ class PriorEngine:
         for i, q in enumerate(queries):
             if q["op"] == "explore":
                 groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"])].append(i)
-        for idx in groups.values():
+        for idx in (part for group in groups.values() for part in self._split(queries, group)):
             try:
                 answers = self.explore_group([queries[i] for i in idx], min(deadlines[i] for i in idx))
             except Exception as exc:  # noqa: BLE001 -- the group's queries get this as their error reply
-                answers = [exc] * len(idx)
+                answers = [exc.with_traceback(None)] * len(idx)    # no frames kept: zenoh queries finalise at once
             for i, r in zip(idx, answers):
                 results[i] = r
         for i, q in enumerate(queries):
@@ -135,7 +148,7 @@ class PriorEngine:
                 try:
                     results[i] = getattr(self, q["op"])(q, deadlines[i])
                 except Exception as exc:  # noqa: BLE001
-                    results[i] = exc
+                    results[i] = exc.with_traceback(None)
         return results
 
 
@@ -191,32 +204,27 @@ class PriorService:
 
     def enqueue(self, key: str, query) -> None:
         """The queryable's callback: admit the query, or reply ``busy`` at once when the queue is full."""
-        try:
-            payload = query.payload
-            data = b"" if payload is None else payload.to_bytes()
-        except Exception as exc:  # noqa: BLE001
+        payload = query.payload
+        size = 0 if payload is None else len(payload)
+        if size > wire.MAX_BYTES["prior_query"]:       # refused before it is copied or takes queue memory
             self._count(queries=1, errors=1)
-            self._reply(query, key, reply_bytes(False, field="payload", error=f"unreadable payload: {exc}"))
-            return
-        if len(data) > wire.MAX_BYTES["prior_query"]:       # refused before it takes any queue memory
-            self._count(queries=1, errors=1)
-            self._reply(query, key, reply_bytes(False, field="size", error=f"{len(data)} bytes exceeds the cap of "
+            self._reply(query, key, reply_bytes(False, field="size", error=f"{size} bytes exceeds the cap of "
                                                 f"{wire.MAX_BYTES['prior_query']}"))
             return
         with self.count_lock:
             waiting = self.counts["prior/queued"]
-            busy = waiting >= self.limits.max_queued or self._queued_bytes + len(data) > self.limits.max_queued_bytes
+            busy = waiting >= self.limits.max_queued or self._queued_bytes + size > self.limits.max_queued_bytes
             if busy:
                 self.counts["prior/busy"] += 1
                 self.counts["prior/queries"] += 1
             else:
                 self.counts["prior/queued"] += 1
-                self._queued_bytes += len(data)
+                self._queued_bytes += size
         if busy:
             self._reply(query, key, reply_bytes(False, field="busy", error=f"the prior service is busy ({waiting} "
                                                 "queries waiting); retry later"))
             return
-        self.channel.put((time.monotonic(), key, query, data))
+        self.channel.put((time.monotonic(), key, query, size))
 
     def _drain(self) -> list:
         try:
@@ -234,7 +242,7 @@ class PriorService:
         """The queue budget of ``items`` is free again once they are answered (not when drained)."""
         with self.count_lock:
             self.counts["prior/queued"] -= len(items)
-            self._queued_bytes -= sum(len(item[3]) for item in items)
+            self._queued_bytes -= sum(item[3] for item in items)
 
     def _work(self) -> None:
         torch.set_num_threads(1)
@@ -253,11 +261,13 @@ class PriorService:
 
     def _serve(self, items: list) -> None:
         good, errors, expired = [], 0, 0
-        for arrived, key, query, data in items:
+        for arrived, key, query, _ in items:
             try:
                 if time.monotonic() - arrived > self.limits.deadline_s:
                     raise DeadlineExceeded("waited past the deadline before a worker was free")
-                decoded = wire.decode(data, expect="prior_query", limits=self.engine.limits)
+                payload = query.payload
+                decoded = wire.decode(b"" if payload is None else payload.to_bytes(), expect="prior_query",
+                                      limits=self.engine.limits)
                 if (key == "prior/score") != (decoded["op"] == "score"):
                     raise wire.WireError("op", f"op {decoded['op']!r} is not served on {key}")
                 good.append((arrived, key, query, decoded))
@@ -284,12 +294,27 @@ class PriorService:
         self._count(queries=len(items), errors=errors, deadline=expired, batches=1, latency_ms_sum=latency)
 
 
+def return_large_buffers_to_the_os(threshold: int = 1 << 20) -> bool:
+    """Fix glibc's mmap threshold at ``threshold`` bytes: query payloads and inference buffers above it are
+    mapped and unmapped, so memory is given back after a flood instead of fragmenting the heap (glibc would
+    otherwise raise the threshold after the first large free). False where there is no glibc."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(-3, threshold))       # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 def main(args) -> int:
     """Run the service until SIGINT/SIGTERM (``lsp serve prior``)."""
     from lsp_core.highlevel.pretrained import load_models
     from services.bus.session import Bus, StopOnSignal, bus_config_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
+    return_large_buffers_to_the_os()
     torch.set_num_threads(max(1, args.threads))
     vae, prior = load_models(args.checkpoint, args.prior_name)
     limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)

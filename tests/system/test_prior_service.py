@@ -179,25 +179,35 @@ def test_overflow_shapes_on_every_queryable_leave_every_worker_serving(service):
     assert shapes == [(1, 1, 2, 32)] * 10
 
 
-def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
-    import psutil
-
-    client, state, _ = service
-    proc = psutil.Process(state["proc"].pid)
-    rss_before = proc.memory_info().rss
-    big = wire.encode("prior_query", op="explore", context=np.zeros((4096, 14, 32), np.float32), n=1, horizon=1)
-    assert len(big) > 7 << 20                          # 40 of them: 290 MB offered at once
-    handlers = [client.session.get("prior/sample", payload=big, timeout=60.0) for _ in range(40)]
+def _flood(client, payload: bytes, count: int) -> list[dict]:
+    handlers = [client.session.get("prior/sample", payload=payload, timeout=60.0) for _ in range(count)]
     replies = []
     for handler in handlers:
         for reply in handler:
             assert reply.ok is not None, f"error reply: {reply.err.payload.to_string()}"
             replies.append(wire.decode(reply.ok.payload.to_bytes(), expect="prior_reply"))
-    busy = [r for r in replies if not r["ok"] and r["field"] == "busy"]
-    answered = [r for r in replies if r["ok"]]
-    assert len(replies) == 40 and busy and answered and len(busy) + len(answered) == 40
-    growth_mb = (proc.memory_info().rss - rss_before) / 2**20
-    assert growth_mb < 400, f"the service grew {growth_mb:.0f} MB under the flood"
+    return replies
+
+
+def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
+    import psutil
+
+    client, state, _ = service
+    proc = psutil.Process(state["proc"].pid)
+    rss = [proc.memory_info().rss]
+    big = wire.encode("prior_query", op="explore", context=np.zeros((4096, 14, 32), np.float32), n=1, horizon=1)
+    assert len(big) > 7 << 20                          # 40 of them: 290 MB offered at once
+    for _ in range(2):
+        start = time.monotonic()
+        replies = _flood(client, big, 40)
+        busy = [r for r in replies if not r["ok"] and r["field"] == "busy"]
+        late = [r for r in replies if not r["ok"] and r["field"] == "deadline"]
+        answered = [r for r in replies if r["ok"]]
+        assert len(replies) == 40 and len(busy) >= 20 and answered and len(busy) + len(late) + len(answered) == 40
+        assert time.monotonic() - start < 50           # every query has its reply, none waits for the client timeout
+        rss.append(proc.memory_info().rss)
+    growth = np.diff(rss) / 2**20
+    assert growth[0] < 400 and growth[1] < 100, f"the service grew {growth} MB over two floods"
     assert client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape == (1, 1, 2, 32)
 
 
