@@ -1,4 +1,4 @@
-"""The bus message schema (DESIGN.md "Wire format").
+"""The bus message schema (docs/DESIGN.md "Wire format").
 
 Every message is a msgpack map ``{"schema": SCHEMA_VERSION, "kind": <kind>, ...fields}``.
 numpy arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian bytes; there is
@@ -20,14 +20,19 @@ Kinds:
   Optional (same schema version: a message without them is the plain one-step kind above):
   ``step_index`` [N] int32 (i, the step inside the option, Sec. 3.3), ``discount`` [N] float32 in
   (0, 1] (gamma^(k-i); ``rewards`` is then the discounted sum to the option's end) and ``context``
-  [N, c, A] float32 (the last c executed latents before ``obs``, for Regularize, Sec. 3.2).
+  [N, c, A] float32 (the last c executed latents before ``obs``, for Regularize, Sec. 3.2) with
+  ``context_len`` [N] int32 in [0, c] (how many of them are real: 0 right after a reset, when the
+  prior sees only its start token; absent: all c).
 - ``weights``: policy parameters (``params``: name -> array), ``version``, ``arch`` (a flat map
-  of ints/floats/strings that rebuilds the network).
+  of ints/floats/strings that rebuilds the network); optional ``schedule`` (a flat map: the learner's
+  schedule state that actors follow, e.g. high-level SAC's ``samples``, ``gamma``, ``option_length``,
+  ``prior_context``, ``samples_budget``; see services/learner/sac.py).
 - ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
 - ``prior_query``: one query to the prior service, ``op`` plus the op's fields (:data:`PRIOR_OPS`), optional
-  ``seed``. ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), ``n``, ``horizon``, ``temperature``,
-  ``mixture_temperature``; ``option``: ``first`` [B,D], ``k``; ``score``: ``z`` [B,T,D]. Latents lie in [-1, 1]
-  (tanh-squashed). :class:`QueryLimits` bounds every size and the work of one query (see its docstring).
+  ``seed``. ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), optional ``context_len`` [B] in [0, c],
+  ``n``, ``horizon``, ``temperature``, ``mixture_temperature``; ``option``: ``first`` [B,D], ``k``; ``score``:
+  ``z`` [B,T,D]. Latents lie in [-1, 1] (tanh-squashed). :class:`QueryLimits` bounds every size and the work
+  of one query (see its docstring).
 - ``prior_reply``: ``ok`` true with the op's arrays (``latents``, ``root_xy``, ``log_prob``), or ``ok`` false with
   ``field`` and ``error`` strings.
 
@@ -156,9 +161,11 @@ FIELDS: dict[str, dict[str, Any]] = {
 }
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {
-    "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
-    "weights": {"incarnation": _scalar(str),    # one id per learner process
-                "learner_id": _scalar(str)},    # the run's learner identity (runs/<name>/learner_id)
+    "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32,
+                    "context_len": Array(("int32",), 1)},
+    # incarnation: one id per learner process; learner_id: the run's learner identity (runs/<name>/learner_id),
+    # see services.bus.session.replaces; schedule: see the docstring
+    "weights": {"incarnation": _scalar(str), "learner_id": _scalar(str), "schedule": _flat_map},
 }
 
 
@@ -215,8 +222,10 @@ class QueryLimits:
 _LATENT2, _LATENT3 = Array(("float32",), 2), Array(("float32",), 3)
 # op -> {field: required?}; the values are checked by _decode_prior_query
 PRIOR_OPS: dict[str, dict[str, bool]] = {
-    "explore": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False},
-    "plan": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False},
+    "explore": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False,
+                "context_len": False},
+    "plan": {"context": True, "n": True, "horizon": True, "temperature": False, "mixture_temperature": False,
+             "context_len": False},
     "option": {"first": True, "k": True},
     "score": {"z": True},
 }
@@ -385,6 +394,18 @@ def _latents(msg: dict, name: str, spec: Array, limits: QueryLimits, allow_empty
     return arr
 
 
+def _context_len(msg: dict, shape: tuple) -> np.ndarray | None:
+    """Optional ``context_len`` [B] ints in [0, c]: how many of each context row's last latents are real."""
+    if "context_len" not in msg:
+        return None
+    lengths = _unpack_array("context_len", msg["context_len"], Array(("int32", "int64"), 1))
+    if lengths.shape != (shape[0],):
+        raise WireError("context_len", f"shape {lengths.shape}, expected ({shape[0]},) (one per context row)")
+    if lengths.size and (lengths.min() < 0 or lengths.max() > shape[1]):
+        raise WireError("context_len", f"values must lie in [0, {shape[1]}] (the context's time length)")
+    return lengths.astype(np.int64)
+
+
 def _work_cap(name: str, work: int, limits: QueryLimits, what: str) -> None:
     if work > limits.max_work:
         raise WireError(name, f"{what} = {work} latents exceeds the per-query work cap of {limits.max_work}")
@@ -409,6 +430,7 @@ def _decode_prior_query(msg: dict, limits: QueryLimits) -> dict:
         _work_cap("k", out["first"].shape[0] * out["k"], limits, "B x k")
         return out
     out["context"] = _latents(msg, "context", _LATENT3, limits, allow_empty_time=True)
+    out["context_len"] = _context_len(msg, out["context"].shape)
     out["n"] = _bounded_int(msg, "n", 1, limits.max_sequences)
     out["horizon"] = _bounded_int(msg, "horizon", 1, limits.max_horizon)
     out["temperature"] = _bounded_float(msg, "temperature", 1.0)
@@ -495,3 +517,9 @@ def _check_transition_extensions(msg: dict, count: int) -> None:
             raise WireError("context", f"shape {msg['context'].shape}, expected ({count}, c, {act[0] if act else '?'})")
         if not np.isfinite(msg["context"]).all():
             raise WireError("context", "holds NaN or inf")
+    if "context_len" in msg:
+        width = msg["context"].shape[1] if "context" in msg else None
+        if width is None or msg["context_len"].shape != (count,):
+            raise WireError("context_len", f"needs context and shape {(count,)}, got {msg['context_len'].shape}")
+        if (msg["context_len"] < 0).any() or (msg["context_len"] > width).any():
+            raise WireError("context_len", f"values must lie in [0, {width}] (the context's length)")

@@ -1,16 +1,23 @@
-"""Querying the prior service over Zenoh (``prior/sample``, ``prior/score``; DESIGN.md key table).
+"""Querying the prior service over Zenoh (``prior/sample``, ``prior/score``; docs/DESIGN.md key table).
 
-Queries and replies are the wire kinds ``prior_query`` and ``prior_reply`` of :mod:`lsp_core.wire` (encoded
-and validated there, on both sides). A query's ``op`` is one of:
+Messages follow the bus wire format (msgpack maps with ``schema``; arrays as dtype/shape/bytes via
+:mod:`lsp_core.wire`). A query is ``{"schema", "kind": "prior_query", "op", ...}`` with ``op``:
 
-- ``explore``: ``context`` [B,c,D], ``n``, ``horizon``, ``temperature`` -> ``latents`` [B,n,h,D] (Sec. 3.1)
+- ``explore``: ``context`` [B,c,D], ``n``, ``horizon``, ``temperature``, ``mixture_temperature`` and optional
+  ``context_len`` [B] (real latents at the end of each row, 0: the start token only; absent: all c) ->
+  ``latents`` [B,n,h,D] (Sec. 3.1; temperature 0 is the Options continuation, Sec. 3.3)
 - ``option``: ``first`` [B,D], ``k`` -> ``latents`` [B,k,D], the first latent then k-1 deterministic ones (Sec. 3.3)
 - ``plan``: ``context``, ``n``, ``horizon``, ``temperature``, ``mixture_temperature`` -> ``latents`` [B,n,h,D] and
   ``root_xy`` [B,n,h,2], the VAE-decoded root paths in the character's frame (App. "Planning")
 - ``score`` (key ``prior/score``): ``z`` [B,T,D] -> ``log_prob`` [B,T]
 
+Every query may carry ``seed``: the service then answers it on its own with a generator seeded by it, so
+the latents are those :class:`~lsp_core.highlevel.integrations.LocalPrior` gives for the same query and seed
+(both call :func:`~lsp_core.highlevel.integrations.sample_ragged`).
+
 A reply is ``{"schema", "kind": "prior_reply", "ok": true, ...arrays}`` or ``{"ok": false, "field", "error"}``.
-``PriorClient`` checks each reply (wire bounds, and shapes against its query) and raises
+Both are the wire kinds ``prior_query`` / ``prior_reply`` of :mod:`lsp_core.wire`, encoded and validated there
+on both sides. ``PriorClient`` checks each reply (wire bounds, shapes against its query) and raises
 :class:`PriorQueryError` for an error reply or a malformed one and :class:`~lsp_core.highlevel.integrations.PriorUnavailable`
 when no service answers in time, so actors can fall back to their policy.
 """
@@ -22,7 +29,6 @@ import numpy as np
 
 from lsp_core import wire
 from lsp_core.highlevel.integrations import PriorUnavailable
-
 
 def _reply_shapes(query: dict) -> dict[str, tuple]:
     """The arrays (name -> shape) a valid reply to ``query`` (the fields :meth:`PriorClient._ask` sent) holds."""
@@ -50,13 +56,13 @@ class PriorQueryError(ValueError):
 class PriorClient:
     """``PriorClient(connect=ENDPOINT, run=NAME)``: explore / option / plan / score -> numpy arrays.
 
-    ``zenoh_config`` is a Zenoh json5 file (TLS, user/password: deploy/README.md) applied before the endpoints.
-
     Also a prior source for :mod:`lsp_core.highlevel.integrations` (``sample(context, horizon, ...)``).
+    ``zenoh_config`` is a Zenoh json5 file (TLS, user/password: deploy/README.md) applied before the endpoints.
     """
 
     def __init__(self, connect: str | list[str] = "tcp/127.0.0.1:7447", run: str = "default", timeout_s: float = 5.0,
-                 session=None, open_timeout_s: float = 30.0, zenoh_config: str | None = None) -> None:
+                 session=None, open_timeout_s: float = 30.0, seed: int | None = None,
+                 zenoh_config: str | None = None) -> None:
         import time
 
         import zenoh
@@ -78,7 +84,7 @@ class PriorClient:
                         raise PriorUnavailable(f"no Zenoh router at {connect} within {open_timeout_s}s: {exc}") from None
                     time.sleep(0.2)
         self.session = session
-        self._seed = np.random.SeedSequence().entropy % (2**62)
+        self._seed = (np.random.SeedSequence().entropy if seed is None else int(seed)) % (2**62)
 
     def close(self) -> None:
         if self._own and self.session is not None:
@@ -115,17 +121,22 @@ class PriorClient:
             raise PriorQueryError(f"reply.{exc.field}", exc.reason) from None
         if not msg["ok"]:
             raise PriorQueryError(msg["field"], msg["error"])
-        want = _reply_shapes(query)
-        for name, shape in want.items():
+        for name, shape in _reply_shapes(query).items():
             if name not in msg or msg[name].shape != shape:
                 got = msg[name].shape if name in msg else "nothing"
                 raise PriorQueryError(f"reply.{name}", f"shape {got}, the query asks for {shape}")
         return {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in msg.items()}
 
-    def explore(self, context, n: int = 1, horizon: int = 5, temperature: float = 1.0) -> np.ndarray:
-        """Sequences continuing each context: [B,c,D] -> [B,n,horizon,D]."""
-        return self._ask("prior/sample", op="explore", context=np.asarray(context, np.float32), n=int(n),
-                         horizon=int(horizon), temperature=float(temperature))["latents"]
+    def explore(self, context, n: int = 1, horizon: int = 5, temperature: float = 1.0, mixture_temperature: float = 1.0,
+                lengths=None, seed: int | None = None) -> np.ndarray:
+        """Sequences continuing each context: [B,c,D] (``lengths`` [B]: real latents per row) -> [B,n,horizon,D]."""
+        fields = {"context": np.asarray(context, np.float32), "n": int(n), "horizon": int(horizon),
+                  "temperature": float(temperature), "mixture_temperature": float(mixture_temperature)}
+        if lengths is not None:
+            fields["context_len"] = np.asarray(lengths, np.int64)
+        if seed is not None:
+            fields["seed"] = int(seed)
+        return self._ask("prior/sample", op="explore", **fields)["latents"]
 
     def option(self, first, k: int = 2) -> np.ndarray:
         """The first latents [B,D] continued deterministically: -> [B,k,D]."""
@@ -142,9 +153,8 @@ class PriorClient:
         """log pi_0(z_t | z_<t) of sequences [B,T,D] -> [B,T]."""
         return self._ask("prior/score", op="score", z=np.asarray(z, np.float32))["log_prob"]
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
-        """Prior-source interface: [B,c,D] -> [B,horizon,D]; temperature 0 uses the option op (deterministic)."""
-        context = np.asarray(context, np.float32)
-        if temperature == 0 and context.shape[1] >= 1:
-            return self.option(context[:, -1], horizon + 1)[:, 1:]
-        return self.explore(context, 1, horizon, temperature)[:, 0]
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
+        """Prior-source interface (:class:`lsp_core.interfaces.PriorSource`): the whole context [B,c,D] with its
+        ``lengths``, both temperatures and a seed (the client's next one when None) -> [B,horizon,D]."""
+        return self.explore(context, 1, horizon, temperature, mixture_temperature, lengths, seed)[:, 0]

@@ -1,7 +1,7 @@
-"""Bus plumbing shared by every service (DESIGN.md "services", key space table).
+"""Bus plumbing shared by every service (docs/DESIGN.md "services", key space table).
 
 - :class:`BusConfig` / :func:`add_bus_flags`: a Zenoh session from ``--mode --connect --listen
-  --run``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
+  --namespace``; the run name is the Zenoh ``namespace`` so runs on one router never see each other;
   multicast scouting is off unless ``--scouting`` is given.
 - :class:`Bus`: opens the session (retrying while the router is not up yet), declares the
   service's liveliness token ``alive/<role>/<id>``, publishes ``metrics/<role>/<id>``, and
@@ -30,7 +30,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 @dataclass
 class BusConfig:
-    mode: str = "client"                       # actors are clients behind a router (DESIGN.md)
+    mode: str = "client"                       # actors are clients behind a router (docs/DESIGN.md)
     connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
     listen: list[str] = field(default_factory=list)
     run: str = "default"                       # Zenoh namespace
@@ -46,24 +46,27 @@ class BusConfig:
 
 
 def add_bus_flags(parser, mode: str = "client") -> None:
-    group = parser.add_argument_group("bus")
-    group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help=f"Zenoh mode (default {mode})")
-    group.add_argument("--connect", action="append", default=None, help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})")
-    group.add_argument("--listen", action="append", default=None, help="endpoint to listen on (repeatable)")
-    group.add_argument("--run", default="default", help="run name, used as the Zenoh namespace")
+    group = parser.add_argument_group("bus", "the Zenoh session of this process (docs/DESIGN.md \"services\")")
+    group.add_argument("--mode", default=mode, choices=["client", "peer", "router"], help="Zenoh mode")
+    group.add_argument("--connect", action="append", default=None,
+                       help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT}; none in router mode)")
+    group.add_argument("--listen", action="append", default=None, help="endpoint to listen on, repeatable (default: none)")
+    group.add_argument("--namespace", "--run", dest="namespace", default="default", metavar="NAME",
+                       help="the run's Zenoh namespace; two runs on one router never see each other")
     group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
-    group.add_argument("--zenoh-config", default=None, help="Zenoh json5 config file applied before the flags")
+    group.add_argument("--zenoh-config", default=None,
+                       help="Zenoh json5 config file applied before the flags (default: none; see deploy/zenoh/)")
 
 
 def bus_config_from_args(args) -> BusConfig:
     connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ENDPOINT])
-    return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.run,
+    return BusConfig(mode=args.mode, connect=connect, listen=args.listen or [], run=args.namespace,
                      scouting=args.scouting, config_file=args.zenoh_config)
 
 
 def bus_flags_to_argv(cfg: BusConfig) -> list[str]:
     """The command-line flags that reproduce ``cfg`` (the launcher passes them to children)."""
-    argv = ["--mode", cfg.mode, "--run", cfg.run]
+    argv = ["--mode", cfg.mode, "--namespace", cfg.run]
     for ep in cfg.connect:
         argv += ["--connect", ep]
     for ep in cfg.listen:
@@ -345,11 +348,13 @@ class WeightsServer:
         if data is not None:
             query.reply(self.key, data)
 
-    def publish(self, version: int, arch: dict, params: dict) -> int:
-        """Encode and broadcast; returns the message size in bytes."""
-        ident = {"learner_id": self.learner_id} if self.learner_id else {}
+    def publish(self, version: int, arch: dict, params: dict, schedule: dict | None = None) -> int:
+        """Encode and broadcast (``schedule``: the learner's schedule state, wire field of its own); returns bytes."""
+        extra = {"schedule": schedule} if schedule else {}
+        if self.learner_id:
+            extra["learner_id"] = self.learner_id
         data = wire.encode("weights", policy=self.key.split("/", 1)[1], version=int(version), arch=arch, params=params,
-                           incarnation=self.incarnation, **ident)
+                           incarnation=self.incarnation, **extra)
         self._latest, self.version = data, int(version)
         self.pub.put(data)
         return len(data)

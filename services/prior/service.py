@@ -1,9 +1,12 @@
-"""``lsp serve prior``: the latent space prior as a Zenoh queryable (DESIGN.md "Prior service").
+"""``lsp serve prior``: the latent space prior as a Zenoh queryable (docs/DESIGN.md "Prior service").
 
 Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a bounded
 channel; ``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups
-explore queries with the same (context length, horizon, temperature) into one batched ``sample`` call
-and answers the rest one by one: plan queries are already one large batch (N candidates, KV-cached
+unseeded explore queries with the same (context length, horizon, temperatures) into one batched call
+and answers the rest one by one; a query with a ``seed`` is answered on its own, in one piece, with a generator
+seeded by it, so its latents are exactly those of the in-process prior for that query and seed (both go through
+:func:`~lsp_core.highlevel.integrations.sample_ragged`, which gives rows with ``context_len`` 0 only the
+prior's start token); plan queries are already one large batch (N candidates, KV-cached
 sampling, one batched decode). Metrics (queries, errors, busy, deadline, batch sizes, latency) go to
 ``metrics/prior/0``.
 
@@ -12,7 +15,8 @@ wire kind, :func:`lsp_core.wire.decode`, whose per-query work cap covers every o
 the field; when ``max_queued`` queries or ``max_queued_bytes`` are waiting a new one gets a ``busy`` error reply
 at once (memory stays bounded under a flood); a query not answered ``deadline_s`` after it arrived gets a
 ``deadline`` error reply (inference runs in chunks of ``chunk_work`` latents and the deadline is checked between
-them); an exception while answering one query is that query's error reply; and nothing a query does ends a
+them; a seeded query is checked before it starts, since splitting it would change its random draws); an
+exception while answering one query is that query's error reply; and nothing a query does ends a
 worker thread (a failure outside any query is logged and counted as ``prior/worker_errors``).
 """
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 import torch
 
 from lsp_core import wire
+from lsp_core.highlevel.integrations import sample_ragged
 from lsp_core.highlevel.kinematic_lowlevel import rollout_root_paths
 
 log = logging.getLogger("lsp.prior")
@@ -70,20 +75,40 @@ class PriorEngine:
                 raise DeadlineExceeded(f"not answered within the deadline ({start} of {n_rows} rows done)")
             yield slice(start, min(n_rows, start + step))
 
+    def _generator(self, seed: int | None) -> torch.Generator:
+        """The query's own generator (``seed`` given), else a fresh one drawn from the service's stream."""
+        if seed is None:
+            with self.lock:
+                seed = int(torch.randint(0, 2**62, (1,), generator=self.generator))
+        return torch.Generator().manual_seed(int(seed))
+
     def _sample(self, context: np.ndarray, horizon: int, temperature: float, mixture_temperature: float,
-                deadline: float = float("inf")) -> torch.Tensor:
-        with self.lock:
-            g = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
+                deadline: float = float("inf"), seed: int | None = None) -> torch.Tensor:
+        g = self._generator(seed)
         ctx = torch.as_tensor(context)
+        if seed is not None:
+            next(self._rows(1, 1, deadline))             # a seeded query runs whole: its deadline is checked first
+            return self.prior.sample(ctx, horizon, temperature, mixture_temperature, g)
         parts = [self.prior.sample(ctx[rows], horizon, temperature, mixture_temperature, g)
                  for rows in self._rows(ctx.shape[0], ctx.shape[1] + horizon, deadline)]
         return torch.cat(parts)
 
     def explore_group(self, queries: list[dict], deadline: float = float("inf")) -> list[dict]:
-        """Same-shaped explore queries in one forward pass."""
+        """Explore queries of one shape in one pass (a seeded query comes alone: its answer is its own)."""
         ctx = np.concatenate([np.repeat(q["context"], q["n"], axis=0) for q in queries])
+        width = ctx.shape[1]
+        lengths = np.concatenate([np.repeat(q["context_len"] if q.get("context_len") is not None
+                                            else np.full(len(q["context"]), width), q["n"]) for q in queries])
         q0 = queries[0]
-        z = self._sample(ctx, q0["horizon"], q0["temperature"], q0["mixture_temperature"], deadline).numpy()
+        seed = q0["seed"] if len(queries) == 1 else None
+        g = self._generator(seed)
+        if seed is not None:
+            next(self._rows(1, 1, deadline))
+            z = sample_ragged(self.prior, ctx, lengths, q0["horizon"], q0["temperature"], q0["mixture_temperature"], g)
+        else:
+            z = np.concatenate([sample_ragged(self.prior, ctx[rows], lengths[rows], q0["horizon"], q0["temperature"],
+                                              q0["mixture_temperature"], g)
+                                for rows in self._rows(len(ctx), width + q0["horizon"], deadline)])
         out, start = [], 0
         for q in queries:
             b, n = q["context"].shape[0], q["n"]
@@ -103,7 +128,7 @@ class PriorEngine:
         ctx, n, h = q["context"], q["n"], q["horizon"]
         b = ctx.shape[0]
         rep = np.repeat(ctx, n, axis=0)
-        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"], deadline)
+        z = self._sample(rep, h, q["temperature"], q["mixture_temperature"], deadline, q.get("seed"))
         history = torch.as_tensor(rep) if rep.shape[1] else torch.zeros(b * n, 1, z.shape[-1])
         paths = torch.cat([rollout_root_paths(self.vae, history[rows], z[rows])
                            for rows in self._rows(z.shape[0], history.shape[1] + h, deadline)])
@@ -135,7 +160,8 @@ class PriorEngine:
         groups = defaultdict(list)
         for i, q in enumerate(queries):
             if q["op"] == "explore":
-                groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"])].append(i)
+                alone = ("seed", i) if q.get("seed") is not None else ()
+                groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"], *alone)].append(i)
         for idx in (part for group in groups.values() for part in self._split(queries, group)):
             try:
                 answers = self.explore_group([queries[i] for i in idx], min(deadlines[i] for i in idx))
@@ -316,12 +342,12 @@ def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     return_large_buffers_to_the_os()
     torch.set_num_threads(max(1, args.threads))
-    vae, prior = load_models(args.checkpoint, args.prior_name)
+    vae, prior = load_models(args.run_dir, args.prior_name)
     limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)
     service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
         service.attach(bus.declare, bus.session)
-        print(f"prior service ready: run {args.run!r}, checkpoint {args.checkpoint}, {args.workers} workers", flush=True)
+        print(f"prior service ready: namespace {args.namespace!r}, run dir {args.run_dir}, {args.workers} workers", flush=True)
         last = time.monotonic()
         while not stop.wait(0.5):
             if time.monotonic() - last >= args.metrics_every_s:
