@@ -80,7 +80,7 @@ class SACPluginConfig:
 
 
 PLUGIN_KEYS = ("method", "checkpoint_replay", "prior_checkpoint", "prior_connect", "prior_run", "prior_timeout_s",
-               "delta_start", "delta_anneal_samples", "context", "prior_context", "samples_ahead")
+               "prior_zenoh_config", "delta_start", "delta_anneal_samples", "context", "prior_context", "samples_ahead")
 
 
 def plugin_config(preset: str, options: dict) -> SACPluginConfig:
@@ -92,6 +92,8 @@ def plugin_config(preset: str, options: dict) -> SACPluginConfig:
     context = int(options.get("prior_context", options.get("context", harness_preset(preset).prior_context)))
     connect = options.get("prior_connect") or ()
     prior = {"connect": (connect,) if isinstance(connect, str) else tuple(connect), "run": options.get("prior_run", "default")}
+    if options.get("prior_zenoh_config"):        # the prior session takes the service's identity (TLS, login)
+        prior["zenoh_config"] = str(options["prior_zenoh_config"])
     if "prior_timeout_s" in options:
         prior["timeout_s"] = float(options["prior_timeout_s"])
     return SACPluginConfig(method=options.get("method", "none"), checkpoint_replay=options.get("checkpoint_replay"),
