@@ -54,16 +54,21 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     assert vae_eval["joint_error_cm"] > 0 and vae_eval["root_drift_cm_10s"] >= 0
 
     assert main(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "2"] + SMALL) == 0
-    prior_eval = _last_json(capsys)
+    captured = capsys.readouterr()
+    prior_eval = json.loads(captured.out.strip().splitlines()[-1])
     for key in ("nll_gmm8", "nll_gaussian", "nll_lstm", "sample_log_prob", "real_log_prob", "sample_foot_skating_cm_s"):
         assert isinstance(prior_eval[key], float), key
     assert (run / "gaussian_prior.pt").exists() and (run / "lstm_prior.pt").exists()
+    # the baselines get the run's prior budget (4 updates, not eval's own --steps), and the verdict says so
+    assert prior_eval["budget_updates"] == {"gmm8": 4, "gaussian": 4, "lstm": 4} and prior_eval["equal_budgets"]
+    assert "updates gmm8 / gaussian / lstm: 4 / 4 / 4" in captured.err
     for name in ("vae_reconstruction", "prior_samples", "loss_curves"):
         assert (run / "plots" / f"{name}.png").stat().st_size > 1000
     # given checkpoints are evaluated as they are, not trained further
     assert main(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "2",
                  "--baselines-from", str(run), "--steps", "5"]) == 0
-    assert _last_json(capsys)["nll_lstm"] == prior_eval["nll_lstm"]
+    given = _last_json(capsys)
+    assert given["nll_lstm"] == prior_eval["nll_lstm"] and given["budget_updates"]["lstm"] == 4
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"vae/loss", "prior/nll", "lstm_prior/nll", "gaussian_prior/nll"} <= {k for r in rows for k in r}
 

@@ -199,6 +199,13 @@ def cmd_eval_prior(args) -> int:
         priors[key] = load_prior(run_dir if key == "gmm8" else source, name, expect_latent_dim=vae.latent_dim)
         result[f"nll_{key}"] = heldout_nll(priors[key], windows)
     result["gmm8_beats_gaussian"] = result["nll_gmm8"] < result["nll_gaussian"]
+    result.update(prior_budgets({"gmm8": run_dir / "prior.pt", "gaussian": source / "gaussian_prior.pt",
+                                 "lstm": source / "lstm_prior.pt"}))
+    _err(f"GMM-8 beats Gaussian: {result['gmm8_beats_gaussian']} (held-out NLL {result['nll_gmm8']:.3f} vs "
+         f"{result['nll_gaussian']:.3f}); updates gmm8 / gaussian / lstm: {result['budget_updates']['gmm8']} / "
+         f"{result['budget_updates']['gaussian']} / {result['budget_updates']['lstm']}"
+         + ("" if result["equal_budgets"] else " (unequal budgets: the verdict compares models trained for different "
+                                               "numbers of updates)"))
     with torch.no_grad():
         result.update(ev.evaluate_samples(priors["gmm8"], vae, store, num_samples=args.samples, seed=args.seed or 0))
     clip = _showcase_clip(store)
@@ -207,6 +214,15 @@ def cmd_eval_prior(args) -> int:
     result["plots"] = [str(p) for p in plots]
     _emit(result, args.json)
     return 0
+
+
+def prior_budgets(checkpoints: dict) -> dict:
+    """The number of updates each prior checkpoint was trained for (``num_steps``), printed beside the verdict so that
+    a comparison of models trained for different budgets is visible: ``budget_updates`` and ``equal_budgets``."""
+    from lsp_core.runio import load_torch
+
+    steps = {key: int(load_torch(path).get("num_steps", 0)) for key, path in checkpoints.items()}
+    return {"budget_updates": steps, "equal_budgets": len(set(steps.values())) == 1}
 
 
 def _showcase_clip(store) -> str:
