@@ -212,3 +212,67 @@ def test_docs_and_deploy_files_use_the_new_names():
             if "spellings" not in chunk:
                 hits += [f"{path.relative_to(root)}: {line.strip()}" for line in chunk.splitlines() if old.search(line)]
     assert not hits, "\n".join(hits)
+
+
+def _deploy_command_lines(root) -> list[tuple[str, str]]:
+    """(file, command) of every supervisord ``command=`` (with its indented continuation lines) and systemd
+    ``ExecStart=`` under deploy/."""
+    out = []
+    for path in sorted((root / "deploy").glob("supervisord*.conf")):
+        lines = path.read_text().splitlines()
+        for i, line in enumerate(lines):
+            if line.startswith("command="):
+                parts = [line[len("command="):]]
+                for nxt in lines[i + 1:]:
+                    if not nxt.startswith((" ", "\t")):
+                        break
+                    parts.append(nxt.strip())
+                out.append((path.name, " ".join(parts)))
+    for path in sorted((root / "deploy" / "systemd").glob("*.service")):
+        out += [(path.name, line[len("ExecStart="):]) for line in path.read_text().splitlines()
+                if line.startswith("ExecStart=")]
+    return out
+
+
+def _placeholder(name: str) -> str:
+    for key, value in (("PRESET", "tiny"), ("METHOD", "explore"), ("ENVS", "2"), ("ENDPOINT", "tcp/127.0.0.1:7447")):
+        if key in name:
+            return value
+    return "x"
+
+
+def _lsp_argv(command: str) -> list[list[str]]:
+    """The ``lsp`` argument vectors in one deploy command line (a ``$(...)`` inside counts as one more)."""
+    import re
+    import shlex
+
+    command = command.replace("%(process_num)d", "0").replace("%i", "0")
+    command = re.sub(r"%\(ENV_(\w+)\)s|\$\{(\w+)\}|\$(?!\()(\w+)", lambda m: _placeholder(next(g for g in m.groups() if g)),
+                     command)
+    nested = re.findall(r"\$\(([^()]*)\)", command)
+    command = re.sub(r"\$\(([^()]*)\)", "{}", command)
+    words = shlex.split(command)
+    if words[:2] == ["/bin/sh", "-c"]:
+        words = shlex.split(words[2])
+    while words and words[0] in ("exec", "/usr/bin/env"):
+        words = words[1:]
+    if words[1:3] == ["-m", "services.cli"]:
+        words = ["lsp", *words[3:]]
+    assert words[0] == "lsp", command
+    return [words[1:]] + [argv for inner in nested for argv in _lsp_argv(inner)]
+
+
+def test_deploy_command_lines_parse_with_the_real_parser():
+    from pathlib import Path
+
+    lines = _deploy_command_lines(Path(__file__).resolve().parents[2])
+    assert len(lines) >= 14, lines
+    for name, command in lines:
+        for argv in _lsp_argv(command):
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                try:
+                    args = CLI.parser.parse_args(argv)
+                except SystemExit:
+                    pytest.fail(f"{name}: `lsp {' '.join(argv)}` does not parse: {err.getvalue().strip()}")
+            assert getattr(args, "func", None) is not None, (name, argv)
