@@ -21,7 +21,7 @@ RUN_DIR_COMMANDS = {"train vae", "encode", "train prior", "eval vae", "eval prio
 # Commands with a Zenoh session of their own, or that start a run's processes.
 BUS_COMMANDS = {"actor", "actors", "learner", "up", "status", "serve prior", "prior sample", "highlevel actor", "router"}
 # Commands that train a model or step an environment with a policy.
-SEED_COMMANDS = {"train vae", "train prior", "train lowlevel", "train highlevel", "learner", "actor", "actors", "up",
+SEED_COMMANDS = {"train vae", "train prior", "train lowlevel", "train highlevel", "learner", "actor", "actors", "up", "demo",
                  "highlevel actor", "compare", "plan", "render", "serve prior", "bench env"}
 # The old spellings that deploy files and scripts may still use: (command, old flag, new dest).
 ALIASES = [("train vae", "--out", "run_dir"), ("encode", "--run", "run_dir"), ("train prior", "--run", "run_dir"),

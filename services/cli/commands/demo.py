@@ -18,6 +18,7 @@ def register(cli) -> None:
                 example="lsp demo --data ../shared/data/mocap --run-dir runs/demo")
     add_data_flag(p, help="mocap folder (CMU .amc files) or clip store (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--out", dest="run_dir", default="runs/demo", metavar="DIR", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of every step (models, episodes, training, planning)")
     p.add_argument("--only", default=None, help="comma-separated step titles (substring match) to run (default: all)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
 

@@ -312,7 +312,7 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
@@ -321,7 +321,7 @@ def _demo_vae(args, out_dir: Path) -> dict:
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
@@ -329,8 +329,7 @@ def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
     _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
-          str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          str(DEMO_PRIOR_STEPS), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 

@@ -113,7 +113,7 @@ def demo_tasks(args, out_dir: Path) -> dict:
             summary[task] = "skipped: no clip store"
             continue
         kwargs = _task_kwargs(task, store) if task == "tracking" else {}
-        env = BatchEnv(task, 1, seed=0, **kwargs)
+        env = BatchEnv(task, 1, seed=getattr(args, "seed", 0), **kwargs)
         renderer = Renderer(env, width=240, height=180) if ok else None
         result = record_episode(env, _load_policy("random"), steps, every=max(1, steps // 10), renderer=renderer)
         frames = result.pop("frames")

@@ -345,9 +345,10 @@ def demo_transfer(args, out_dir: Path) -> dict:
 
         return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=500)
 
-    summary, curves = compare(["none", "explore"], [0], small_cfg, make_task, models, log=print)
+    summary, curves = compare(["none", "explore"], [getattr(args, "seed", 0)], small_cfg, make_task, models, log=print)
     png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
-    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200)
+    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200,
+                                   seed=getattr(args, "seed", 0))
     plan = run_plan(plan_args, models, out, log=print)
     return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
             "none_mean_return": summary["none"]["mean_return"], "explore_mean_return": summary["explore"]["mean_return"],
