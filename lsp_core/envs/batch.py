@@ -139,6 +139,19 @@ class BatchEnv:
         self.buf.gather(i, d, self._kin)
         self.episode_step[i] = 0
 
+    def start_episode(self, i: int, *where) -> None:
+        """Start env i's episode at a state the task chooses from ``where`` (tracking: ``clip_id, frame``;
+        ``Tracking.start_at``) instead of a random one; call ``observe()`` afterwards for the obs."""
+        if not hasattr(self.task, "start_at"):
+            raise ValueError(f"{self.name}: the task has no start_at; episodes can only start at random")
+        m, d = self.models[i], self.datas[i]
+        d.time = 0.0
+        d.qacc_warmstart[:] = 0.0
+        self.task.start_at(i, d, *where)
+        mujoco.mj_forward(m, d)
+        self.buf.gather(i, d, self._kin)
+        self.episode_step[i] = 0
+
     def reset(self) -> dict:
         """Start a new episode in every env; returns obs (a fresh dict of float32 arrays)."""
         for i in range(self.n):

@@ -113,6 +113,13 @@ class Tracking(Task):
         data.act[:] = ref.activation[frame]
         data.ctrl[:] = ref.activation[frame]
 
+    def reference_action(self, rows=None, offset: int = 1) -> np.ndarray:
+        """The open-loop reference controller's action for envs ``rows`` (default all): the actuator
+        activations whose position targets are the reference pose at t + ``offset`` (clamped to the clip's
+        last frame), i.e. what ``start_at`` presets from the clip, one frame ahead. [n, 56] float64."""
+        rows = np.arange(self.n) if rows is None else np.asarray(rows)
+        return self._flat["activation"][self._frame_rows(rows, offset)].copy()
+
     def _frame_rows(self, rows, offset=0) -> np.ndarray:
         """Flat-array rows of frame t + offset (clamped to the clip's last frame) for envs ``rows``."""
         c = self.clip_index[rows]

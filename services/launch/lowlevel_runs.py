@@ -251,7 +251,10 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
 
 
 LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
-                     "paper": {"envs_per_actor": 160, "seconds": None}}
+                     "cpu": {"envs_per_actor": 16, "seconds": 1800.0}, "paper": {"envs_per_actor": 160, "seconds": None}}
+# The cpu preset keeps a checkpoint every 2 minutes (the curve of `lsp eval lowlevel --curve`).
+LEARNER_ARGS = {"cpu": ["--checkpoint-every-s", "120", "--keep-checkpoints", "40"]}
+WARMSTART_NAME = "warmstart.pt"
 EVAL_SEED = 12345
 
 
@@ -322,6 +325,37 @@ def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
     return save_png(fig, out_png)
 
 
+def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, seed: int = 0) -> dict | None:
+    """The cpu preset's first stage (``lsp_core.lowlevel.warmstart``), in this process on one thread: the
+    untrained learner as version 0 (the baseline), then the warm-started one as version 1 (also kept as
+    ``warmstart.pt``), which the V-MPO learner resumes from. Skipped (None) when the run has checkpoints."""
+    import torch
+
+    from lsp_core.lowlevel.warmstart import WarmStartConfig, warm_start
+    from lsp_core.runio import save_torch, write_json
+    from services.actors.lowlevel import make_envs, obs_spec_from_env
+    from services.learner.service import Checkpoints, make_vmpo
+
+    checkpoints = Checkpoints(run_dir / "checkpoints", 1 << 30)
+    if checkpoints.paths():
+        log.info("warm start: %s has checkpoints; resuming from the newest", run_dir)
+        return None
+    torch.set_num_threads(1)
+    cfg = cfg or WarmStartConfig(seed=seed)
+    envs = make_envs("tracking", cfg.envs, cfg.seed, store, **task_kwargs)
+    learner, _ = make_vmpo(obs_spec_from_env(envs), "cpu", {}, 0, seed=0)    # the learner service's seed
+    checkpoints.save(learner.state_dict(), 0)
+    start = time.monotonic()
+    stats = warm_start(learner, envs, cfg, log=lambda m: print(m, flush=True))
+    learner.version = 1
+    state = learner.state_dict()
+    save_torch(run_dir / WARMSTART_NAME, state)
+    checkpoints.save(state, 1)
+    stats["warmstart/wall_s"] = round(time.monotonic() - start, 1)
+    write_json(run_dir / "warmstart.json", {"config": cfg, "stats": stats})
+    return stats
+
+
 def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
     """``lsp train lowlevel``: router, V-MPO learner and ``--actors`` actor processes through the router for
     ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds."""
@@ -333,7 +367,9 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     seconds = args.seconds if args.seconds is not None else (None if args.updates else defaults["seconds"])
     run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
-    learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
+    learner_args = ["--preset", args.preset, *LEARNER_ARGS.get(args.preset, ["--checkpoint-every-s", "30"])]
+    if args.preset == "cpu":
+        prepare_warm_start(run_dir, store, task_kwargs, seed=getattr(args, "seed", 0) or 0)
     env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
                                                      "yes" if task_kwargs.get("use_latents") else "no"]
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))

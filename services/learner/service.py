@@ -105,6 +105,10 @@ VMPO_PRESETS: dict[str, dict] = {
     "paper": {},
     "small": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 3e-4, "dual_lr": 1e-3,
               "target_update_interval": 20},
+    # Not the paper's recipe (docs/CONTRACTS.md "low-level cpu preset"): a 256-unit D2RL network that a CPU
+    # can step, warm-started by lsp_core.lowlevel.warmstart before V-MPO fine-tunes it (`lsp train lowlevel --preset cpu`).
+    "cpu": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 1e-4, "dual_lr": 1e-3,
+            "target_update_interval": 20, "eps_alpha_sigma": 1e-4},
     "tiny": {"hidden": 64, "layers": 4, "batch_trajectories": 16, "lr": 1e-3, "dual_lr": 1e-2,
              "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
 }

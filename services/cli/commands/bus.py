@@ -95,8 +95,11 @@ def register(cli) -> None:
 
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
                     "evaluates before/after on fixed seeds", group_help="training stages")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "cpu", "paper"],
+                   help="tiny: CI check; cpu: warm start + V-MPO for a 2-core CPU (docs/CONTRACTS.md); "
+                        "paper: App. C.3 (default tiny)")
     p.add_argument("--run-dir", default=None, help="default runs/lowlevel_<preset>")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget in minutes (default: the preset's)")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--envs-per-actor", type=int, default=None)
     p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates")
@@ -268,6 +271,8 @@ def cmd_train_lowlevel(args) -> int:
     from services.launch import lowlevel_runs as lowlevel
 
     _logging()
+    if args.minutes is not None:
+        args.seconds = 60.0 * args.minutes
     result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args))
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1

@@ -1,0 +1,60 @@
+"""``lsp eval lowlevel``: pi_lo against controllers that need no learning on held-out clips (paper Sec. 2.3, Sec. 4)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from services.cli.common import add_data_flag, print_json
+
+
+def register(cli) -> None:
+    p = cli.command("eval", "lowlevel", cmd_eval_lowlevel,
+                    help="zero action, the open-loop reference controller, the untrained and the trained pi_lo on the same "
+                         "fixed starts of held-out clips, per tag (walk, run, jump, turn, all)")
+    p.add_argument("--run-dir", required=True, help="low-level run directory (checkpoints/learner_<version>.pt)")
+    add_data_flag(p, help="clip store with latents (default: $LSP_DATA)")
+    p.add_argument("--starts-per-tag", type=int, default=64, help="fixed starts per tag (default 64)")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the starts (default 12345)")
+    p.add_argument("--max-steps", type=int, default=1000, help="episode cap in control steps (default 1000)")
+    p.add_argument("--tags", default="walk,run,jump,turn", help="comma-separated tags (default walk,run,jump,turn)")
+    p.add_argument("--split", default="valid", choices=["valid", "train", "all"], help="clip split (default valid)")
+    p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
+                   help="feed the store's latents to pi_lo (auto: when `lsp encode` wrote them; default auto)")
+    p.add_argument("--curve", action="store_true",
+                   help="also score every kept checkpoint on --curve-tag (the PNG's curve over training time)")
+    p.add_argument("--curve-tag", default="walk", help="tag of the curve (default walk)")
+    p.add_argument("--curve-starts", type=int, default=32, help="starts per checkpoint on the curve (default 32)")
+    p.add_argument("--host-label", default="loaded", help="figure label for the host load (default loaded)")
+    p.add_argument("--out", default=None, help="report JSON path (default RUN/eval_lowlevel.json)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+
+
+def cmd_eval_lowlevel(args) -> int:
+    from lsp_core.lowlevel import evaluate
+    from lsp_core.runio import write_json
+    from services.cli.commands.data import open_store
+
+    store = open_store(args.data)
+    use_latents = store.has_latents() if args.latents == "auto" else args.latents == "yes"
+    try:
+        cfg = evaluate.EvalConfig(split=args.split, starts_per_tag=args.starts_per_tag, seed=args.seed,
+                                  max_steps=args.max_steps, tags=tuple(t for t in args.tags.split(",") if t))
+        report = evaluate.evaluate_run(args.run_dir, store.path, cfg, use_latents=use_latents)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"lsp eval lowlevel: {exc}") from None
+    run_dir = Path(args.run_dir)
+    curve = []
+    if args.curve:
+        curve_cfg = evaluate.EvalConfig(split=args.split, starts_per_tag=args.curve_starts, seed=args.seed,
+                                        max_steps=args.max_steps, tags=(args.curve_tag,))
+        curve = evaluate.checkpoint_curve(run_dir, store.path, curve_cfg, use_latents=use_latents)
+        report["curve"] = [{"version": r["version"], "minutes": round(r["minutes"], 2), **r[args.curve_tag]} for r in curve]
+    png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
+                               tag=args.curve_tag, label=args.host_label)
+    report["png"] = str(png)
+    write_json(Path(args.out) if args.out else run_dir / "eval_lowlevel.json", report)
+    if args.json:
+        print_json(report)
+    else:
+        print(json.dumps(report, indent=2))
+    return 0
