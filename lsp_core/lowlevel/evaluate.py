@@ -14,7 +14,8 @@ until early termination (termination error > 0.3, CoMic), the clip's end, or ``m
 
 Controllers: zero action; the open-loop reference controller (action = the actuator activations whose
 position targets are the reference pose at t + 1, ``Tracking.reference_action``: needs no learning and
-ignores the state); a pi_lo policy acting with its mean (deterministic evaluation).
+ignores the state); the same with joint feedback (:func:`feedback_reference`, also no learning); a pi_lo
+policy acting with its mean (deterministic evaluation).
 """
 from __future__ import annotations
 
@@ -57,6 +58,18 @@ def zero_action(env, obs: dict) -> np.ndarray:
 def reference_controller(env, obs: dict) -> np.ndarray:
     """Open loop: the activation of the reference pose at t + 1 (what ``start_at`` presets, one frame on)."""
     return env.task.reference_action(offset=1)
+
+
+def feedback_reference(gain: float = 1.0, offset: int = 2) -> Controller:
+    """The reference controller with joint feedback (needs no learning): a = a_ref(t + offset) + gain *
+    (a_ref(t + offset) - a(q)), with a(q) the activation whose targets are the walker's current pose; it
+    overshoots the target by the joint error to beat the actuators' lag. The cpu preset's warm-start teacher."""
+    def act(env, obs: dict) -> np.ndarray:
+        target = env.task.reference_action(offset=offset)
+        idx = env.idx
+        current = idx.pose_to_activation(env.buf.qpos[:, idx.walker_qpos_slice()])
+        return target + gain * (target - current)
+    return act
 
 
 def policy_controller(policy, keys: tuple[str, ...] = POLICY_KEYS) -> Controller:
@@ -173,9 +186,10 @@ def ratios(report: dict, baseline: str = "reference_controller", controller: str
 
 
 def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalConfig(), use_latents: bool = True,
-                 latent_offset: int | None = None) -> dict:
-    """The report of ``lsp eval lowlevel``: zero action, the reference controller, the untrained pi_lo (version 0)
-    and the newest pi_lo of ``run_dir`` (plus ``warm_start`` when the run kept one) on the same starts."""
+                 latent_offset: int | None = None, teacher_gain: float = 1.0, teacher_offset: int = 2) -> dict:
+    """The report of ``lsp eval lowlevel``: zero action, the reference controller, its feedback variant (the
+    warm start's teacher), the untrained pi_lo (version 0) and the newest pi_lo of ``run_dir`` (plus
+    ``warm_start`` when the run kept one) on the same starts."""
     import torch
 
     torch.set_num_threads(1)
@@ -191,6 +205,7 @@ def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalC
     untrained, _ = _policy(found[0][1])
     trained, version = _policy(found[-1][1])
     controllers = {"zero_action": zero_action, "reference_controller": reference_controller,
+                   "feedback_reference": feedback_reference(teacher_gain, teacher_offset),
                    "untrained": policy_controller(untrained), "policy": policy_controller(trained)}
     if (run_dir / "warmstart.pt").exists():
         controllers["warm_start"] = policy_controller(_policy(run_dir / "warmstart.pt")[0])

@@ -1,13 +1,14 @@
 """Supervised warm start of pi_lo and its value before V-MPO (the ``cpu`` preset; a deviation from the paper).
 
 The paper trains pi_lo with V-MPO from scratch for 10B samples (Sec. 2.3, App. C.3); on a 2-core CPU
-that budget is out of reach. The ``cpu`` preset first fits pi_lo by behaviour cloning to the open-loop
-reference controller (action = the activations of the reference pose at t + 1,
-``Tracking.reference_action``) on states visited by that controller with noise injected into the
-executed actions (DART, Laskey et al. 2017: the policy also sees the off-reference states its own
-errors lead to), and fits the value heads to the discounted per-term returns of those rollouts, so
-that V-MPO's first advantages are not noise. V-MPO then has to add what the reference controller
-lacks: the balance corrections that depend on the state. docs/CONTRACTS.md records the deviation.
+that budget is out of reach. The ``cpu`` preset first fits pi_lo by behaviour cloning to a controller
+that needs no learning: the reference controller (the activations of the reference pose a few frames
+ahead, ``Tracking.reference_action``) with joint feedback (``evaluate.feedback_reference``), on states
+visited by that controller with noise injected into the executed actions (DART, Laskey et al.
+2017: the policy also sees the off-reference states its own errors lead to), and fits the value
+heads to the discounted per-term returns of those rollouts, so that V-MPO's first
+advantages are not noise. V-MPO then has to add what these controllers lack: balance corrections.
+docs/CONTRACTS.md records the deviation.
 
 Shapes: N samples, D policy input, Dv value input, A = 56 actions, K = 5 reward terms.
 """
@@ -32,6 +33,9 @@ class WarmStartConfig:
 
     envs: int = 32                    # tracking envs stepped together while collecting
     samples: int = 30_000             # (state, action) pairs collected
+    teacher_gain: float = 1.0         # labels: evaluate.feedback_reference(gain, offset); gain 0, offset 1 is the
+    teacher_offset: int = 2           # open-loop reference controller (measured on held-out walk starts, loaded CPU:
+    #                                   39.9 steps / 0.407 reward per step vs 38.7 / 0.350 open loop)
     noise_std: float = 0.2            # DART: each env's executed action adds N(0, s^2), s ~ U(0, noise_std)
     steps: int = 1200                 # gradient steps
     batch_size: int = 256
@@ -44,6 +48,8 @@ class WarmStartConfig:
         for name in ("envs", "samples", "steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"WarmStartConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.teacher_offset < 1 or self.teacher_gain < 0:
+            raise ValueError(f"WarmStartConfig: need teacher_offset >= 1 and teacher_gain >= 0; got {self}")
         if self.noise_std < 0 or not self.lr > 0 or not self.target_std > 0 or not 0 <= self.discount < 1:
             raise ValueError(f"WarmStartConfig: need noise_std >= 0, lr > 0, target_std > 0, 0 <= discount < 1; got {self}")
 
@@ -73,6 +79,9 @@ def collect(env, cfg: WarmStartConfig, log: Callable[[str], None] = lambda m: No
     Returns ``obs_policy`` [N, D], ``obs_value`` [N, Dv] (policy input + ``future_root``), ``actions``
     [N, A] (the reference controller's, the labels), ``returns`` [N, K] and ``episode_lengths``.
     """
+    from lsp_core.lowlevel.evaluate import feedback_reference
+
+    teacher = feedback_reference(cfg.teacher_gain, cfg.teacher_offset)
     rng = np.random.default_rng(cfg.seed)
     scale = rng.uniform(0.0, cfg.noise_std, size=(env.n, 1))
     obs = env.reset()
@@ -82,7 +91,7 @@ def collect(env, cfg: WarmStartConfig, log: Callable[[str], None] = lambda m: No
         p = flatten_obs(obs, POLICY_KEYS)
         obs_p.append(p)
         obs_v.append(np.concatenate([p, flatten_obs(obs, VALUE_EXTRA_KEYS)], axis=1))
-        label = env.task.reference_action(offset=1)
+        label = teacher(env, obs)
         labels.append(label.astype(np.float32))
         executed = np.clip(label + scale * rng.standard_normal(label.shape), -1.0, 1.0)
         obs, _, terminated, truncated, info = env.step(executed)

@@ -325,7 +325,7 @@ def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
     return save_png(fig, out_png)
 
 
-def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, seed: int = 0) -> dict | None:
+def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None) -> dict | None:
     """The cpu preset's first stage (``lsp_core.lowlevel.warmstart``), in this process on one thread: the
     untrained learner as version 0 (the baseline), then the warm-started one as version 1 (also kept as
     ``warmstart.pt``), which the V-MPO learner resumes from. Skipped (None) when the run has checkpoints."""
@@ -341,7 +341,7 @@ def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, seed: 
         log.info("warm start: %s has checkpoints; resuming from the newest", run_dir)
         return None
     torch.set_num_threads(1)
-    cfg = cfg or WarmStartConfig(seed=seed)
+    cfg = cfg or WarmStartConfig()
     envs = make_envs("tracking", cfg.envs, cfg.seed, store, **task_kwargs)
     learner, _ = make_vmpo(obs_spec_from_env(envs), "cpu", {}, 0, seed=0)    # the learner service's seed
     checkpoints.save(learner.state_dict(), 0)
@@ -369,7 +369,11 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
     learner_args = ["--preset", args.preset, *LEARNER_ARGS.get(args.preset, ["--checkpoint-every-s", "30"])]
     if args.preset == "cpu":
-        prepare_warm_start(run_dir, store, task_kwargs, seed=getattr(args, "seed", 0) or 0)
+        from lsp_core.lowlevel.warmstart import WarmStartConfig
+
+        chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
+        prepare_warm_start(run_dir, store, task_kwargs, WarmStartConfig(seed=getattr(args, "seed", 0) or 0,
+                                                                      **{k: v for k, v in chosen.items() if v}))
     env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
                                                      "yes" if task_kwargs.get("use_latents") else "no"]
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))

@@ -100,6 +100,11 @@ def register(cli) -> None:
                         "paper: App. C.3 (default tiny)")
     p.add_argument("--run-dir", default=None, help="default runs/lowlevel_<preset>")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget in minutes (default: the preset's)")
+    p.add_argument("--warmstart-samples", type=int, default=None,
+                   help="cpu preset: (state, action) pairs of the warm start (default WarmStartConfig.samples, 30000)")
+    p.add_argument("--warmstart-steps", type=int, default=None,
+                   help="cpu preset: gradient steps of the warm start (default WarmStartConfig.steps, 1200)")
+    p.add_argument("--seed", type=int, default=0, help="warm start seed (default 0)")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--envs-per-actor", type=int, default=None)
     p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates")
