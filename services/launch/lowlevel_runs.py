@@ -253,7 +253,9 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
 LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
                      "cpu": {"envs_per_actor": 16, "seconds": 1800.0}, "paper": {"envs_per_actor": 160, "seconds": None}}
 # The cpu preset keeps a checkpoint every 2 minutes (the curve of `lsp eval lowlevel --curve`).
-LEARNER_ARGS = {"cpu": ["--checkpoint-every-s", "120", "--keep-checkpoints", "40"]}
+# Its learner reuses each batch 3 times: measured on the loaded 2-core host, one update (0.9 s) takes a seventh of
+# the time the actor needs to collect its 1024 steps (6.4 s), so the learner would otherwise sit idle.
+LEARNER_ARGS = {"cpu": ["--checkpoint-every-s", "120", "--keep-checkpoints", "40", "--reuse", "3"]}
 WARMSTART_NAME = "warmstart.pt"
 EVAL_SEED = 12345
 

@@ -159,13 +159,15 @@ class LearnerConfig:
     max_updates: int | None = None
     seed: int = 0
     device: str = "cpu"                   # torch device of the learner's networks (e.g. cuda)
+    reuse: int = 1                        # gradient updates per batch (1: the paper's on-policy V-MPO; the cpu
+    #                                       preset uses 3 because its actor, not the learner, is the bottleneck)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"LearnerConfig.algo {self.algo!r} is not registered; choose from {sorted(ALGORITHMS)}")
         if self.algo == "vmpo" and self.preset not in VMPO_PRESETS:
             raise ValueError(f"LearnerConfig.preset {self.preset!r} is not a V-MPO preset; choose from {sorted(VMPO_PRESETS)}")
-        for name in ("publish_every", "keep_checkpoints", "inbox_capacity"):
+        for name in ("publish_every", "keep_checkpoints", "inbox_capacity", "reuse"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_version_lag < 0:
@@ -246,8 +248,9 @@ class LearnerCore:
         batch = self.feeder.next_batch(self.algo.version)
         if batch is None:
             return None
-        self.last_metrics = self.algo.step(batch)
-        self.counts["updates"] += 1
+        for _ in range(self.cfg.reuse):
+            self.last_metrics = self.algo.step(batch)
+            self.counts["updates"] += 1
         return self.last_metrics
 
     def save(self) -> Path:

@@ -120,3 +120,20 @@ def test_train_lowlevel_cpu_preset_end_to_end_and_resumes(tmp_path, small_store)
     assert done.returncode == 0, done.stderr[-2000:]
     walk = {k: v["walk"] for k, v in json.loads(done.stdout.strip().splitlines()[-1]).items() if k in CONTROLLERS}
     assert walk["policy"]["mean_steps"] >= 2.0 * max(walk["zero_action"]["mean_steps"], walk["untrained"]["mean_steps"])
+
+
+def test_learner_reuse_takes_that_many_updates_per_batch(tmp_path):
+    from services.launch.lowlevel_runs import TRACKING_DIMS, synthetic_unroll
+    from services.learner.service import LearnerConfig, LearnerCore, ObsSpec
+
+    d = TRACKING_DIMS
+    spec = ObsSpec(d["obs_policy_dim"], d["obs_policy_dim"] + d["extra_dim"], d["act_dim"],
+                   tuple(f"r{i}" for i in range(d["terms"])))
+    with pytest.raises(ValueError, match="reuse"):
+        LearnerConfig(preset="tiny", reuse=0)
+    core = LearnerCore(LearnerConfig(preset="tiny", reuse=3), spec, tmp_path)
+    core.ingest([{**synthetic_unroll(16, seed=0), "actor_id": 0, "policy_version": 0}])   # tiny: 16 per batch
+    before = {k: v.clone() for k, v in core.algo.policy.state_dict().items()}
+    assert core.train_once() is not None and core.algo.version == 3 and core.counts["updates"] == 3
+    assert core.train_once() is None                                                     # the batch was used up
+    assert any(not torch.equal(before[k], v) for k, v in core.algo.policy.state_dict().items())

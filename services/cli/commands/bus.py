@@ -136,6 +136,7 @@ def _learner_flags(p) -> None:
     p.add_argument("--no-train", dest="train", action="store_false", default=None,
                    help="ingest and validate only (bench pool)")
     p.add_argument("--obs-spec", default=None, help="JSON ObsSpec instead of reading it off an env")
+    p.add_argument("--reuse", type=int, default=None, help="gradient updates per batch (default 1, on-policy)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
