@@ -1,4 +1,4 @@
-"""The prior service with real processes (issue 6 item 1, Faults): a router and `lsp serve prior` as
+"""The prior service with real processes (docs/DESIGN.md "Prior service"): a router and `lsp serve prior` as
 subprocesses; answers agree with the same checkpoint loaded here; bad queries get error replies naming
 the field while the service keeps serving; 16 concurrent clients; a service that dies makes Explore
 fall back to the policy (counted) and queries succeed again once it is back."""
@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from lsp_core import wire
-from services.bus.prior_client import PriorClient, PriorQueryError, encode_msg
+from services.bus.prior_client import PriorClient, PriorQueryError
 from lsp_core.highlevel import integrations as integ
 
 torch.set_num_threads(1)
@@ -64,7 +64,7 @@ def service(tiny_models):
     port, name = _free_port(), f"t{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{port}"
     router = _spawn("router", "--listen", endpoint)
-    argv = ("serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name, "--workers", "2")
+    argv = ("serve", "prior", "--run-dir", str(run_dir), "--connect", endpoint, "--namespace", name, "--workers", "2")
     state = {"proc": _spawn(*argv), "argv": argv}
     client = None
     try:
@@ -92,6 +92,31 @@ def test_service_answers_match_the_checkpoint(service):
     assert latents.shape == (1, 16, 8, 32) and paths.shape == (1, 16, 8, 2) and np.isfinite(paths).all()
 
 
+def test_seeded_query_matches_the_in_process_prior(service):
+    """The same seeded query (ragged context: row 0 just reset, others with 1 and 3 real latents; both
+    temperatures) returns identical latents from ``lsp serve prior`` and from LocalPrior; the seed, the
+    mixture temperature and every context latent change the answer, so each is honoured."""
+    client, _, (_, _, prior) = service
+    local = integ.LocalPrior(prior, seed=123)
+    rng = np.random.default_rng(3)
+    context = np.tanh(rng.normal(size=(3, 3, 32))).astype(np.float32)
+    context[0] = 0.0
+    lengths = np.array([0, 1, 3])
+    for temperature, mix in ((1.0, 1.0), (0.7, 0.3), (0.0, 1.0)):
+        remote = client.sample(context, 4, temperature, mix, lengths=lengths, seed=77)
+        mine = local.sample(context, 4, temperature, mix, lengths=lengths, seed=77)
+        assert remote.shape == (3, 4, 32)
+        np.testing.assert_array_equal(remote, mine)
+    other_seed = client.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=78)
+    assert np.abs(other_seed - local.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=77)).max() > 1e-3
+    other_mix = client.sample(context, 4, 1.0, 0.0, lengths=lengths, seed=77)
+    assert np.abs(other_mix - local.sample(context, 4, 1.0, 1.0, lengths=lengths, seed=77)).max() > 1e-3
+    last_only = client.sample(context[:, -1:], 4, 0.0, lengths=np.minimum(lengths, 1), seed=77)   # temperature 0:
+    whole = client.sample(context, 4, 0.0, lengths=lengths, seed=77)                              # the whole context
+    assert np.abs(whole[2] - last_only[2]).max() > 1e-4       # the latents before the last one reached the prior
+    np.testing.assert_allclose(whole[:2], last_only[:2], atol=1e-5)   # rows 0, 1 had no more (batching: float noise)
+
+
 def _raw_query(client: PriorClient, key: str, payload: bytes) -> dict:
     for reply in client.session.get(key, payload=payload, timeout=3.0):
         return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
@@ -114,7 +139,7 @@ def test_bad_queries_get_error_replies_naming_the_field(service):
     wrong_version = msgpack.packb({"schema": wire.SCHEMA_VERSION + 7, "kind": "prior_query", "op": "explore"})
     assert _raw_query(client, "prior/sample", wrong_version)["field"] == "schema"
     assert _raw_query(client, "prior/sample", b"\xc1garbage")["field"] == "msgpack"
-    misrouted = encode_msg("prior_query", op="explore", context=ctx, n=1, horizon=2)
+    misrouted = wire.encode("prior_query", op="explore", context=ctx, n=1, horizon=2)
     assert _raw_query(client, "prior/score", misrouted)["field"] == "op"
     assert client.explore(ctx, 1, 2).shape == (1, 1, 2, 32)  # still serving
 
@@ -154,3 +179,73 @@ def test_dead_service_means_fallback_then_recovery(service):
         if from_prior.any():
             break
     assert from_prior.any() and (np.abs(z[from_prior]) < 1).all()
+
+
+# --- hostile clients (DESIGN.md "Trust"): overflow shapes, work caps, a flood, deadlines ---
+
+def _overflow_query(op: str) -> bytes:
+    name = "z" if op == "score" else "context"
+    fields = {"z": np.zeros((1, 1, 32), np.float32)} if op == "score" else \
+        {"context": np.zeros((1, 1, 32), np.float32), "n": 1, "horizon": 2}
+    raw = msgpack.unpackb(wire.encode("prior_query", op=op, **fields), raw=False)
+    raw[name] = {"dtype": "float32", "shape": [2**32, 2**32, 0], "data": b""}   # int64 size arithmetic wraps to 0
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+def test_overflow_shapes_on_every_queryable_leave_every_worker_serving(service):
+    client = service[0]
+    for _ in range(3):                                   # more than the service's 2 workers
+        assert _raw_query(client, "prior/sample", _overflow_query("explore"))["field"] == "context"
+        assert _raw_query(client, "prior/sample", _overflow_query("plan"))["field"] == "context"
+        assert _raw_query(client, "prior/score", _overflow_query("score"))["field"] == "z"
+    with pytest.raises(PriorQueryError, match="'k'.*work cap"):
+        client.option(np.zeros((4096, 32), np.float32), 1000)      # B x k is capped like every op
+    shapes = [client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape for _ in range(10)]
+    assert shapes == [(1, 1, 2, 32)] * 10
+
+
+def _flood(client, payload: bytes, count: int) -> list[dict]:
+    handlers = [client.session.get("prior/sample", payload=payload, timeout=60.0) for _ in range(count)]
+    replies = []
+    for handler in handlers:
+        for reply in handler:
+            assert reply.ok is not None, f"error reply: {reply.err.payload.to_string()}"
+            replies.append(wire.decode(reply.ok.payload.to_bytes(), expect="prior_reply"))
+    return replies
+
+
+def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
+    import psutil
+
+    client, state, _ = service
+    proc = psutil.Process(state["proc"].pid)
+    rss = [proc.memory_info().rss]
+    big = wire.encode("prior_query", op="explore", context=np.zeros((4096, 14, 32), np.float32), n=1, horizon=1)
+    assert len(big) > 7 << 20                          # 40 of them: 290 MB offered at once
+    for _ in range(2):
+        start = time.monotonic()
+        replies = _flood(client, big, 40)
+        busy = [r for r in replies if not r["ok"] and r["field"] == "busy"]
+        late = [r for r in replies if not r["ok"] and r["field"] == "deadline"]
+        answered = [r for r in replies if r["ok"]]
+        assert len(replies) == 40 and len(busy) >= 20 and answered and len(busy) + len(late) + len(answered) == 40
+        assert time.monotonic() - start < 50           # every query has its reply, none waits for the client timeout
+        rss.append(proc.memory_info().rss)
+    growth = np.diff(rss) / 2**20
+    assert growth[0] < 400 and growth[1] < 100, f"the service grew {growth} MB over two floods"
+    assert client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape == (1, 1, 2, 32)
+
+
+def test_engine_deadlines_and_chunking(tiny_models):
+    from services.prior.service import DeadlineExceeded, PriorEngine
+
+    _, vae, prior = tiny_models
+    first = np.tanh(np.random.default_rng(0).normal(size=(6, 32))).astype(np.float32)
+    whole = PriorEngine(vae, prior).option({"first": first, "k": 5})["latents"]
+    chunked = PriorEngine(vae, prior, chunk_work=5).option({"first": first, "k": 5})["latents"]   # one row a chunk
+    assert np.allclose(whole, chunked, atol=1e-5)      # deterministic option: chunks change nothing
+    plan = {"op": "plan", "context": np.zeros((1, 1, 32), np.float32), "n": 64, "horizon": 8, "temperature": 1.0,
+            "mixture_temperature": 1.0}
+    results = PriorEngine(vae, prior, chunk_work=9).answer_batch([plan, {"op": "option", "first": first, "k": 2}],
+                                                                 [time.monotonic() - 1.0, float("inf")])
+    assert isinstance(results[0], DeadlineExceeded) and results[1]["latents"].shape == (6, 2, 32)

@@ -10,8 +10,10 @@ from services.cli.common import add_data_flag, print_json
 def register(cli) -> None:
     p = cli.command("eval", "lowlevel", cmd_eval_lowlevel,
                     help="zero action, the open-loop reference controller, the untrained and the trained pi_lo on the same "
-                         "fixed starts of held-out clips, per tag (walk, run, jump, turn, all)")
-    p.add_argument("--run-dir", required=True, help="low-level run directory (checkpoints/learner_<version>.pt)")
+                         "fixed starts of held-out clips, per tag (walk, run, jump, turn, all); PNG (Sec. 2.3, Sec. 4)",
+                    example="lsp eval lowlevel --run-dir runs/lowlevel_cpu --data runs/store --curve --json")
+    p.add_argument("--run-dir", required=True, metavar="DIR",
+                   help="low-level run directory (checkpoints/learner_<version>.pt; version 0 is the untrained policy)")
     add_data_flag(p, help="clip store with latents (default: $LSP_DATA)")
     p.add_argument("--starts-per-tag", type=int, default=64, help="fixed starts per tag (default 64)")
     p.add_argument("--seed", type=int, default=12345, help="seed of the starts (default 12345)")
@@ -19,14 +21,14 @@ def register(cli) -> None:
     p.add_argument("--tags", default="walk,run,jump,turn", help="comma-separated tags (default walk,run,jump,turn)")
     p.add_argument("--split", default="valid", choices=["valid", "train", "all"], help="clip split (default valid)")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
-                   help="feed the store's latents to pi_lo (auto: when `lsp encode` wrote them; default auto)")
+                   help="feed the store's latents to pi_lo (auto: when `lsp encode` wrote them) (default: auto)")
     p.add_argument("--curve", action="store_true",
                    help="also score every kept checkpoint on --curve-tag (the PNG's curve over training time)")
     p.add_argument("--curve-tag", default="walk", help="tag of the curve (default walk)")
     p.add_argument("--curve-starts", type=int, default=32, help="starts per checkpoint on the curve (default 32)")
     p.add_argument("--host-label", default="loaded", help="figure label for the host load (default loaded)")
-    p.add_argument("--out", default=None, help="report JSON path (default RUN/eval_lowlevel.json)")
-    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.add_argument("--out", default=None, help="report JSON path (default: DIR/eval_lowlevel.json)")
+    p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
 
 def cmd_eval_lowlevel(args) -> int:
