@@ -103,13 +103,19 @@ def register(cli) -> None:
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
                     "evaluates before/after on fixed seeds (App. C.3)",
                     example="lsp train lowlevel --preset tiny --data runs/store --run-dir runs/lowlevel_tiny")
-    add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget)", STAGE_PRESETS["lowlevel"],
+    add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget; cpu: warm start, then V-MPO, "
+                    "docs/CONTRACTS.md)", STAGE_PRESETS["lowlevel"],
                     "the V-MPO learner")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/lowlevel_<preset>)")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--envs-per-actor", type=int, default=None, help="envs per actor (default: the preset's: 8/16/160)")
     p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates (default: time budget)")
     p.add_argument("--seconds", type=float, default=None, help="wall-clock budget (default: the preset's; paper: none)")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget in minutes (default: --seconds)")
+    p.add_argument("--warmstart-samples", type=int, default=None,
+                   help="cpu preset: (state, action) pairs of the warm start (default: 30000)")
+    p.add_argument("--warmstart-steps", type=int, default=None,
+                   help="cpu preset: gradient steps of the warm start (default: 1200)")
     p.add_argument("--seed", type=int, default=0, help="learner and actor seeds (actors derive theirs from it and their id)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
@@ -130,7 +136,7 @@ def _actor_flags(p, pool: bool = False) -> None:
 
 def _learner_flags(p) -> None:
     p.add_argument("--algo", default="vmpo", help="registered algorithm (vmpo; sac: high-level, needs --obs-spec)")
-    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, cpu, tiny; sac: paper, tiny)")
     p.add_argument("--policy", default="lowlevel", help="weights/<policy> to publish")
     p.add_argument("--id", default="0", help="learner id in alive/learner/<id>")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/<namespace>)")
@@ -144,6 +150,7 @@ def _learner_flags(p) -> None:
     p.add_argument("--no-train", dest="train", action="store_false", default=None,
                    help="ingest and validate only (bench pool)")
     p.add_argument("--obs-spec", default=None, help="JSON ObsSpec (default: read it off an env of --task)")
+    p.add_argument("--reuse", type=int, default=None, help="gradient updates per batch (default: 1, on-policy)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override, repeatable")
@@ -169,7 +176,7 @@ def _up_flags(p) -> None:
     p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--algo", default="vmpo",
                    help="vmpo: low-level actors; sac: high-level actors on a transfer task (needs --vae-run-dir)")
-    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, cpu, tiny; sac: paper, tiny)")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the learner's run directory (default: runs/<namespace>)")
     p.add_argument("--seed", type=int, default=0, help="learner seed; actors derive theirs from it and their id")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
@@ -289,6 +296,8 @@ def cmd_train_lowlevel(args) -> int:
     from services.launch import lowlevel_runs as lowlevel
 
     _logging()
+    if args.minutes is not None:
+        args.seconds = 60.0 * args.minutes
     result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args))
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1
