@@ -172,6 +172,23 @@ class TransformerPrior(SequencePrior):
         self.positions = nn.Parameter(torch.randn(cfg.max_len, cfg.embed_dim) * 0.02)
         self.blocks = nn.ModuleList(_Block(cfg.embed_dim, cfg.mlp_hidden) for _ in range(cfg.num_blocks))
         self.out = nn.Linear(cfg.embed_dim, cfg.head.raw_size)
+        self.sampler = None  # a FastSampler (configure_sampling); None: the reference sampling path
+
+    def configure_sampling(self, cfg=None) -> "TransformerPrior":
+        """Sample through :class:`lsp_core.models.prior_sampler.FastSampler` with ``cfg`` (a SamplerConfig:
+        precision, compile, device), or through the reference path when ``cfg`` is None. The sampler copies
+        bf16 weights once: call again after changing the weights."""
+        from lsp_core.models.prior_sampler import FastSampler
+
+        self.sampler = None if cfg is None else FastSampler(self, cfg)
+        return self
+
+    @torch.no_grad()
+    def sample(self, context: torch.Tensor, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        if self.sampler is not None:
+            return self.sampler.sample(context, horizon, temperature, mixture_temperature, generator)
+        return super().sample(context, horizon, temperature, mixture_temperature, generator)
 
     def _tokens(self, z: torch.Tensor) -> torch.Tensor:
         """[start, z_1..z_{T-1}] embedded with positions: z [B,T,D] -> [B,T,E] (T <= max_len)."""

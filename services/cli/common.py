@@ -28,3 +28,14 @@ def print_json(obj) -> None:
     from lsp_core.runio import _json_default
 
     print(json.dumps(obj, sort_keys=True, default=_json_default), flush=True)
+
+
+def add_sampler_flags(parser) -> None:
+    """``--precision``, ``--compile``, ``--device`` for commands that sample from the prior
+    (lsp_core.models.prior_sampler.SamplerConfig; docs/CONTRACTS.md "Prior sampling precision")."""
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="prior sampling arithmetic: fp32 (reference) or bf16 matmuls (default fp32)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the prior's per-token step, eager if compiling fails (default off)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
+                        help="device of the prior's sampler (default cpu)")

@@ -168,11 +168,13 @@ class PriorService:
 def main(args) -> int:
     """Run the service until SIGINT/SIGTERM (``lsp serve prior``)."""
     from lsp_core.highlevel.pretrained import load_models
+    from lsp_core.models.prior_sampler import configure_prior
     from services.bus.session import Bus, StopOnSignal, bus_config_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     torch.set_num_threads(max(1, args.threads))
     vae, prior = load_models(args.checkpoint, args.prior_name)
+    configure_prior(prior, args.precision, args.compile, args.device)  # --precision / --compile / --device
     service = PriorService(PriorEngine(vae, prior, args.seed), workers=args.workers)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
         service.attach(bus.declare, bus.session)

@@ -1,5 +1,8 @@
-"""``lsp bench prior``: plan-query FLOPs and time against the machine's matmul throughput, and explore-query
-latency / throughput from concurrent clients of a real prior service (issue 6 targets)."""
+"""``lsp bench prior``: plan-query FLOPs and time against the machine's matmul throughput (fp32 and bf16, measured
+in the same run), and explore-query latency / throughput from concurrent clients of a real prior service.
+
+With ``--precision bf16`` or ``--compile`` the plan query is timed with that sampler and with the reference
+(fp32, eager) in the same run, and the served prior uses the same sampler settings."""
 from __future__ import annotations
 
 import json
@@ -10,12 +13,16 @@ from services.cli.common import print_json
 
 
 def register(cli) -> None:
-    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark (issue 6 targets)")
+    p = cli.command("bench", "prior", cmd_bench_prior, help="prior service / plan query benchmark (JSON)")
     p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (default: paper-sized, untrained)")
     p.add_argument("--candidates", type=int, default=1024)
     p.add_argument("--horizon", type=int, default=64)
     p.add_argument("--clients", type=int, default=16, help="concurrent explore clients")
     p.add_argument("--seconds", type=float, default=5.0, help="duration of the concurrent explore phase")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="sampler arithmetic for the plan query and the served prior (default fp32)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the sampler's per-token step (default off)")
+    p.add_argument("--skip-explore", action="store_true", help="plan query only, no prior service (default off)")
     p.add_argument("--json", action="store_true")
 
 
@@ -47,7 +54,7 @@ def _wait_for_service(client, ctx, timeout_s: float = 120.0) -> None:
             time.sleep(0.3)
 
 
-def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
+def _explore_clients(run_dir: Path, clients: int, seconds: float, sampler_flags: list[str]) -> dict:
     """Router + `lsp serve prior` subprocesses; ``clients`` threads with one session each send explore queries."""
     import socket
     import subprocess
@@ -67,7 +74,8 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     procs = [subprocess.Popen([sys.executable, "-m", "services.cli", *argv], **quiet)
              for argv in (["router", "--listen", endpoint],
-                          ["serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name])]
+                          ["serve", "prior", "--checkpoint", str(run_dir), "--connect", endpoint, "--run", name,
+                           *sampler_flags])]
     sessions = []
     try:
         sessions = [PriorClient(connect=endpoint, run=name, timeout_s=5.0) for _ in range(clients)]
@@ -104,24 +112,41 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float) -> dict:
             proc.wait(15)
 
 
+def _plan_figures(plan: dict, rates: dict) -> dict:
+    rate = plan["flops_per_s"] / 1e9
+    return {"seconds": plan["seconds"], "gflop_per_s": rate, "sample_seconds": plan["sample_seconds"],
+            "ratio_to_matmul": rate / rates["fp32_gflop_per_s"], "ratio_to_best_matmul": rate / rates["best_gflop_per_s"]}
+
+
 def cmd_bench_prior(args) -> int:
     import tempfile
 
     import torch
 
-    from lsp_core.highlevel.bench import matmul_flops_per_s, plan_query
+    from lsp_core.highlevel.bench import matmul_rates, plan_query
+    from lsp_core.models.prior_sampler import SamplerConfig
 
+    sampler = SamplerConfig(precision=args.precision, compile=args.compile)
+    fast = sampler != SamplerConfig()
     with tempfile.TemporaryDirectory() as tmp:
         run_dir, vae, prior = _bench_models(args, Path(tmp))
-        peak = matmul_flops_per_s()
+        rates = matmul_rates()
+        reference = plan_query(vae, prior, args.candidates, args.horizon) if fast else None
+        if fast:
+            prior.configure_sampling(sampler)
+            plan_query(vae, prior, min(args.candidates, 64), 4)  # warm-up (compiles once)
         plan = plan_query(vae, prior, args.candidates, args.horizon)
-        explore = _explore_clients(run_dir, args.clients, args.seconds)
-    result = {"device": "cpu", "torch_threads": torch.get_num_threads(), "matmul_gflop_per_s": peak / 1e9,
+        flags = ["--precision", args.precision] + (["--compile"] if args.compile else [])
+        explore = None if args.skip_explore else _explore_clients(run_dir, args.clients, args.seconds, flags)
+    result = {"device": "cpu", "torch_threads": torch.get_num_threads(), "matmul": rates,
+              "matmul_gflop_per_s": rates["fp32_gflop_per_s"],
+              "sampler": {"precision": args.precision, "compile": args.compile},
               "plan": {"candidates": args.candidates, "horizon": args.horizon, "gflop": plan["flops"] / 1e9,
-                       "seconds": plan["seconds"], "gflop_per_s": plan["flops_per_s"] / 1e9,
-                       "ratio_to_matmul": plan["flops_per_s"] / peak, "mflop_per_latent": plan["mflop_per_latent"],
-                       "sample_seconds": plan["sample_seconds"]},
+                       "mflop_per_latent": plan["mflop_per_latent"], **_plan_figures(plan, rates)},
               "explore": explore, "models": "run " + str(args.run) if args.run else "paper-sized, untrained"}
+    if reference is not None:
+        result["plan_reference_fp32_eager"] = _plan_figures(reference, rates)
+        result["plan"]["speedup_vs_reference"] = reference["seconds"] / plan["seconds"]
     print(json.dumps(result, indent=1))
     if args.json:
         print_json(result)

@@ -6,7 +6,7 @@ import json
 import time
 from pathlib import Path
 
-from services.cli.common import add_data_flag, print_json
+from services.cli.common import add_data_flag, add_sampler_flags, print_json
 
 
 def register(cli) -> None:
@@ -34,6 +34,7 @@ def register(cli) -> None:
     p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
     p.add_argument("--latent-offset", type=int, default=0, help="step t follows plan latent t + offset (Alg. 1: 0)")
     p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
+    add_sampler_flags(p)
 
 
     from services.bus.session import add_bus_flags
@@ -45,6 +46,7 @@ def register(cli) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--metrics-every-s", type=float, default=5.0)
+    add_sampler_flags(p)
     add_bus_flags(p)
 
     p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer")
@@ -280,7 +282,11 @@ def run_plan(args, models, out: Path, log=print) -> dict:
 
 
 def cmd_plan(args) -> int:
+    from lsp_core.models.prior_sampler import configure_prior
+
     models = _load(args)
+    if models["prior"] is not None:
+        configure_prior(models["prior"], args.precision, args.compile, args.device)
     out = Path(args.out or Path(args.run) / "plan")
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
