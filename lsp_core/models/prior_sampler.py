@@ -5,10 +5,11 @@ App. "Planning" query of 1024 x 64 latents; docs/CONTRACTS.md "Prior sampling pr
 same key-value cache and the same window re-anchoring (start token + newest ``max_len // 2`` latents
 re-encoded once the window is full); only how the arithmetic is carried out differs:
 
-- ``precision="bf16"``: the weights are cast once to bfloat16 and every matrix product (projections, MLP,
-  attention, head) takes bf16 inputs with fp32 accumulation (oneDNN / AMX on CPUs with AMX-BF16); the
-  residual stream, layer norms, softmax and the mixture head's outputs stay fp32, and the key-value cache
-  is bf16 (half the memory traffic of the cached attention). The bf16 copy is taken at construction:
+- ``precision="bf16"``: the weights are cast once to bfloat16 and the Transformer's matrix products
+  (embedding, projections, MLP, attention) take bf16 inputs with fp32 accumulation (oneDNN / AMX on CPUs
+  with AMX-BF16); the residual stream, layer norms, softmax and the mixture head (its matmul too: 8% of
+  the FLOPs, a third of the log-likelihood change when it is bf16, docs/results.md) stay fp32, and the
+  key-value cache is bf16 (half the memory traffic of the cached attention). The bf16 copy is taken at construction:
   build a new sampler after changing the prior's weights.
 - ``compile=True``: one token's pass through all blocks is one ``torch.compile`` graph (inductor; on CPU
   it emits fused C++ kernels, gcc), with fixed shapes: the cached attention reads the whole ``max_len``
@@ -29,11 +30,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from lsp_core.hardware import PRECISIONS, check_device
 from lsp_core.models import gmm
 
 log = logging.getLogger("lsp.prior")
 
-PRECISIONS = ("fp32", "bf16")
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
@@ -57,20 +58,6 @@ class SamplerConfig:
     @property
     def dtype(self) -> torch.dtype:
         return _DTYPES[self.precision]
-
-
-def check_device(device: str | torch.device) -> torch.device:
-    """A torch device that exists here; asking for cuda without one names the device and what was found."""
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        dev = None
-    if dev is None or dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda', got {str(device)!r}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {str(device)!r} was asked for, but torch finds no CUDA device on this machine "
-                         f"(torch {torch.__version__}, cuda build {torch.version.cuda}); use --device cpu")
-    return dev
 
 
 class _Weights:
@@ -150,8 +137,8 @@ class _Net:
         self.blocks = [_Weights(b, dtype, device) for b in prior.blocks]
         self.embed_w = prior.embed.weight.detach().to(device, dtype)
         self.embed_b = prior.embed.bias.detach().to(device, dtype)
-        self.out_w = prior.out.weight.detach().to(device, dtype)
-        self.out_b = prior.out.bias.detach().to(device, dtype)
+        self.out_w = prior.out.weight.detach().to(device, torch.float32)  # the mixture head stays fp32
+        self.out_b = prior.out.bias.detach().to(device, torch.float32)
         self.start_token = prior.start_token.detach().to(device, torch.float32)
         self.positions = prior.positions.detach().to(device, torch.float32)
         self.step = self._step_eager

@@ -106,31 +106,62 @@ class TrainingDiverged(RuntimeError):
     """A non-finite loss; the message names the step and the batch, the last good checkpoint is kept."""
 
 
-def warmup_adam_update(optimizer, loss, step: int, base_lr: float, warmup_steps: int, what: str, batch) -> None:
+def warmup_adam_update(optimizer, loss, step: int, base_lr: float, warmup_steps: int, what: str, batch,
+                       check_finite: bool = True) -> None:
     """One optimiser update at the warmed-up learning rate (App. C.1 / C.2: Adam, linear warm-up
-    over 100 updates); a non-finite ``loss`` raises TrainingDiverged naming ``what``, the step and the batch."""
+    over 100 updates); a non-finite ``loss`` raises TrainingDiverged naming ``what``, the step and the batch
+    (checked when ``check_finite``: reading the loss is a host synchronisation on a GPU)."""
     for group in optimizer.param_groups:
         group["lr"] = base_lr * linear_warmup(step, warmup_steps)
-    if not torch.isfinite(loss):
+    if check_finite and not torch.isfinite(loss):
         raise TrainingDiverged(f"{what} loss is {loss.item()} at step {step} on batch [{batch.describe()}]")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
 
 
+def batch_to(batch: WindowBatch, device) -> WindowBatch:
+    """The batch's tensors on ``device`` (pinned, non-blocking copies to a GPU; lsp_core.hardware.to_device)."""
+    from lsp_core.hardware import to_device
+
+    return WindowBatch(to_device(batch.data, device), to_device(batch.mask, device), batch.clip_ids, batch.starts)
+
+
 class WarmupAdamLearner:
     """Shared state of the VAE and prior learners: Adam with linear warm-up (App. C.1, C.2), an update
-    counter and the sampling generator; subclasses add ``step(batch)`` and the model checkpoint fields."""
+    counter and the sampling generator; subclasses add ``step(batch)`` and the model checkpoint fields.
 
-    def __init__(self, model: torch.nn.Module, lr: float, warmup_steps: int, seed: int) -> None:
-        self.model, self.lr, self.warmup_steps = model, lr, warmup_steps
+    ``device`` holds the model and batches; ``precision`` "bf16" runs the model's forward pass under bf16
+    autocast (:meth:`autocast`; losses in fp32). On a GPU the non-finite-loss check reads the loss every
+    ``sync_every`` updates only (and :meth:`check_finite_weights` runs before each checkpoint)."""
+
+    def __init__(self, model: torch.nn.Module, lr: float, warmup_steps: int, seed: int, device: str = "cpu",
+                 precision: str = "fp32", sync_every: int = 1) -> None:
+        from lsp_core.hardware import check_device, check_precision
+
+        self.device, self.precision = check_device(device), check_precision("precision", precision)
+        self.model, self.lr, self.warmup_steps = model.to(self.device), lr, warmup_steps
         self.optimizer = torch.optim.Adam(model.parameters(), lr=lr)
         self.num_steps = 0
-        self.generator = torch.Generator().manual_seed(seed)
+        self.sync_every = 1 if self.device.type == "cpu" else max(1, sync_every)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def autocast(self):
+        from lsp_core.hardware import autocast
+
+        return autocast(self.device, self.precision)
 
     def update(self, loss: torch.Tensor, what: str, batch) -> None:
-        warmup_adam_update(self.optimizer, loss, self.num_steps, self.lr, self.warmup_steps, what, batch)
+        warmup_adam_update(self.optimizer, loss, self.num_steps, self.lr, self.warmup_steps, what, batch,
+                           check_finite=self.num_steps % self.sync_every == 0)
         self.num_steps += 1
+
+    def check_finite_weights(self) -> None:
+        """Raise TrainingDiverged if any parameter is non-finite (one host synchronisation)."""
+        finite = torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()
+        if not bool(finite):
+            raise TrainingDiverged(f"non-finite weights after step {self.num_steps} (a loss between the checks "
+                                   f"every {self.sync_every} updates was not finite); the last checkpoint is kept")
 
     def training_state(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "num_steps": self.num_steps, "generator": self.generator.get_state()}

@@ -9,16 +9,18 @@ The same trainer fits the Transformer (GMM-8 or single Gaussian head) and the LS
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from lsp_core.hardware import floats
 from lsp_core.models import gmm
 from lsp_core.models.prior import SequencePrior, prior_checkpoint, prior_from_config
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
-from lsp_core.training.data import WindowBatch, WindowSampler, masked_mean, WarmupAdamLearner
+from lsp_core.training.data import WindowBatch, WindowSampler, batch_to, masked_mean, WarmupAdamLearner
 from lsp_core.training.vae_trainer import _progress
 
 
@@ -35,8 +37,13 @@ class PriorTrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500
+    precision: str = "fp32"  # "bf16": the prior's network under bf16 autocast, the mixture loss fp32 (docs/CONTRACTS.md)
+    device: str = "cpu"  # torch device of the model and batches ("cpu" or "cuda")
 
     def __post_init__(self) -> None:
+        from lsp_core.hardware import check_precision
+
+        check_precision("PriorTrainConfig.precision", self.precision)
         for name in ("window", "batch_size", "steps", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PriorTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -46,19 +53,22 @@ class PriorTrainConfig:
 
 
 def prior_batch_loss(model: SequencePrior, batch: WindowBatch, entropy_weight: float,
-                     generator: torch.Generator | None = None, sample_inputs: bool = True):
-    """L_Prior of one batch (``mu``, ``std`` [B,W,D] pre-tanh, mask [B,W]) -> (loss, metrics)."""
+                     generator: torch.Generator | None = None, sample_inputs: bool = True, autocast=contextlib.nullcontext):
+    """L_Prior of one batch (``mu``, ``std`` [B,W,D] pre-tanh, mask [B,W]) -> (loss, metrics as device tensors);
+    the network runs under ``autocast()`` (bf16 training), the mixture likelihood and entropy in fp32."""
     mu, std = batch.data["mu"], batch.data["std"]
     targets = torch.tanh(mu)
     if sample_inputs:
-        inputs = torch.tanh(mu + std * torch.randn(mu.shape, generator=generator))
+        inputs = torch.tanh(mu + std * torch.randn(mu.shape, generator=generator, device=mu.device))
     else:
         inputs = targets
-    mix = model.next_step_mixture(inputs)
+    with autocast():
+        mix = model.next_step_mixture(inputs)
+    mix = gmm.Mixture(*(t.float() for t in mix))
     nll = masked_mean(-gmm.squashed_log_prob(mix, targets), batch.mask)
     entropy = masked_mean(gmm.entropy_estimate(mix, generator), batch.mask)
     loss = nll - entropy_weight * entropy
-    return loss, {"prior/loss": loss.item(), "prior/nll": nll.item(), "prior/entropy": entropy.item()}
+    return loss, {"prior/loss": loss.detach(), "prior/nll": nll.detach(), "prior/entropy": entropy.detach()}
 
 
 @torch.no_grad()
@@ -66,7 +76,9 @@ def heldout_nll(model: SequencePrior, batches: list[WindowBatch]) -> float:
     """Mean negative log-likelihood per step of the posterior-mean latents tanh(mu) of held-out windows."""
     model.eval()
     total, count = 0.0, 0.0
+    device = next(model.parameters()).device
     for batch in batches:
+        batch = batch_to(batch, device)
         z = torch.tanh(batch.data["mu"])
         nll = -model.log_prob(z)
         total += (nll * batch.mask).sum().item()
@@ -78,12 +90,15 @@ class PriorLearner(WarmupAdamLearner):
     """Adam updates of a sequence prior; ``step(batch) -> metrics``. No files, no logging."""
 
     def __init__(self, model: SequencePrior, kind: str, cfg: PriorTrainConfig) -> None:
-        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 2)
+        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 2, cfg.device, cfg.precision, cfg.log_every)
         self.kind, self.cfg = kind, cfg
 
-    def step(self, batch: WindowBatch) -> dict[str, float]:
+    def step(self, batch: WindowBatch) -> dict:
+        """One update; metrics as device tensors (read them with lsp_core.hardware.floats)."""
         self.model.train()
-        loss, metrics = prior_batch_loss(self.model, batch, self.cfg.entropy_weight, self.generator)
+        batch = batch_to(batch, self.device)
+        loss, metrics = prior_batch_loss(self.model, batch, self.cfg.entropy_weight, self.generator,
+                                         autocast=self.autocast)
         self.update(loss, "prior", batch)
         return metrics
 
@@ -133,6 +148,7 @@ def train_prior(run_dir: str | Path, store, kind: str, model_cfg, cfg: PriorTrai
             bar.update(1)
             step = learner.num_steps
             if step % cfg.log_every == 0 or step == cfg.steps:
+                metrics = floats(metrics)  # the only host read of the training metrics
                 if valid_batches and (step % (cfg.log_every * 4) == 0 or step == cfg.steps):
                     metrics["prior_valid/nll"] = heldout_nll(learner.model, valid_batches)
                 metrics = {f"{name}/{k.split('/', 1)[1]}" if not k.startswith("prior_valid") else
@@ -145,6 +161,7 @@ def train_prior(run_dir: str | Path, store, kind: str, model_cfg, cfg: PriorTrai
                         f"{metrics[f'{name}_valid/nll']:.2f}, {(step - first) / max(time.time() - start, 1e-9):.1f} steps/s")
                 last = metrics
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                learner.check_finite_weights()
                 save_torch(ckpt_path, {**learner.state_dict(), "sampler": sampler.state_dict()})
     finally:
         bar.close()

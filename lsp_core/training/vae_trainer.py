@@ -9,16 +9,19 @@ resume, progress).
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
+from lsp_core.hardware import floats
 from lsp_core.models.vae import VAE, VAEConfig, check_vae_checkpoint, kl_to_standard_normal, vae_checkpoint
 from lsp_core.runio import MetricsWriter, load_torch, save_torch
 from lsp_core.training import vae_loss
-from lsp_core.training.data import TrainingDiverged, WindowBatch, WindowSampler, masked_mean, WarmupAdamLearner  # noqa: F401
+from lsp_core.training.data import (TrainingDiverged, WindowBatch, WindowSampler, batch_to, masked_mean,  # noqa: F401
+                                    WarmupAdamLearner)
 
 
 @dataclass(frozen=True)
@@ -34,8 +37,13 @@ class VAETrainConfig:
     seed: int = 0
     log_every: int = 50  # metrics line every N updates
     checkpoint_every: int = 500  # atomic checkpoint every N updates (and at the end)
+    precision: str = "fp32"  # "bf16": encoder/decoder under bf16 autocast, losses fp32 (docs/CONTRACTS.md)
+    device: str = "cpu"  # torch device of the model and batches ("cpu" or "cuda")
 
     def __post_init__(self) -> None:
+        from lsp_core.hardware import check_precision
+
+        check_precision("VAETrainConfig.precision", self.precision)
         for name in ("window", "batch_size", "steps", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"VAETrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -44,10 +52,14 @@ class VAETrainConfig:
                              f"{self.kl_weight}, {self.warmup_steps})")
 
 
-def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: torch.Generator | None = None):
-    """Loss and metrics of one batch (``batch.data['x']`` features [B,W,F], mask [B,W])."""
+def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: torch.Generator | None = None,
+                   autocast=contextlib.nullcontext):
+    """Loss and metrics of one batch (``batch.data['x']`` features [B,W,F], mask [B,W]); the model's forward
+    pass runs under ``autocast()`` (bf16 training), the kinematic loss in fp32. Metrics are device tensors."""
     x, mask = batch.data["x"], batch.mask
-    recon, mu, std = model(x, generator)
+    with autocast():
+        recon, mu, std = model(x, generator)
+    recon, mu, std = recon.float(), mu.float(), std.float()
     pos, rot = vae_loss.pose_from_features(recon)
     with torch.no_grad():
         ref_pos, ref_rot = vae_loss.pose_from_features(x)
@@ -55,10 +67,10 @@ def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: 
     recons = masked_mean(terms["loss"], mask)
     kl = masked_mean(kl_to_standard_normal(mu, std).mean(-1), mask)
     loss = recons + kl_weight * kl
-    metrics = {"vae/loss": loss.item(), "vae/recons": recons.item(), "vae/kl": kl.item(),
-               "vae/joint_error_cm": 100 * masked_mean(vae_loss.joint_position_error(pos, ref_pos), mask).item()}
+    metrics = {"vae/loss": loss.detach(), "vae/recons": recons.detach(), "vae/kl": kl.detach(),
+               "vae/joint_error_cm": 100 * masked_mean(vae_loss.joint_position_error(pos, ref_pos), mask).detach()}
     for key in ("d_jpos", "r_bq", "r_app"):
-        metrics[f"vae/{key}"] = masked_mean(terms[key], mask).item()
+        metrics[f"vae/{key}"] = masked_mean(terms[key], mask).detach()
     return loss, metrics
 
 
@@ -66,12 +78,14 @@ class VAELearner(WarmupAdamLearner):
     """Adam updates of a VAE; ``step(batch) -> metrics``. Never logs, never touches files."""
 
     def __init__(self, model: VAE, cfg: VAETrainConfig) -> None:
-        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 1)
+        super().__init__(model, cfg.lr, cfg.warmup_steps, cfg.seed + 1, cfg.device, cfg.precision, cfg.log_every)
         self.cfg = cfg
 
-    def step(self, batch: WindowBatch) -> dict[str, float]:
+    def step(self, batch: WindowBatch) -> dict:
+        """One update; metrics as device tensors (read them with lsp_core.hardware.floats)."""
         self.model.train()
-        loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator)
+        batch = batch_to(batch, self.device)
+        loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator, self.autocast)
         self.update(loss, "VAE", batch)
         return metrics
 
@@ -85,7 +99,9 @@ def evaluate_vae_windows(model: VAE, batches: list[WindowBatch], kl_weight: floa
     model.eval()
     totals: dict[str, float] = {}
     count = 0.0
+    device = next(model.parameters()).device
     for batch in batches:
+        batch = batch_to(batch, device)
         mu, std = model.encode(batch.data["x"])
         pos, rot = vae_loss.pose_from_features(model.decode(torch.tanh(mu)))
         ref_pos, ref_rot = vae_loss.pose_from_features(batch.data["x"])
@@ -135,6 +151,7 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
     start, last, first = time.time(), {}, learner.num_steps
 
     def checkpoint():
+        learner.check_finite_weights()
         save_torch(run_dir / "vae.pt", {**learner.state_dict(), "sampler": sampler.state_dict()})
 
     try:
@@ -143,6 +160,7 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
             bar.update(1)
             step = learner.num_steps
             if step % cfg.log_every == 0 or step == cfg.steps:
+                metrics = floats(metrics)  # the only host read of the training metrics
                 if valid_batches and (step % (cfg.log_every * 4) == 0 or step == cfg.steps):
                     metrics.update(evaluate_vae_windows(learner.model, valid_batches, cfg.kl_weight))
                 metrics.update({"step": step, "time/elapsed_s": time.time() - start})

@@ -17,7 +17,8 @@ from services.cli.common import add_data_flag, print_json, resolve_data
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
-TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed"}
+TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed",
+               "precision": "precision", "device": "device"}
 
 
 def _add_train_flags(parser, preset: bool = True) -> None:
@@ -28,6 +29,9 @@ def _add_train_flags(parser, preset: bool = True) -> None:
     parser.add_argument("--window", type=int, default=None, help="window length in frames")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                        help="fp32, or bf16 autocast for the network's forward pass (default: saved, else fp32)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default: saved, else cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 

@@ -275,7 +275,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
     result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
-                   **sizes})
+                   "precision": getattr(args, "precision", "fp32"), "compile": getattr(args, "compile", False), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
     return result
