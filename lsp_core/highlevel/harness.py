@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from lsp_core.hardware import floats
 from lsp_core.highlevel import integrations as integ
 from lsp_core.highlevel.replay import ReplayBuffer
 from lsp_core.highlevel.sac import SACConfig, SACLearner
@@ -267,7 +268,8 @@ class HighLevelTrainer:
 
     def _evaluate(self, start: float) -> None:
         point = {"samples": self.samples, **evaluate(self.learner.policy, self.eval_task, self.cfg, self.prior),
-                 "time/elapsed_s": round(time.time() - start, 2), **{k: v for k, v in self.metrics.items() if "/" in k}}
+                 "time/elapsed_s": round(time.time() - start, 2),
+                 **{k: v for k, v in floats(self.metrics).items() if "/" in k}}
         if self.explore is not None:
             point.update(self.explore.counts)
         self.curve.append(point)

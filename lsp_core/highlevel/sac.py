@@ -61,8 +61,12 @@ class SACConfig:
     gamma: float = 0.99  # Haarnoja et al. 2018
     tau: float = 0.005  # Haarnoja et al. 2018 target smoothing
     option_length: int = 1  # k of the step-conditioned critic (Sec. 3.3); 1 = plain SAC
+    precision: str = "fp32"  # "bf16": networks' forward passes under bf16 autocast, losses fp32 (docs/CONTRACTS.md)
 
     def __post_init__(self) -> None:
+        from lsp_core.hardware import check_precision
+
+        check_precision("SACConfig.precision", self.precision)
         for name in ("batch_size", "replay_size", "samples_per_update", "grad_steps", "num_actors", "hidden", "layers",
                      "option_length"):
             if getattr(self, name) < 1:
@@ -84,7 +88,7 @@ class TanhGaussianPolicy(nn.Module):
         self.trunk = make_d2rl(obs_dim, 2 * act_dim, hidden, layers)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.trunk(obs).chunk(2, dim=-1)
+        mean, log_std = self.trunk(obs).float().chunk(2, dim=-1)  # fp32 also under bf16 autocast
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,31 +131,35 @@ class TwinCritic(nn.Module):
     def forward(self, obs, action, step_index=None) -> tuple[torch.Tensor, torch.Tensor]:
         parts = [obs, action]
         if self.option_length > 1:
-            index = torch.zeros(obs.shape[0], dtype=torch.long) if step_index is None else step_index.long()
+            index = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device) if step_index is None else step_index.long()
             parts.append(F.one_hot(index.clamp(0, self.option_length - 1), self.option_length).to(obs.dtype))
         x = torch.cat(parts, dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+        return self.q1(x).float().squeeze(-1), self.q2(x).float().squeeze(-1)  # fp32 also under bf16 autocast
 
 
 class SACLearner:
     """``step(batch) -> metrics``; ``state_dict`` / ``load_state_dict`` cover nets, optimisers, alpha and counters.
 
     Call sequence: build, then ``step`` per gradient step; ``policy`` is what actors run
-    (``export_weights()`` gives its version and parameters).
+    (``export_weights()`` gives its version and parameters). ``device`` holds the networks and batches;
+    ``step`` returns its losses as device tensors (read with lsp_core.hardware.floats), no host sync.
     """
 
-    def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int, seed: int = 0) -> None:
+    def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int, seed: int = 0, device: str = "cpu") -> None:
+        from lsp_core.hardware import check_device
+
+        self.device = check_device(device)
         torch.manual_seed(seed)
         self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
-        self.policy = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.layers)
-        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.option_length)
+        self.policy = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden, cfg.layers, cfg.option_length).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), requires_grad=True)
+        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), requires_grad=True, device=self.device)
         self.target_entropy = -float(act_dim)
         self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
-        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.version = 0
 
     @property
@@ -169,29 +177,34 @@ class SACLearner:
             target = batch["reward"] + (1.0 - batch["done"]) * discount * value
         q1, q2 = self.critic(batch["obs"], batch["action"], batch.get("step_index"))
         loss = 0.5 * ((q1 - target).square().mean() + (q2 - target).square().mean())
-        return loss, {"loss/critic": loss.item(), "sac/q_mean": q1.mean().item(), "sac/target_mean": target.mean().item()}
+        return loss, {"loss/critic": loss.detach(), "sac/q_mean": q1.detach().mean(), "sac/target_mean": target.mean()}
 
     def _policy_loss(self, batch) -> tuple[torch.Tensor, torch.Tensor, dict]:
         z, logp = self.policy.sample(batch["obs"], self.generator)
         q1, q2 = self.critic(batch["obs"], z, None)  # Q(s, z, 0) (Sec. 3.3)
         alpha = self.log_alpha.exp().detach()
         loss = (alpha * logp - torch.min(q1, q2)).mean()
-        metrics = {"sac/entropy": -logp.mean().item()}
+        metrics = {"sac/entropy": -logp.detach().mean()}
         if "prior_z0" in batch:  # Sec. 3.2: + delta * -log pi(z0 | s)
             reg = -self.policy.log_prob(batch["obs"], batch["prior_z0"])
-            delta = torch.as_tensor(batch.get("reg_weight", 0.0), dtype=reg.dtype)
+            delta = torch.as_tensor(batch.get("reg_weight", 0.0), dtype=reg.dtype, device=reg.device)
             loss = loss + (delta * reg).mean()
-            metrics["loss/regularize_nll"] = reg.mean().item()
+            metrics["loss/regularize_nll"] = reg.detach().mean()
         return loss, logp.detach(), metrics
 
-    def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One gradient step on critics, policy and temperature; returns flat metrics."""
-        critic_loss, metrics = self._critic_loss(batch)
+    def step(self, batch: dict[str, torch.Tensor]) -> dict:
+        """One gradient step on critics, policy and temperature; returns flat metrics (0-d device tensors)."""
+        from lsp_core.hardware import autocast, to_device
+
+        batch = to_device(batch, self.device)
+        with autocast(self.device, self.cfg.precision):  # networks in bf16; their outputs and the losses fp32
+            critic_loss, metrics = self._critic_loss(batch)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
         self.critic.requires_grad_(False)
-        policy_loss, logp, pol_metrics = self._policy_loss(batch)
+        with autocast(self.device, self.cfg.precision):
+            policy_loss, logp, pol_metrics = self._policy_loss(batch)
         self.policy_opt.zero_grad(set_to_none=True)
         policy_loss.backward()
         self.policy_opt.step()
@@ -204,8 +217,8 @@ class SACLearner:
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
                 tp.lerp_(p, self.cfg.tau)
         self.version += 1
-        return {**metrics, **pol_metrics, "loss/policy": policy_loss.item(), "loss/alpha": alpha_loss.item(),
-                "sac/alpha": self.alpha, "sac/version": float(self.version)}
+        return {**metrics, **pol_metrics, "loss/policy": policy_loss.detach(), "loss/alpha": alpha_loss.detach(),
+                "sac/alpha": self.log_alpha.detach().exp(), "sac/version": float(self.version)}
 
     def export_weights(self) -> tuple[int, dict]:
         return self.version, {k: v.detach().clone() for k, v in self.policy.state_dict().items()}

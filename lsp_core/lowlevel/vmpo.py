@@ -46,8 +46,12 @@ class VMPOConfig:
     max_grad_norm: float = 40.0
     hidden: int = 1024                    # App. C.3: 4 hidden layers of 1024 units
     layers: int = 4
+    precision: str = "fp32"               # "bf16": policy/critic forward under bf16 autocast, losses fp32 (CONTRACTS.md)
 
     def __post_init__(self) -> None:
+        from lsp_core.hardware import check_precision
+
+        check_precision("VMPOConfig.precision", self.precision)
         for name in ("lr", "dual_lr", "eps_eta", "eps_alpha_mu", "eps_alpha_sigma", "init_eta", "init_alpha_mu",
                      "init_alpha_sigma", "min_dual", "max_grad_norm"):
             if not getattr(self, name) > 0:
@@ -90,7 +94,10 @@ class Unroll:
                    actions=cat("actions"), rewards=cat("rewards"), terminated=cat("terminated"), truncated=cat("truncated"))
 
     def to(self, device: str | torch.device) -> "Unroll":
-        return Unroll(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        """On ``device``; CPU -> GPU copies via pinned memory, non-blocking (lsp_core.hardware.to_device)."""
+        from lsp_core.hardware import to_device
+
+        return Unroll(**{f.name: to_device(getattr(self, f.name), device) for f in fields(self)})
 
     @property
     def batch_size(self) -> int:
@@ -169,8 +176,8 @@ def gaussian_kl_loss(old: tuple[torch.Tensor, torch.Tensor], new: tuple[torch.Te
     for name, kl, log_a, bound in (("mu", kl_mu, log_alpha[0], eps[0]), ("sigma", kl_sigma, log_alpha[1], eps[1])):
         alpha = log_a.exp()
         loss = loss + alpha * (bound - kl.detach()) + alpha.detach() * kl
-        stats[f"kl/{name}"] = float(kl.detach())
-        stats[f"dual/alpha_{name}"] = float(alpha.detach())
+        stats[f"kl/{name}"] = kl.detach()
+        stats[f"dual/alpha_{name}"] = alpha.detach()
     return loss, stats
 
 
@@ -185,13 +192,17 @@ class VMPOLearner:
     caller wants to broadcast; ``state_dict()`` / ``load_state_dict()`` to checkpoint and resume.
 
     ``version`` counts gradient updates; the target policy (KL anchor) is refreshed every
-    ``cfg.target_update_interval`` updates (App. C.3).
+    ``cfg.target_update_interval`` updates (App. C.3). ``device`` holds networks and batches (pinned,
+    non-blocking copies to a GPU); ``step`` returns metrics as device tensors without reading them
+    (lsp_core.hardware.floats reads them all at once), so an update needs no host synchronisation.
     """
 
     name = "vmpo"
 
     def __init__(self, cfg: VMPOConfig, policy: nn.Module, critic: nn.Module, device: str | torch.device = "cpu") -> None:
-        self.cfg, self.device = cfg, torch.device(device)
+        from lsp_core.hardware import check_device
+
+        self.cfg, self.device = cfg, check_device(device)
         self.policy, self.critic = policy.to(self.device), critic.to(self.device)
         self.target_policy = copy.deepcopy(self.policy).requires_grad_(False)
         init = [cfg.init_eta, cfg.init_alpha_mu, cfg.init_alpha_sigma]
@@ -200,28 +211,32 @@ class VMPOLearner:
         self.dual_optimizer = torch.optim.Adam([self.log_duals], lr=cfg.dual_lr)
         self.version = 0
 
-    def step(self, batch: Unroll) -> dict[str, float]:
-        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``)."""
+    def step(self, batch: Unroll) -> dict:
+        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``)
+        of 0-d device tensors (and the version)."""
+        from lsp_core.hardware import autocast
+
         cfg = self.cfg
         batch = batch.to(self.device)
-        values = self.critic(batch.obs_value)                                   # [T+1, B, K]
+        with autocast(self.device, cfg.precision):
+            values = self.critic(batch.obs_value)
+            mean, std = self.policy(batch.obs_policy[:-1])
+            with torch.no_grad():
+                mean_old, std_old = self.target_policy(batch.obs_policy[:-1])
+        values, mean, std, mean_old, std_old = (t.float() for t in (values, mean, std, mean_old, std_old))  # [T+1,B,K]
         returns = nstep_returns(batch.rewards, values, batch.terminated, batch.truncated, cfg.discount)
         value_loss = cfg.value_loss_scale * ((returns - values[:-1]) ** 2).sum(-1).mean()
         adv = (returns - values[:-1].detach()).sum(-1)                          # [T, B]
         log_eta, log_alpha_mu, log_alpha_sigma = self.log_duals[0], self.log_duals[1], self.log_duals[2]
         weights, mask = top_half_weights(adv, log_eta, cfg.top_fraction)
         eta_loss = temperature_loss(adv, mask, log_eta, cfg.eps_eta)
-        obs = batch.obs_policy[:-1]
-        mean, std = self.policy(obs)
-        with torch.no_grad():
-            mean_old, std_old = self.target_policy(obs)
         log_prob = gaussian_log_prob(mean, std, batch.actions)
         pi_loss = weighted_log_prob_loss(log_prob, weights)
         kl_loss, kl_stats = gaussian_kl_loss((mean_old.reshape(-1, mean.shape[-1]), std_old.reshape(-1, std.shape[-1])),
                                              (mean.reshape(-1, mean.shape[-1]), std.reshape(-1, std.shape[-1])),
                                              (log_alpha_mu, log_alpha_sigma), (cfg.eps_alpha_mu, cfg.eps_alpha_sigma))
         total = pi_loss + kl_loss + eta_loss + value_loss
-        eta = float(log_eta.detach().exp())
+        eta = log_eta.detach().exp()
         self.optimizer.zero_grad(set_to_none=True)
         self.dual_optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -233,12 +248,12 @@ class VMPOLearner:
         self.version += 1
         if self.version % cfg.target_update_interval == 0:
             self.target_policy.load_state_dict(self.policy.state_dict())
-        return {"loss/policy": float(pi_loss.detach()), "loss/value": float(value_loss.detach()),
-                "loss/temperature": float(eta_loss.detach()), "loss/kl": float(kl_loss.detach()),
-                "loss/total": float(total.detach()), "dual/eta": eta, **kl_stats,
-                "train/advantage_mean": float(adv.mean()), "train/return_mean": float(returns.sum(-1).mean()),
-                "train/reward_mean": float(batch.rewards.sum(-1).mean()), "train/grad_norm": float(grad_norm),
-                "train/policy_std": float(std.detach().mean()), "train/version": self.version}
+        return {"loss/policy": pi_loss.detach(), "loss/value": value_loss.detach(),
+                "loss/temperature": eta_loss.detach(), "loss/kl": kl_loss.detach(),
+                "loss/total": total.detach(), "dual/eta": eta, **kl_stats,
+                "train/advantage_mean": adv.detach().mean(), "train/return_mean": returns.sum(-1).mean(),
+                "train/reward_mean": batch.rewards.sum(-1).mean(), "train/grad_norm": grad_norm.detach(),
+                "train/policy_std": std.detach().mean(), "train/version": self.version}
 
     def policy_weights(self) -> tuple[dict, dict[str, np.ndarray]]:
         """(arch, params as float32 numpy arrays) of the online policy, for the ``weights`` message."""

@@ -264,8 +264,6 @@ def make_sac(spec, preset: str, overrides: dict, max_version_lag: int, seed: int
     ``overrides`` holds SACConfig fields and the plug-in's :data:`PLUGIN_KEYS` (method, prior, ...)."""
     from lsp_core.highlevel.sac import SACLearner
 
-    if device != "cpu":
-        raise ValueError(f"the SAC learner runs on cpu only, got device {device!r}")
     sac_overrides = {k: v for k, v in overrides.items() if k not in PLUGIN_KEYS}
     plugin = plugin_config(preset, {k: v for k, v in overrides.items() if k in PLUGIN_KEYS})
     if plugin.method in DEFAULT_OPTION_LENGTH:
@@ -280,5 +278,5 @@ def make_sac(spec, preset: str, overrides: dict, max_version_lag: int, seed: int
     context = plugin.regularize.context if plugin.method == "regularize" else 0
     feeder = ReplayFeeder(cfg, spec.obs_policy_dim, spec.act_dim, seed, context=context, regularize=regularize)
     keep_replay = plugin.checkpoint_replay if plugin.checkpoint_replay is not None else preset == "tiny"
-    learner = SACLearner(cfg, spec.obs_policy_dim, spec.act_dim, seed)
+    learner = SACLearner(cfg, spec.obs_policy_dim, spec.act_dim, seed, device)
     return SACAlgorithm(learner, feeder, plugin, keep_replay), feeder

@@ -262,7 +262,9 @@ class LearnerCore:
             out["rollout/episode_length"] = float(np.mean(self.episode_lengths))
         if self.episode_returns:
             out["rollout/episode_return"] = float(np.mean(self.episode_returns))
-        out.update({k: v for k, v in self.last_metrics.items() if isinstance(v, (int, float))})
+        from lsp_core.hardware import floats
+
+        out.update({k: v for k, v in floats(self.last_metrics).items() if isinstance(v, (int, float))})
         return out
 
 

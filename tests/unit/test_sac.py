@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from lsp_core.hardware import floats
 from lsp_core.highlevel.replay import ReplayBuffer
 from lsp_core.highlevel.sac import SACConfig, SACLearner, tanh_gaussian_log_prob
 
@@ -78,7 +79,7 @@ def test_sac_state_dict_round_trip_and_refuses_other_shapes():
     b = SACLearner(SACConfig(hidden=16, layers=2), obs_dim=3, act_dim=2, seed=5)
     b.load_state_dict(a.state_dict())
     batch = replay.sample(32, rng)
-    ma, mb = a.step(batch), b.step(batch)
+    ma, mb = floats(a.step(batch)), floats(b.step(batch))
     assert ma == pytest.approx(mb, rel=1e-3), {k: (ma[k], mb[k]) for k in ma if ma[k] != mb[k]}
     with pytest.raises(ValueError, match="obs/act dims"):
         SACLearner(SACConfig(hidden=16, layers=2), obs_dim=4, act_dim=2).load_state_dict(a.state_dict())

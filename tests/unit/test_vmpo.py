@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from lsp_core.hardware import floats
 from lsp_core.models.d2rl import GaussianPolicy, MultiHeadValue, policy_from_arch
 from lsp_core.lowlevel.vmpo import (Unroll, VMPOConfig, VMPOLearner, diag_gaussian_kl, gaussian_kl_loss, gaussian_log_prob,
                               nstep_returns, temperature_loss, top_half_weights, weighted_log_prob_loss)
@@ -154,7 +155,7 @@ def test_vmpo_learner_resume_reproduces_the_next_update():
     second.load_state_dict(state)
     batch = _bandit_batch(first, gen, w)
     a, b = first.step(batch), second.step(batch)
-    assert a == pytest.approx(b, rel=1e-5, abs=1e-6)
+    assert floats(a) == pytest.approx(floats(b), rel=1e-5, abs=1e-6)
     assert second.version == 13
     for p, q in zip(first.policy.parameters(), second.policy.parameters()):
         assert torch.allclose(p, q)

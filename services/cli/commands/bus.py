@@ -129,7 +129,9 @@ def _learner_flags(p) -> None:
                    help="ingest and validate only (bench pool)")
     p.add_argument("--obs-spec", default=None, help="JSON ObsSpec instead of reading it off an env")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
+    p.add_argument("--device", default=None, help="torch device for the networks: cpu or cuda (default cpu)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                   help="fp32, or bf16 autocast of the networks' forward passes (default: the preset's, fp32)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override")
     from services.cli.commands.highlevel_bus import add_sac_learner_flags
 
@@ -218,6 +220,8 @@ def cmd_learner(args) -> int:
     from services.cli.commands.highlevel_bus import sac_learner_overrides
 
     overrides.update(sac_learner_overrides(args))
+    if args.precision is not None:
+        overrides["precision"] = args.precision  # VMPOConfig / SACConfig field
     run_dir = Path(args.run_dir or Path("runs") / args.run)
     return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
 
