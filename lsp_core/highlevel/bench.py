@@ -1,4 +1,4 @@
-"""Benchmarks of the prior for issue 6's targets (``lsp bench prior``), as ratios to the same machine.
+"""Benchmarks of the prior against its targets (docs/results.md) (``lsp bench prior``), as ratios to the same machine.
 
 - :func:`matmul_flops_per_s`: the machine's matmul throughput at a dtype and shape, measured now;
   :func:`matmul_rates`: fp32 and bf16, square (1024^3) and at the prior's shapes ([1024,256] x [256,1024]),

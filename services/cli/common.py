@@ -1,15 +1,42 @@
-"""Small helpers shared by command modules: data location, JSON output, run directories."""
+"""Small helpers shared by command modules: data location, presets, JSON output, run directories."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 from pathlib import Path
+
+from lsp_core.preset_names import PRESET_NAMES, STAGE_PRESETS  # noqa: F401  (STAGE_PRESETS re-exported)
 
 DATA_ENV = "LSP_DATA"
 
 
 def add_data_flag(parser, help: str = "clip store or raw mocap folder (default: $LSP_DATA)") -> None:
     parser.add_argument("--data", default=None, help=help)
+
+
+PRESETS = PRESET_NAMES
+"""The preset names every ``--preset`` takes (:mod:`lsp_core.preset_names`); a stage without a value set for a
+name refuses it at parse time, naming its own (:data:`STAGE_PRESETS`)."""
+
+
+class _PresetAction(argparse.Action):
+    def __init__(self, option_strings, dest, supported=PRESETS, stage="this command", **kwargs):
+        self.supported, self.stage = tuple(supported), stage
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        if value not in self.supported:
+            parser.error(f"--preset {value!r} is not defined for {self.stage} (its presets: {', '.join(self.supported)})")
+        setattr(namespace, self.dest, value)
+
+
+def add_preset_flag(parser, default: str | None, help: str, supported=PRESETS, stage: str = "this command") -> None:
+    """``--preset`` with the shared choices :data:`PRESETS`; names outside ``supported`` are refused."""
+    if default is not None and default not in supported:
+        raise ValueError(f"preset default {default!r} is not among {supported}")
+    parser.add_argument("--preset", default=default, choices=PRESETS, action=_PresetAction, supported=supported,
+                        stage=stage, help=help)
 
 
 def resolve_data(value: str | None) -> Path:

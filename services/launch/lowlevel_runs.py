@@ -1,4 +1,4 @@
-"""Measured runs of the distributed low-level setup (issue 5 items 8-10): ``lsp bench bus``,
+"""Measured runs of the distributed low-level setup (docs/results.md, Bus and pool): ``lsp bench bus``,
 ``lsp bench pool``, ``lsp train lowlevel`` (and its evaluation on fixed seeds), ``lsp demo``'s step.
 
 Every figure is measured in the same run as its baseline and reported as a ratio to it.
@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from lsp_core.lowlevel.policy import weights_from_checkpoint
+from lsp_core.lowlevel.presets import LOWLEVEL_RUN_SIZES
 from lsp_core.runio import save_png
 from services.launch.supervisor import Supervisor, free_port, lsp_argv, make_children, supervise
 
@@ -115,7 +116,7 @@ def bench_bus(num_actors: int, envs_per_actor: int, seconds: float, hidden: int)
 def _router_child(endpoint: str, run: str):
     from services.launch.supervisor import ChildSpec
 
-    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run))
+    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--namespace", run))
 
 
 def _wait_for(predicate, timeout_s: float) -> bool:
@@ -250,8 +251,7 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
 
 
-LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
-                     "paper": {"envs_per_actor": 160, "seconds": None}}
+LOWLEVEL_DEFAULTS = LOWLEVEL_RUN_SIZES     # per preset: envs per actor and run length (lsp_core.lowlevel.presets)
 EVAL_SEED = 12345
 
 
@@ -336,6 +336,7 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
     env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
                                                      "yes" if task_kwargs.get("use_latents") else "no"]
+    env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
     sup.start()
     start = time.monotonic()

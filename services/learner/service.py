@@ -1,4 +1,4 @@
-"""The learner service (``lsp learner --algo vmpo``; DESIGN.md "Learner").
+"""The learner service (``lsp learner --algo vmpo``; docs/DESIGN.md "Learner").
 
 It wraps an algorithm object the way a worker wraps a learner: the algorithm is a plug-in with
 ``step(batch) -> metrics``, ``state_dict()``, ``load_state_dict()``, ``version`` and
@@ -16,7 +16,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,13 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from lsp_core.interfaces import ObsSpec
+from lsp_core.runio import learner_checkpoint_name, learner_checkpoints
+from lsp_core.lowlevel.batcher import TrajectoryBatcher
+from lsp_core.lowlevel.presets import VMPO_PRESETS, vmpo_overrides
+
 log = logging.getLogger("lsp.learner")
+__all__ = ["ObsSpec", "TrajectoryBatcher", "VMPO_PRESETS", "LearnerConfig", "LearnerCore", "serve"]
 
 
 class Algorithm(Protocol):
@@ -36,80 +41,6 @@ class Algorithm(Protocol):
     def policy_weights(self) -> tuple[dict, dict]: ...
 
 
-@dataclass(frozen=True)
-class ObsSpec:
-    """Sizes the networks need: policy/value input dims, action dims, reward term names."""
-    obs_policy_dim: int
-    obs_value_dim: int
-    act_dim: int
-    reward_names: tuple[str, ...]
-
-
-class TrajectoryBatcher:
-    """V-MPO feeder: buffers unroll columns and hands out batches of ``batch_trajectories``.
-
-    Unrolls whose policy version lags the learner by more than ``max_version_lag`` updates are
-    dropped and counted (bounded staleness); lags of used data are kept for min/avg/max metrics.
-    At most ``max_buffered_batches`` batches are held; beyond that the oldest unrolls are dropped
-    and counted (memory stays bounded when actors outpace training).
-    """
-
-    def __init__(self, spec: ObsSpec, batch_trajectories: int, max_version_lag: int, max_buffered_batches: int = 4) -> None:
-        self.spec, self.batch_trajectories, self.max_version_lag = spec, batch_trajectories, max_version_lag
-        self.max_buffered = max_buffered_batches * batch_trajectories     # memory bound when training lags behind
-        self.buffer: collections.deque = collections.deque()
-        self.buffered = 0
-        self.counts = collections.Counter()
-        self.lags: list[int] = []
-
-    def add(self, msg: dict) -> None:
-        value_dim = msg["obs_policy"].shape[2] + msg["obs_value_extra"].shape[2]
-        dims = (msg["obs_policy"].shape[2], value_dim, msg["actions"].shape[2], tuple(msg["reward_names"]))
-        want = (self.spec.obs_policy_dim, self.spec.obs_value_dim, self.spec.act_dim, self.spec.reward_names)
-        if dims != want:
-            self.counts["dropped_shape"] += 1
-            log.warning("dropped unroll from actor %s: dims %s, learner expects %s", msg["actor_id"], dims, want)
-            return
-        self.buffer.append(msg)
-        self.buffered += msg["obs_policy"].shape[1]
-        while self.buffered - self.buffer[0]["obs_policy"].shape[1] >= self.max_buffered:
-            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]      # on-policy: keep the freshest data
-            self.counts["dropped_buffer_full"] += 1
-
-    def next_batch(self, version: int):
-        from lsp_core.lowlevel.vmpo import Unroll
-
-        while self.buffer and version - self.buffer[0]["policy_version"] > self.max_version_lag:
-            self.counts["dropped_stale"] += 1
-            self.buffered -= self.buffer.popleft()["obs_policy"].shape[1]
-        if self.buffered < self.batch_trajectories:
-            return None
-        self.buffered -= self.batch_trajectories
-        parts, need = [], self.batch_trajectories
-        while need > 0:
-            msg = self.buffer.popleft()
-            width = msg["obs_policy"].shape[1]
-            if width > need:      # split: the rest of this unroll's columns stay for the next batch
-                self.buffer.appendleft({**msg, **{k: msg[k][:, need:] for k in _COLUMN_KEYS}})
-                msg = {**msg, **{k: msg[k][:, :need] for k in _COLUMN_KEYS}}
-                width = need
-            parts.append(msg)
-            self.lags.append(version - msg["policy_version"])
-            need -= width
-        return Unroll.from_arrays(parts)
-
-
-_COLUMN_KEYS = ("obs_policy", "obs_value_extra", "actions", "rewards", "terminated", "truncated")
-
-VMPO_PRESETS: dict[str, dict] = {
-    "paper": {},
-    "small": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 3e-4, "dual_lr": 1e-3,
-              "target_update_interval": 20},
-    "tiny": {"hidden": 64, "layers": 4, "batch_trajectories": 16, "lr": 1e-3, "dual_lr": 1e-2,
-             "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
-}
-
-
 def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int, seed: int = 0, device: str = "cpu"):
     """(V-MPO learner, TrajectoryBatcher) for ``spec`` with the preset's config values."""
     import torch
@@ -117,9 +48,7 @@ def make_vmpo(spec: ObsSpec, preset: str, overrides: dict, max_version_lag: int,
     from lsp_core.models.d2rl import GaussianPolicy, MultiHeadValue
     from lsp_core.lowlevel.vmpo import VMPOConfig, VMPOLearner
 
-    if preset not in VMPO_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(VMPO_PRESETS)}")
-    cfg = VMPOConfig.from_dict({**VMPO_PRESETS[preset], **overrides})
+    cfg = VMPOConfig.from_dict({**vmpo_overrides(preset), **overrides})
     torch.manual_seed(seed)
     policy = GaussianPolicy(spec.obs_policy_dim, spec.act_dim, cfg.hidden, cfg.layers)
     critic = MultiHeadValue(spec.obs_value_dim, len(spec.reward_names), cfg.hidden, cfg.layers)
@@ -133,6 +62,12 @@ def _make_sac(*args, **kwargs):
 
 
 ALGORITHMS: dict[str, Callable] = {"vmpo": make_vmpo, "sac": _make_sac}
+
+
+def algorithm_schedule(algo) -> dict:
+    """The schedule state an algorithm broadcasts with its weights (``schedule()``; V-MPO has none)."""
+    schedule = getattr(algo, "schedule", None)
+    return schedule() if schedule is not None else {}
 
 
 def register_algorithm(name: str, factory: Callable) -> None:
@@ -168,37 +103,54 @@ class LearnerConfig:
             raise ValueError(f"LearnerConfig.max_version_lag must be >= 0, got {self.max_version_lag}")
 
 
-_CKPT = re.compile(r"^learner_(\d+)\.pt$")
-BASELINE_NAME = "learner_000000000.pt"
+BASELINE_NAME = learner_checkpoint_name(0)
 
 
 class Checkpoints:
-    """``<dir>/learner_<version>.pt`` written atomically; keeps the newest N; loads the newest loadable one."""
+    """``<dir>/learner_<version>.pt`` written atomically with a SHA-256 beside it (``.pt.sha256``); keeps the newest
+    N; loads the newest sound one.
+
+    Loading verifies the checksum and that every tensor is finite (:func:`lsp_core.runio.load_checked`); a corrupt
+    file is moved aside to ``<name>.corrupt`` with a warning (so it is neither resumed nor counted by the
+    rotation) and the next older one is tried. The rotation never deletes the file it just wrote, so the last
+    sound checkpoint always stays.
+    """
 
     def __init__(self, directory: Path, keep: int) -> None:
         self.directory, self.keep = Path(directory), keep
+        self.moved_aside: list[Path] = []
 
     def paths(self) -> list[Path]:
-        found = [(int(m.group(1)), p) for p in self.directory.glob("learner_*.pt") if (m := _CKPT.match(p.name))]
-        return [p for _, p in sorted(found, reverse=True)]
+        return [p for _, p in learner_checkpoints(self.directory)]
 
     def save(self, state: dict, version: int) -> Path:
-        from lsp_core.runio import save_torch
+        from lsp_core.runio import checksum_path, save_checked
 
-        path = self.directory / f"learner_{version:09d}.pt"
-        save_torch(path, state)
-        for old in [p for p in self.paths() if p.name != BASELINE_NAME][self.keep:]:
+        path = self.directory / learner_checkpoint_name(version)
+        save_checked(path, state)              # refuses non-finite state (ValueError)
+        for old in [p for p in self.paths() if p.name not in (BASELINE_NAME, path.name)][self.keep - 1:]:
             old.unlink(missing_ok=True)          # version 0 stays: the untrained baseline of learning checks
+            checksum_path(old).unlink(missing_ok=True)
         return path
 
+    def _move_aside(self, path: Path, why: Exception) -> None:
+        from lsp_core.runio import checksum_path
+
+        target = path.with_name(f"{path.name}.corrupt")
+        log.warning("checkpoint %s is not sound (%s); moved aside to %s, trying an older one", path, why, target.name)
+        path.replace(target)
+        if checksum_path(path).exists():
+            checksum_path(path).replace(checksum_path(target))
+        self.moved_aside.append(target)
+
     def load_latest(self) -> tuple[dict, Path] | None:
-        from lsp_core.runio import load_torch
+        from lsp_core.runio import load_checked
 
         for path in self.paths():
             try:
-                return load_torch(path), path
+                return load_checked(path), path
             except Exception as exc:  # a checkpoint damaged outside our atomic writes: fall back to an older one
-                log.warning("checkpoint %s unreadable (%s); trying an older one", path, exc)
+                self._move_aside(path, exc)
         return None
 
 
@@ -226,7 +178,15 @@ class LearnerCore:
         return self.algo.version
 
     def ingest(self, unrolls: list[dict]) -> None:
+        from lsp_core import wire
+
         for msg in unrolls:
+            try:
+                wire.check_bounds(msg)          # the wire bounds again: messages may come from anywhere in-process
+            except wire.WireError as exc:
+                self.counts["dropped_bounds"] += 1
+                log.warning("dropped %s from actor %s: %s", msg.get("kind"), msg.get("actor_id"), exc)
+                continue
             transitions = msg.get("kind") == "transitions"      # SAC: [N] rows; V-MPO unroll: [T, B] steps
             self.counts["unrolls"] += 1
             self.counts["env_steps"] += len(msg["actions"]) if transitions else int(np.prod(msg["actions"].shape[:2]))
@@ -242,12 +202,38 @@ class LearnerCore:
         batch = self.feeder.next_batch(self.algo.version)
         if batch is None:
             return None
-        self.last_metrics = self.algo.step(batch)
+        metrics = self.algo.step(batch)
+        if metrics.get("train/skipped_nonfinite"):     # the algorithm refused a batch with non-finite loss/gradients
+            self.counts["skipped_nonfinite"] += 1
+            return metrics
+        self.last_metrics = metrics
         self.counts["updates"] += 1
         return self.last_metrics
 
-    def save(self) -> Path:
-        return self.checkpoints.save(self.algo.state_dict(), self.algo.version)
+    def weights_sound(self) -> bool:
+        """Whether the policy's parameters are all finite (checked before every broadcast)."""
+        _, params = self.algo.policy_weights()
+        return all(np.isfinite(np.asarray(v)).all() for v in params.values())
+
+    def rollback(self) -> bool:
+        """Non-finite weights: count, and go back to the newest sound checkpoint (True when one loaded)."""
+        self.counts["rollbacks_nonfinite"] += 1
+        found = self.checkpoints.load_latest()
+        if found is None:
+            log.error("policy weights are not finite and no sound checkpoint exists; not publishing them")
+            return False
+        self.algo.load_state_dict(found[0])
+        log.error("policy weights are not finite; rolled back to %s (version %d)", found[1], self.algo.version)
+        return True
+
+    def save(self) -> Path | None:
+        """Checkpoint the current state; non-finite state is never written (rolled back instead; returns None)."""
+        try:
+            return self.checkpoints.save(self.algo.state_dict(), self.algo.version)
+        except ValueError as exc:
+            log.error("%s", exc)
+            self.rollback()
+            return None
 
     def summary(self) -> dict:
         lags = getattr(self.feeder, "lags", [])
@@ -299,7 +285,7 @@ class _Rates:
 
 def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: dict | None = None, ident: str = "0") -> int:
     """Service main (STYLE.md shape C): resume, publish weights, then drain/train/publish/checkpoint until stopped."""
-    from lsp_core.runio import MetricsWriter, write_json
+    from lsp_core.runio import MetricsWriter, run_identity, write_json
     from services.bus.session import Bus, StopOnSignal, TrajectoryInbox, WeightsServer
 
     run_dir = Path(run_dir)
@@ -313,8 +299,8 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
     rates = _Rates()
     with StopOnSignal() as stop, Bus(bus_cfg, "learner", ident, stop) as bus:
         inbox = TrajectoryInbox(bus, cfg.inbox_capacity, getattr(core.feeder, "message_kind", "unroll"))
-        server = WeightsServer(bus, cfg.policy)
-        server.publish(core.algo.version, *core.algo.policy_weights())
+        server = WeightsServer(bus, cfg.policy, run_identity(run_dir))    # actors follow this learner across restarts
+        server.publish(core.algo.version, *core.algo.policy_weights(), schedule=algorithm_schedule(core.algo))
         last_metrics = last_ckpt = time.monotonic()
         trained = False
         while not stop.is_set() and (cfg.max_updates is None or core.counts["updates"] < cfg.max_updates):
@@ -322,7 +308,10 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
             trained = core.train_once() is not None
             if (trained and core.algo.version - server.version >= cfg.publish_every) or \
                     (not trained and core.algo.version > server.version):   # idle: actors get the newest weights
-                server.publish(core.algo.version, *core.algo.policy_weights())
+                if core.weights_sound():                 # never broadcast non-finite weights
+                    server.publish(core.algo.version, *core.algo.policy_weights(), schedule=algorithm_schedule(core.algo))
+                else:
+                    core.rollback()
             now = time.monotonic()
             if now - last_metrics >= cfg.metrics_every_s:
                 summary = {**core.summary(), **{f"learner/{k}": v for k, v in inbox.counts.items()}}
@@ -336,6 +325,7 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
                 last_ckpt = now
         if cfg.train:
             path = core.save()
-            log.info("final checkpoint %s (version %d)", path, core.algo.version)
+            if path is not None:
+                log.info("final checkpoint %s (version %d)", path, core.algo.version)
     writer.close()
     return 0
