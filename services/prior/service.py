@@ -337,12 +337,14 @@ def return_large_buffers_to_the_os(threshold: int = 1 << 20) -> bool:
 def main(args) -> int:
     """Run the service until SIGINT/SIGTERM (``lsp serve prior``)."""
     from lsp_core.highlevel.pretrained import load_models
+    from lsp_core.models.prior_sampler import configure_prior
     from services.bus.session import Bus, StopOnSignal, bus_config_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     return_large_buffers_to_the_os()
     torch.set_num_threads(max(1, args.threads))
     vae, prior = load_models(args.run_dir, args.prior_name)
+    configure_prior(prior, args.precision, args.compile, args.device)  # --precision / --compile / --device
     limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)
     service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
