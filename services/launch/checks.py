@@ -119,7 +119,7 @@ def check_up(args, run_dir: Path) -> None:
     _at_least("--envs-per-actor", args.envs_per_actor, 1)
     if args.seconds is not None and not args.seconds > 0:
         raise ConfigError(f"--seconds must be > 0, got {args.seconds}")
-    check_run(args.run)
+    check_run(args.namespace)
     check_endpoint(args.listen, must_be_free=not args.no_router)
     (check_sac if args.algo == "sac" else check_vmpo)(args)
     check_run_dir(run_dir)

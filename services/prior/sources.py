@@ -1,7 +1,7 @@
-"""Prior sources for the distributed high level that survive a prior service going away (issue 6 Faults).
+"""Prior sources for the distributed high level that survive a prior service going away (docs/CONTRACTS.md).
 
-A prior source (:mod:`lsp_core.highlevel.integrations`) answers ``sample(context [B,c,D], horizon, temperature,
-mixture_temperature) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
+A prior source (:class:`lsp_core.interfaces.PriorSource`) answers ``sample(context [B,c,D], horizon, temperature,
+mixture_temperature, lengths, seed) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
 (:class:`~services.bus.prior_client.PriorClient`): it opens the client lazily, turns any failure into
 :class:`~lsp_core.highlevel.integrations.PriorUnavailable` (callers fall back to their policy and count it)
 and, after a failure, refuses at once for ``retry_s`` so an actor does not stall a query timeout per
@@ -29,8 +29,9 @@ class PriorSourceConfig:
 
     connect: tuple[str, ...] = ()   # empty: query through the caller's own bus session (same router and run)
     run: str = "default"
-    timeout_s: float = 1.0       # an explore query answers in milliseconds (issue 6 targets)
+    timeout_s: float = 1.0       # an explore query answers in milliseconds (docs/results.md)
     retry_s: float = 1.0         # after a failure, fall back without asking for this long
+    zenoh_config: str | None = None   # the Zenoh json5 file (TLS, identity) of the client's own session
 
     def __post_init__(self) -> None:
         if self.timeout_s <= 0 or self.retry_s < 0:
@@ -58,16 +59,18 @@ class ResilientPrior:
     def _client(self):
         if self.client is None:
             self.client = PriorClient(connect=list(self.cfg.connect), run=self.cfg.run, timeout_s=self.cfg.timeout_s,
-                                      session=self.session, open_timeout_s=self.cfg.timeout_s)
+                                      session=self.session, open_timeout_s=self.cfg.timeout_s,
+                                      zenoh_config=self.cfg.zenoh_config)
         return self.client
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
         if self.clock() < self.retry_at:
             self.counts["prior/skipped"] += 1
             raise PriorUnavailable(f"prior service failed recently; retrying after {self.cfg.retry_s}s")
         self.counts["prior/queries"] += 1
         try:
-            return self._client().sample(context, horizon, temperature, mixture_temperature)
+            return self._client().sample(context, horizon, temperature, mixture_temperature, lengths, seed)
         except PriorUnavailable:
             self.counts["prior/failures"] += 1
             self.retry_at = self.clock() + self.cfg.retry_s
@@ -90,9 +93,10 @@ class RepeatOnFailure:
         self.prior = prior_source
         self.failures = 0
 
-    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0) -> np.ndarray:
+    def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               lengths=None, seed: int | None = None) -> np.ndarray:
         try:
-            return self.prior.sample(context, horizon, temperature, mixture_temperature)
+            return self.prior.sample(context, horizon, temperature, mixture_temperature, lengths, seed)
         except PriorUnavailable:
             self.failures += len(context)
             last = np.asarray(context, np.float32)[:, -1:]

@@ -1,4 +1,4 @@
-"""The physics low level in the transfer harness and in planning (issue 6): a frozen V-MPO pi_lo (a real
+"""The physics low level in the transfer harness and in planning (Sec. 3, App. "Planning"): a frozen V-MPO pi_lo (a real
 version-0 learner checkpoint) steps the MuJoCo humanoid for the high-level latent; SAC on raw actions;
 `lsp compare --low-level physics`; MPC on physics GoToSphere with the VAE-encoded recent states."""
 from __future__ import annotations
@@ -111,17 +111,17 @@ def test_raw_method_needs_the_physics_task_without_pi_lo(pi_lo):
 
 
 def test_compare_physics_none_and_raw_end_to_end(lowlevel_run, tmp_path, capsys):
-    code = cli.main(["compare", "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--task", "gototargets",
+    code = cli.main(["compare", "--low-level", "physics", "--lowlevel-run-dir", str(lowlevel_run), "--task", "gototargets",
                      "--methods", "none,raw", "--seeds", "1", "--samples", "2150", "--eval-episodes", "3",
-                     "--episode-steps", "40", "--out", str(tmp_path), "--json"])
+                     "--episode-steps", "40", "--run-dir", str(tmp_path), "--json"])
     assert code == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) >= {"none", "raw"} and all(np.isfinite(last[m]["mean_return"]) for m in ("none", "raw"))
     # the last curve point is the final policy even when the budget is not a multiple of eval_every (358)
     assert last["none"]["samples"] == last["raw"]["samples"] == 2150
     assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
-    with pytest.raises(SystemExit, match="--lowlevel-run"):
-        cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--lowlevel-run-dir"):
+        cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--run-dir", str(tmp_path)])
 
 
 def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_run, pi_lo, tmp_path, capsys):
@@ -141,9 +141,24 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
     assert plan.shape == (2, 8, 32) and paths.shape == (2, 8, 8, 2)
     # one 0.03 s step from the real root position (decoded speeds stay below 10 m/s)
     assert np.linalg.norm(paths[:, :, 0] - xy[:, None], axis=-1).max() < 0.3
-    code = cli.main(["plan", "--run", str(run), "--low-level", "physics", "--lowlevel-run", str(lowlevel_run), "--goals", "2",
-                     "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--out", str(tmp_path), "--json"])
+    code = cli.main(["plan", "--vae-run-dir", str(run), "--low-level", "physics", "--lowlevel-run-dir", str(lowlevel_run),
+                     "--goals", "2", "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--run-dir", str(tmp_path),
+                     "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2 and 0 <= last["success_12"] <= 1
-    assert 0 < last["mean_closest_distance_m"] <= 4.0 + 1e-6  # goals start 4 m away; the closest point over the episode
+    assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2
     assert (tmp_path / "plots" / "planning.png").stat().st_size > 1000
+    # the command's numbers are those of MPC with this pi_lo on the same fixed goals, run here in-process
+    from lsp_core.highlevel.planning import run_planning
+
+    again_task = make_physics_task("gotosphere", 2, pi_lo, max_steps=12)
+    again = MPCPlanner(vae, LocalPrior(prior, 0), PlanConfig(candidates=8, horizon=8, max_steps=12,
+                                                             latent_offset=last["latent_offset"]))
+    expected, trace = run_planning(again_task, again, [2_000_000, 2_000_001], keep_paths=True)
+    for key in ("success_500", "success_12", "mean_closest_distance_m"):
+        assert last[key] == pytest.approx(expected[key], abs=1e-9), key
+    # baseline from the same episodes: the start distance (goals 4 m away) and the humanoid did move under pi_lo
+    xy = np.array(trace["xy"])
+    start = np.linalg.norm(xy[0] - trace["goals"], axis=-1)
+    assert start == pytest.approx(np.full(2, 4.0), abs=0.1)
+    assert last["mean_closest_distance_m"] <= start.mean() + 1e-6
+    assert np.nanmax(np.linalg.norm(xy - xy[:1], axis=-1)) > 1e-3

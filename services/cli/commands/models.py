@@ -13,21 +13,26 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from services.cli.common import add_data_flag, print_json, resolve_data
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json, resolve_data
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
-TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed"}
+TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed",
+               "precision": "precision", "device": "device"}
 
 
 def _add_train_flags(parser, preset: bool = True) -> None:
     if preset:
-        parser.add_argument("--preset", choices=("paper", "tiny"), default=None, help="value set (default: saved, else paper)")
-    parser.add_argument("--steps", type=int, default=None, help="number of updates (overrides the preset)")
-    parser.add_argument("--batch", type=int, default=None, help="mini-batch size")
-    parser.add_argument("--window", type=int, default=None, help="window length in frames")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate")
-    parser.add_argument("--seed", type=int, default=None)
+        add_preset_flag(parser, None, "value set (default: the run's saved preset, else paper)", STAGE_PRESETS["models"],
+                        "the VAE and prior")
+    parser.add_argument("--steps", type=int, default=None, help="number of updates (default: the preset's)")
+    parser.add_argument("--batch", type=int, default=None, help="mini-batch size (default: the preset's)")
+    parser.add_argument("--window", type=int, default=None, help="window length in frames (default: the preset's)")
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
+    parser.add_argument("--seed", type=int, default=None, help="initialisation and batch sampling (default: the preset's)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                        help="fp32, or bf16 autocast for the network's forward pass (default: saved, else fp32)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default: saved, else cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -83,7 +88,7 @@ def cmd_train_vae(args) -> int:
     _threads()
     from lsp_core.runio import new_run_dir
 
-    run_dir = Path(args.out)
+    run_dir = Path(args.run_dir)
     store = _store(args)
     store.verify()                          # a damaged clip file fails here, before the run directory exists
     with new_run_dir(run_dir):
@@ -100,7 +105,7 @@ def cmd_encode(args) -> int:
 
     _threads()
     store = _store(args)
-    meta = encode_store(load_vae(args.run), store, args.run, progress=not args.no_progress)
+    meta = encode_store(load_vae(args.run_dir), store, args.run_dir, progress=not args.no_progress)
     print_json({"latents": str(store.latents_dir), **meta})
     return 0
 
@@ -109,7 +114,7 @@ def cmd_train_prior(args) -> int:
     from lsp_core.training.prior_trainer import train_prior
 
     _threads()
-    run_dir = Path(args.run)
+    run_dir = Path(args.run_dir)
     store = _store(args)
     _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, args.preset, args, ("prior", "prior_train"))
@@ -131,7 +136,7 @@ def _check_latents_from(store, run_dir: Path) -> None:
         encoded_by = read_json(meta_path).get("vae_run")
         if encoded_by and Path(encoded_by).resolve() != run_dir.resolve():
             raise ValueError(f"the latents in {store.latents_dir} were encoded by the VAE of {encoded_by}, not by {run_dir}; "
-                             f"run `lsp encode --run {run_dir} --data {store.path}` first")
+                             f"run `lsp encode --run-dir {run_dir} --data {store.path}` first")
 
 
 def _prior_model_config(run_dir: Path, cfg, kind: str, components: int | None):
@@ -156,7 +161,7 @@ def cmd_eval_vae(args) -> int:
     from lsp_core.training.plots import plot_loss_curves, plot_reconstruction
 
     _threads()
-    run_dir, store = Path(args.run), _store(args)
+    run_dir, store = Path(args.run_dir), _store(args)
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
     _, cfgs = _configs(run_dir, None, None, ("vae_train",))
     result = evaluate_vae(vae, store, window=cfgs["vae_train"].window)
@@ -179,7 +184,7 @@ def cmd_eval_prior(args) -> int:
     from lsp_core.training.data import WindowSampler
 
     _threads()
-    run_dir, store = Path(args.run), _store(args)
+    run_dir, store = Path(args.run_dir), _store(args)
     _check_latents_from(store, run_dir)
     preset, cfgs = _configs(run_dir, None, args, ("prior", "prior_train"))
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
@@ -202,6 +207,13 @@ def cmd_eval_prior(args) -> int:
         priors[key] = load_prior(run_dir if key == "gmm8" else source, name, expect_latent_dim=vae.latent_dim)
         result[f"nll_{key}"] = heldout_nll(priors[key], windows)
     result["gmm8_beats_gaussian"] = result["nll_gmm8"] < result["nll_gaussian"]
+    result.update(prior_budgets({"gmm8": run_dir / "prior.pt", "gaussian": source / "gaussian_prior.pt",
+                                 "lstm": source / "lstm_prior.pt"}))
+    _err(f"GMM-8 beats Gaussian: {result['gmm8_beats_gaussian']} (held-out NLL {result['nll_gmm8']:.3f} vs "
+         f"{result['nll_gaussian']:.3f}); updates gmm8 / gaussian / lstm: {result['budget_updates']['gmm8']} / "
+         f"{result['budget_updates']['gaussian']} / {result['budget_updates']['lstm']}"
+         + ("" if result["equal_budgets"] else " (unequal budgets: the verdict compares models trained for different "
+                                               "numbers of updates)"))
     with torch.no_grad():
         result.update(ev.evaluate_samples(priors["gmm8"], vae, store, num_samples=args.samples, seed=args.seed or 0))
     clip = _showcase_clip(store)
@@ -210,6 +222,15 @@ def cmd_eval_prior(args) -> int:
     result["plots"] = [str(p) for p in plots]
     _emit(result, args.json)
     return 0
+
+
+def prior_budgets(checkpoints: dict) -> dict:
+    """The number of updates each prior checkpoint was trained for (``num_steps``), printed beside the verdict so that
+    a comparison of models trained for different budgets is visible: ``budget_updates`` and ``equal_budgets``."""
+    from lsp_core.runio import load_torch
+
+    steps = {key: int(load_torch(path).get("num_steps", 0)) for key, path in checkpoints.items()}
+    return {"budget_updates": steps, "equal_budgets": len(set(steps.values())) == 1}
 
 
 def _showcase_clip(store) -> str:
@@ -257,35 +278,43 @@ def _refusing(func):
 
 def register(cli) -> None:
     p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)",
-                    group_help="training")
+                    example="lsp train vae --preset tiny --data runs/store --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR", help="the run directory")
     _add_train_flags(p)
-    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store")
+    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store",
+                example="lsp encode --run-dir runs/vae --data runs/store")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True, help="VAE run directory")
-    p.add_argument("--no-progress", action="store_true")
-    p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)")
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="VAE run directory")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)",
+                    example="lsp train prior --preset tiny --data runs/store --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True, help="run directory of the VAE (latents encoded with `lsp encode`)")
-    p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer")
-    p.add_argument("--components", type=int, default=None, help="mixture components (1 = single Gaussian)")
-    p.add_argument("--name", default=None, help="checkpoint name (default prior / lstm_prior)")
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
+                   help="run directory of the VAE (latents encoded with `lsp encode`); the prior is written there")
+    p.add_argument("--kind", choices=("transformer", "lstm"), default="transformer",
+                   help="prior model (App. H: LSTM baseline)")
+    p.add_argument("--components", type=int, default=None,
+                   help="mixture components, 1 = single Gaussian (default: the preset's, 8)")
+    p.add_argument("--name", default=None, help="checkpoint name (default: prior / lstm_prior by --kind)")
     _add_train_flags(p)
     p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
-                    group_help="evaluation")
+                    example="lsp eval vae --run-dir runs/vae --data runs/store --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True)
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="the VAE run directory")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p = cli.command("eval", "prior", _refusing(cmd_eval_prior),
-                    help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots")
+                    help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots",
+                    example="lsp eval prior --run-dir runs/vae --data runs/store --samples 20 --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
-    p.add_argument("--run", required=True)
+    p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
+                   help="the run directory with vae.pt and prior.pt")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p.add_argument("--samples", type=int, default=100, help="number of sampled 10 s continuations")
     p.add_argument("--retrain-baselines", action="store_true", help="retrain the Gaussian and LSTM baselines")
     p.add_argument("--baselines-from", default=None,
-                   help="directory with gaussian_prior.pt and lstm_prior.pt to evaluate instead of training them")
+                   help="directory with gaussian_prior.pt and lstm_prior.pt to evaluate instead of training them "
+                   "(default: the run's own, trained when missing)")
     _add_train_flags(p, preset=False)
 
 
@@ -306,25 +335,25 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run), "--steps", str(DEMO_VAE_STEPS),
-          "--no-progress"])
-    _run(["encode", "--run", str(run), "--data", data, "--no-progress"])
+    _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
+    _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
 
 
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run), "--steps", str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
 def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["eval", "vae", "--run", str(run), "--data", data, "--json"])
-    _run(["eval", "prior", "--run", str(run), "--data", data, "--json", "--samples", "20", "--steps", str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+    _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
+    _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
+          str(DEMO_PRIOR_STEPS), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 
