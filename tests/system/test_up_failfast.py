@@ -25,7 +25,7 @@ def _lsp(*args, timeout_s=120, cwd=None):
 
 @pytest.mark.parametrize("flags, expect", [
     (["--algo", "ppo"], "--algo 'ppo' is not one of vmpo, sac"),
-    (["--preset", "tinyy"], "--preset 'tinyy' is not one of paper, small, tiny"),
+    (["--algo", "sac", "--preset", "small", "--vae-run", "."], "--preset 'small' is not one of paper, tiny"),
     (["--actors", "-1"], "--actors must be >= 0, got -1"),
     (["--envs-per-actor", "0"], "--envs-per-actor must be >= 1, got 0"),
     (["--method", "explore"], "--method 'explore' applies to --algo sac only"),
@@ -54,6 +54,12 @@ def test_up_rejects_a_missing_data_folder_and_a_taken_port(tmp_path):
         port = busy.getsockname()[1]
         out = _lsp("up", "--listen", f"tcp/127.0.0.1:{port}", "--run-dir", str(tmp_path / "r"), timeout_s=60)
     assert out.returncode == EXIT_CONFIG and "cannot listen there" in out.stderr and "--no-router" in out.stderr
+
+
+def test_up_rejects_an_unknown_preset_at_parse_time(tmp_path):
+    out = _lsp("up", "--preset", "tinyy", "--run-dir", str(tmp_path / "run"), timeout_s=60)
+    assert out.returncode == 2 and "invalid choice: 'tinyy'" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_actors_rejects_a_negative_count(tmp_path):
