@@ -34,19 +34,21 @@ def _eval(run_dir, episodes, *extra) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_up_sac_refuses_bad_launches_with_named_errors(tiny_models, tmp_path):
+def test_up_sac_refuses_bad_launches_with_named_errors(tiny_models, tmp_path, capsys):
+    from services.cli.common import EXIT_CONFIG
+
     run_dir = tiny_models[0]
     base = ["up", "--algo", "sac", "--run-dir", str(tmp_path / "r"), "--preset", "tiny"]
     cases = [([], "--vae-run-dir DIR"), (["--vae-run-dir", str(tmp_path)], "holds no vae.pt"),
              (["--vae-run-dir", str(run_dir), "--method", "bogus"], "--method 'bogus'"),
              (["--vae-run-dir", str(run_dir), "--method", "explore", "--prior-run-dir", str(tmp_path)], "holds no prior.pt"),
-             (["--vae-run-dir", str(run_dir), "--preset", "small"], "presets paper and tiny")]
+             (["--vae-run-dir", str(run_dir), "--preset", "small"], "--preset 'small' is not one of paper, tiny")]
     for flags, needle in cases:
-        with pytest.raises(SystemExit) as err:
-            cli.main(base + flags)
-        assert needle in str(err.value), (flags, err.value)
-    with pytest.raises(SystemExit, match="--vae-run-dir"):
-        cli.main(["actors", "--kind", "highlevel", "--count", "1"])
+        assert cli.main(base + flags) == EXIT_CONFIG, flags
+        err = capsys.readouterr().err
+        assert err.startswith("lsp up: ") and needle in err, (flags, err)
+    assert cli.main(["actors", "--kind", "highlevel", "--count", "1"]) == EXIT_CONFIG
+    assert "--vae-run-dir" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()                    # nothing was started or written
 
 
