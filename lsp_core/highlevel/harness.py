@@ -115,13 +115,16 @@ def make_controller(cfg: HighLevelConfig, n: int, dim: int, prior_source) -> int
 
 
 @torch.no_grad()
-def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None) -> dict:
-    """App. C.4 protocol: one episode per fixed-seed instance, deterministic policy -> mean return etc."""
+def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None, latents_out: list | None = None) -> dict:
+    """App. C.4 protocol: one episode per fixed-seed instance, deterministic policy -> mean return etc.
+
+    ``latents_out``, when given, receives each instance's executed latents [T_i, D] (the steps of its episode)."""
     n, dim = task.n, task.latent_dim
     obs = task.reset([EVAL_SEED_BASE + i for i in range(n)])
     ctrl = make_controller(cfg, n, dim, prior_source)
     history = integ.LatentHistory(n, cfg.prior_context, dim)
     returns, alive, successes = np.zeros(n), np.ones(n, bool), np.zeros(n)
+    executed: list[list[np.ndarray]] = [[] for _ in range(n)]
     while alive.any():
         rows = np.flatnonzero(ctrl.needs_decision)
         if len(rows):
@@ -131,11 +134,30 @@ def evaluate(policy, task, cfg: HighLevelConfig, prior_source=None) -> dict:
         obs, reward, term, trunc, info = task.step(z)
         returns += reward * alive
         successes += info.get("success", np.zeros(n)) * alive
+        if latents_out is not None:
+            for i in np.flatnonzero(alive):
+                executed[i].append(np.array(z[i], np.float32))
         history.push(z)
         ended = term | trunc
         ctrl.end(np.flatnonzero(ended))
         alive &= ~ended
+    if latents_out is not None:
+        latents_out.extend(np.stack(rows) for rows in executed)
     return {"mean_return": float(returns.mean()), "std_return": float(returns.std()), "success_rate": float(successes.mean())}
+
+
+@torch.no_grad()
+def prior_log_prob(prior, sequences: list[np.ndarray]) -> dict:
+    """The prior log-probability of latent sequences (paper App. "Coverage of Demonstration Data", at small scale):
+    per sequence [T_i, D] the mean over its steps of log pi_0(z_t | z_<t) (teacher forcing from the start token),
+    then the mean and standard deviation over sequences. On the kinematic stand-in low level the executed latents
+    are the latents of the motion they produce (the decoder plays them), so this scores the motion as the paper
+    does with the VAE encoding of the physics humanoid's episode."""
+    per_sequence = [float(prior.log_prob(torch.as_tensor(seq, dtype=torch.float32)[None]).mean()) for seq in sequences]
+    if not per_sequence:
+        raise ValueError("prior_log_prob needs at least one latent sequence")
+    return {"prior_log_prob": float(np.mean(per_sequence)), "prior_log_prob_std": float(np.std(per_sequence)),
+            "prior_log_prob_sequences": len(per_sequence)}
 
 
 def check_task_fits_method(task, method: str) -> None:

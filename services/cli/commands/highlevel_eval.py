@@ -4,7 +4,10 @@ The learner of ``lsp up --algo sac`` writes ``checkpoints/learner_<version>.pt``
 policy and is always kept) and ``metrics.jsonl``. Each checkpoint's policy is rebuilt from its state and run
 deterministically on ``episodes`` task instances with the fixed seeds ``EVAL_SEED_BASE + i``
 (:func:`lsp_core.highlevel.harness.evaluate`), one episode each; the checkpoint's sample count (or the
-learner's metrics) places it on the curve. The last line is one JSON object (``{"runs": [...]}`` for several
+learner's metrics) places it on the curve. For the first and the final checkpoint the mean prior log-probability
+log pi_0 per step of the latents the policy emits is reported too (paper App. "Coverage of Demonstration Data";
+:func:`lsp_core.highlevel.harness.prior_log_prob`), and several runs get one table row each (method, final return,
+log pi_0): none vs explore vs regularize vs options. The last line is one JSON object (``{"runs": [...]}`` for several
 ``--run-dir``); ``--out`` draws the curves, one panel per task.
 """
 from __future__ import annotations
@@ -103,16 +106,33 @@ def evaluate_run(run_dir, settings: dict, episodes: int = 20, every: int = 1) ->
     overrides = harness.preset(settings["preset"]).task_settings(settings["task"])
     task = make_kinematic_task(settings["task"], vae, episodes, **overrides)
     prior = _prior_source(settings) if settings["method"] == "options" else None
+    scorer = _scoring_prior(settings)
     rows = []
-    for path in paths:
+    for i, path in enumerate(paths):
         policy, version, samples, k = policy_from_checkpoint(load_torch(path))
         cfg = _eval_config(settings, episodes, k)
-        rows.append({"version": version, "samples": samples, "checkpoint": path.name,
-                     **harness.evaluate(policy, task, cfg, prior)})
+        latents = [] if scorer is not None and i in (0, len(paths) - 1) else None
+        row = {"version": version, "samples": samples, "checkpoint": path.name,
+               **harness.evaluate(policy, task, cfg, prior, latents_out=latents)}
+        if latents is not None:  # the first (version 0) and the final policy's latents under the prior
+            row.update(harness.prior_log_prob(scorer, latents))
+        rows.append(row)
     from_metrics = samples_at_versions(read_metrics(Path(run_dir) / "metrics.jsonl"), [r["version"] for r in rows])
     for row in rows:
         row["samples"] = from_metrics[row["version"]] if row["samples"] is None else row["samples"]
     return rows
+
+
+def _scoring_prior(settings: dict):
+    """The prior that scores the emitted latents (the launch's prior run, else the VAE run), or None if there is none."""
+    from lsp_core.highlevel.pretrained import load_frozen
+
+    run = settings["prior_run"] or settings["vae_run"]
+    if not (Path(run) / "prior.pt").exists():
+        print(f"lsp eval highlevel: no prior.pt in {run}; the prior log-probability of the latents is not reported",
+              flush=True)
+        return None
+    return load_frozen(settings["vae_run"], run)[1].eval()
 
 
 def _prior_source(settings: dict):
@@ -162,6 +182,13 @@ def _run_result(run_dir: str, args) -> dict:
     result = {"run_dir": str(run_dir), **settings, "episodes": args.episodes, "checkpoints": rows,
               "baseline_return": rows[0]["mean_return"], "final_return": rows[-1]["mean_return"],
               "final_version": rows[-1]["version"], "improvement": rows[-1]["mean_return"] - rows[0]["mean_return"]}
+    if "prior_log_prob" in rows[-1]:
+        result["final_prior_log_prob"] = rows[-1]["prior_log_prob"]
+        result["baseline_prior_log_prob"] = rows[0]["prior_log_prob"]
+        print(f"{run_dir}: mean log pi_0 per step of the emitted latents (method {settings['method']}): version "
+              f"{rows[0]['version']} {rows[0]['prior_log_prob']:.2f}, version {rows[-1]['version']} "
+              f"{rows[-1]['prior_log_prob']:.2f} (+- {rows[-1]['prior_log_prob_std']:.2f} over {args.episodes} episodes)",
+              flush=True)
     if rows[0]["version"] != 0:
         result["warning"] = "no version-0 checkpoint: the baseline is the oldest checkpoint kept"
     return result
@@ -172,6 +199,11 @@ def cmd_eval_highlevel(args) -> int:
         raise SystemExit(f"lsp eval highlevel: --episodes and --every must be >= 1, got {args.episodes}, {args.every}")
     runs = [_run_result(run_dir, args) for run_dir in args.run_dir]
     result = runs[0] if len(runs) == 1 else {"runs": runs}
+    if len(runs) > 1:  # the paper's coverage table at small scale: one row per run
+        print("method | final return | mean log pi_0 per step of the emitted latents (final policy)")
+        for run in runs:
+            score = run.get("final_prior_log_prob")
+            print(f"{run['method']} | {run['final_return']:.3f} | {'n/a' if score is None else f'{score:.2f}'}")
     if args.out:
         result["png"] = str(plot_curves(runs, args.out, args.title))
     if args.json:
