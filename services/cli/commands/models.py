@@ -17,7 +17,8 @@ from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, p
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
-TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed"}
+TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed",
+               "precision": "precision", "device": "device"}
 
 
 def _add_train_flags(parser, preset: bool = True) -> None:
@@ -29,6 +30,9 @@ def _add_train_flags(parser, preset: bool = True) -> None:
     parser.add_argument("--window", type=int, default=None, help="window length in frames (default: the preset's)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
     parser.add_argument("--seed", type=int, default=None, help="initialisation and batch sampling (default: the preset's)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                        help="fp32, or bf16 autocast for the network's forward pass (default: saved, else fp32)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default: saved, else cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -328,7 +332,7 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
@@ -337,7 +341,7 @@ def _demo_vae(args, out_dir: Path) -> dict:
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
@@ -345,8 +349,7 @@ def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
     _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
-          str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          str(DEMO_PRIOR_STEPS), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 

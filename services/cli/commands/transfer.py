@@ -6,7 +6,7 @@ import json
 import time
 from pathlib import Path
 
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, add_sampler_flags, print_json
 
 
 def register(cli) -> None:
@@ -44,6 +44,7 @@ def register(cli) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the prior's candidate sampling (goals are fixed)")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
                    help="folder for plan.json and the rollout PNG (default: <vae-run-dir>/plan)")
+    add_sampler_flags(p)
 
 
     from services.bus.session import add_bus_flags
@@ -61,6 +62,7 @@ def register(cli) -> None:
                    help="queries waiting or in service before new ones get a 'busy' reply (default 256)")
     p.add_argument("--deadline-s", type=float, default=10.0,
                    help="a query not answered this long after it arrived gets a 'deadline' reply (default 10)")
+    add_sampler_flags(p)
     add_bus_flags(p)
 
     p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer",
@@ -305,14 +307,18 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
     result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
-                   **sizes})
+                   "precision": getattr(args, "precision", "fp32"), "compile": getattr(args, "compile", False), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
     return result
 
 
 def cmd_plan(args) -> int:
+    from lsp_core.models.prior_sampler import configure_prior
+
     models = _load(args)
+    if models["prior"] is not None:
+        configure_prior(models["prior"], args.precision, args.compile, args.device)
     out = Path(args.run_dir or Path(args.vae_run_dir) / "plan")
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
@@ -345,9 +351,10 @@ def demo_transfer(args, out_dir: Path) -> dict:
 
         return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=500)
 
-    summary, curves = compare(["none", "explore"], [0], small_cfg, make_task, models, log=print)
+    summary, curves = compare(["none", "explore"], [getattr(args, "seed", 0)], small_cfg, make_task, models, log=print)
     png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
-    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200)
+    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200,
+                                   seed=getattr(args, "seed", 0))
     plan = run_plan(plan_args, models, out, log=print)
     return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
             "none_mean_return": summary["none"]["mean_return"], "explore_mean_return": summary["explore"]["mean_return"],
