@@ -32,7 +32,7 @@ def _transitions() -> dict:
                 next_obs=rng.standard_normal((N, O), dtype=np.float32), terminated=np.zeros(N, bool),
                 episode_lengths=[5], episode_returns=[2.0], step_index=np.array([0, 1, 0, 1], np.int32),
                 discount=np.array([0.99 ** 2, 0.99, 0.99 ** 2, 0.99], np.float32),
-                context=rng.uniform(-1, 1, (N, C, A)).astype(np.float32))
+                context=rng.uniform(-1, 1, (N, C, A)).astype(np.float32), context_len=np.array([2, 1, 0, 2], np.int32))
 
 
 MAKERS = {"unroll": _unroll, "transitions": _transitions}
@@ -105,6 +105,7 @@ TRANSITION_SHAPES = [
     ("discount", np.full(N - 1, 0.9, np.float32)),
     ("context", _zeros((N + 1, C, A))),
     ("context", _zeros((N, C, A + 1))),
+    ("context_len", np.ones(N + 1, np.int32)),
     ("episode_returns", []),                          # one episode length
 ]
 
