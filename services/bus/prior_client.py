@@ -151,6 +151,10 @@ class PriorQueryError(ValueError):
 class PriorClient:
     """``PriorClient(connect=ENDPOINT, run=NAME)``: explore / option / plan / score -> numpy arrays.
 
+    A query carries a seed when the call passes one or the client was made with ``seed`` (then each query
+    takes the next of seed + 1, seed + 2, ...): the service answers it alone, reproducibly. Unseeded queries
+    share the service's batches (throughput) and its random stream.
+
     Also a prior source for :mod:`lsp_core.highlevel.integrations` (``sample(context, horizon, ...)``).
     """
 
@@ -177,7 +181,7 @@ class PriorClient:
                         raise PriorUnavailable(f"no Zenoh router at {connect} within {open_timeout_s}s: {exc}") from None
                     time.sleep(0.2)
         self.session = session
-        self._seed = (np.random.SeedSequence().entropy if seed is None else int(seed)) % (2**62)
+        self._seed = None if seed is None else int(seed) % (2**62)   # None: queries unseeded unless a call seeds one
 
     def close(self) -> None:
         if self._own and self.session is not None:
@@ -191,8 +195,9 @@ class PriorClient:
         self.close()
 
     def _ask(self, key: str, **fields) -> dict:
-        self._seed = (self._seed + 1) % (2**62)
-        fields.setdefault("seed", int(self._seed))
+        if self._seed is not None and "seed" not in fields:     # a seeded client: seed, seed + 1, ... per query
+            self._seed = (self._seed + 1) % (2**62)
+            fields["seed"] = int(self._seed)
         payload = encode_msg("prior_query", **fields)
         try:
             replies = self.session.get(key, payload=payload, timeout=self.timeout_s)
@@ -242,5 +247,5 @@ class PriorClient:
     def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
                lengths=None, seed: int | None = None) -> np.ndarray:
         """Prior-source interface (:class:`lsp_core.interfaces.PriorSource`): the whole context [B,c,D] with its
-        ``lengths``, both temperatures and a seed (the client's next one when None) -> [B,horizon,D]."""
+        ``lengths``, both temperatures and the seed (see the class docstring) -> [B,horizon,D]."""
         return self.explore(context, 1, horizon, temperature, mixture_temperature, lengths, seed)[:, 0]

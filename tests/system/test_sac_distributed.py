@@ -142,7 +142,7 @@ def test_replay_feeder_follows_the_warmup_and_update_schedule():
         feeder.add(wire.decode(wire.encode("transitions", **_transitions(actor_id=chunk % 2)), expect="transitions"))
         while (batch := feeder.next_batch(version=len(batches))) is not None:
             batches.append(batch)
-    assert len(batches) == (45 - 20) // 10 * 3                # hand count: 2 update rounds of 3 steps after warm-up
+    assert len(batches) == 3 * 3                              # hand count: 3 steps each at 20 (warm-up's end), 30, 40
     assert batches[0]["obs"].shape == (4, 3) and batches[0]["done"].dtype == torch.float32
     assert feeder.counts["from_actor_0"] == 25 and feeder.counts["from_actor_1"] == 20
     feeder.add({**_transitions(obs_dim=4), "kind": "transitions"})

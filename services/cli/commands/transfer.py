@@ -72,6 +72,8 @@ def _add_run_flags(p) -> None:
                    "--low-level physics)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
     p.add_argument("--samples", type=int, default=None, help="override the preset's total environment samples")
+    p.add_argument("--prior-context", type=int, default=None, help="c: past latents that condition the prior in "
+                   "Explore, Regularize and Options (Sec. 4: 1, 4 or 8; default: the preset's, 1)")
     p.add_argument("--run", default=None, help="run directory with vae.pt and prior.pt (lsp train vae / prior); needed "
                    "by the kinematic low level, prior methods and planning")
     add_data_flag(p, help="clip store (for the dataset prior baseline; default: $LSP_DATA)")
@@ -135,6 +137,8 @@ def _makers(args, models):
     overrides = {"total_samples": args.samples} if args.samples else {}
     if getattr(args, "eval_episodes", None):
         overrides["eval_episodes"] = args.eval_episodes
+    if getattr(args, "prior_context", None) is not None:
+        overrides["prior_context"] = args.prior_context
 
     def make_cfg(method):
         return harness.preset(args.preset, method=method, **overrides)
