@@ -35,9 +35,11 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
+from lsp_core import wire
 from lsp_core.highlevel import integrations as integ
 from lsp_core.highlevel.methods import DISTRIBUTED_METHODS, method as method_row
 from lsp_core.lowlevel.rollout import EpisodeStats
@@ -87,6 +89,26 @@ def policy_from_weights(msg: dict, reuse=None):
     policy.shape = shape
     policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in msg["params"].items()})
     return policy.eval()
+
+
+def weights_validator(task, cfg: HighLevelActorConfig) -> Callable[[dict], None]:
+    """``validate(msg)`` for :class:`~services.bus.session.ZenohWeightsSource`: a SAC policy for this task's
+    observation and latent sizes (:func:`services.actors.weights_check.check_weights`) with a schedule
+    (:func:`learner_schedule`) this actor can follow, every value of it in range."""
+    from lsp_core.highlevel.sac import TanhGaussianPolicy
+    from services.actors.weights_check import WeightsRefused, check_weights
+
+    expect = {"net": SAC_ARCH, "obs_dim": int(task.obs_dim), "act_dim": int(task.latent_dim)}
+
+    def validate(msg: dict) -> None:
+        check_weights(msg, expect, lambda a: TanhGaussianPolicy(a["obs_dim"], a["act_dim"], a["hidden"], a["layers"]))
+        sched = learner_schedule(msg, cfg)
+        counts = (sched.samples, sched.option_length, sched.prior_context,
+                  0 if sched.samples_budget is None else sched.samples_budget)
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= wire.MAX_INT for v in counts) or \
+                not (isinstance(sched.gamma, (int, float)) and 0 < sched.gamma <= 1) or not 1 <= sched.option_length <= 1024:
+            raise WeightsRefused("schedule", f"{sched} has a value out of range")
+    return validate
 
 
 @dataclass(frozen=True)
@@ -194,21 +216,28 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
     gen = torch.Generator().manual_seed(cfg.seed)
     stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
     base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
-    held = None
+    held, refused = None, 0
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
         newest = weights.latest()
         if newest is not None and newest is not held:      # the source keeps only weights that supersede
-            version, held = int(newest["version"]), newest
-            policy = policy_from_weights(newest, reuse=policy) if version > 0 else None   # version 0: warm-up
-            sched = learner_schedule(newest, cfg)
+            held = newest
+            try:
+                sched = learner_schedule(newest, cfg)
+                fixed = (sched.option_length, sched.gamma, sched.prior_context)
+                if stepper is not None and (stepper.k, stepper.gamma, stepper.context) != fixed:
+                    raise ValueError(f"the learner changed option_length/gamma/prior_context from "
+                                     f"{(stepper.k, stepper.gamma, stepper.context)} to {fixed}")
+                policy = policy_from_weights(newest, reuse=policy) if newest["version"] > 0 else None   # 0: warm-up
+            except (ValueError, RuntimeError, KeyError, TypeError) as exc:   # keep acting with the current weights
+                refused += 1
+                log.warning("actor %d: weights version %s refused, keeping version %d: %s", cfg.actor_id,
+                            newest.get("version"), version, exc)
+                continue
+            version = int(newest["version"])
             base_samples, budget = sched.samples, sched.samples_budget
             own_steps, applied = 0, applied + 1
-            fixed = (sched.option_length, sched.gamma, sched.prior_context)
             if stepper is None:
                 stepper = HighLevelStepper(cfg, task, prior_source, *fixed)
-            elif (stepper.k, stepper.gamma, stepper.context) != fixed:
-                raise ValueError(f"the learner changed option_length/gamma/prior_context from "
-                                 f"{(stepper.k, stepper.gamma, stepper.context)} to {fixed}")
         if version < 0 or not sink.ready():
             stop.wait(0.05)
             continue
@@ -225,6 +254,7 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         if report is not None:
             stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
                      "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
+                     "weights_refused": refused + getattr(weights, "refused", 0),
                      **stepper.counts(base_samples + own_steps)}
             report({**stats, **getattr(prior_source, "counts", {})})
     return sent
@@ -244,7 +274,7 @@ def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "
     vae = load_vae(vae_run).requires_grad_(False).eval()
     task = make_kinematic_task(cfg.task, vae, cfg.envs, **(task_overrides or {}))
     with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:
-        source = ZenohWeightsSource(bus, policy_name)
+        source = ZenohWeightsSource(bus, policy_name, weights_validator(task, cfg))
         sink = ZenohTrajectorySink(bus, cfg.actor_id, kind="transitions")
         prior = ResilientPrior(prior_cfg or PriorSourceConfig(run=bus_cfg.run), bus.session) if cfg.needs_prior else None
         while not stop.is_set() and source.latest() is None:

@@ -80,7 +80,7 @@ class SACPluginConfig:
 
 
 PLUGIN_KEYS = ("method", "checkpoint_replay", "prior_checkpoint", "prior_connect", "prior_run", "prior_timeout_s",
-               "delta_start", "delta_anneal_samples", "context", "prior_context", "samples_ahead")
+               "prior_zenoh_config", "delta_start", "delta_anneal_samples", "context", "prior_context", "samples_ahead")
 
 
 def plugin_config(preset: str, options: dict) -> SACPluginConfig:
@@ -92,6 +92,8 @@ def plugin_config(preset: str, options: dict) -> SACPluginConfig:
     context = int(options.get("prior_context", options.get("context", harness_preset(preset).prior_context)))
     connect = options.get("prior_connect") or ()
     prior = {"connect": (connect,) if isinstance(connect, str) else tuple(connect), "run": options.get("prior_run", "default")}
+    if options.get("prior_zenoh_config"):        # the prior session takes the service's identity (TLS, login)
+        prior["zenoh_config"] = str(options["prior_zenoh_config"])
     if "prior_timeout_s" in options:
         prior["timeout_s"] = float(options["prior_timeout_s"])
     return SACPluginConfig(method=options.get("method", "none"), checkpoint_replay=options.get("checkpoint_replay"),
@@ -157,7 +159,7 @@ def make_prior_source(plugin: SACPluginConfig, act_dim: int):
 
         return integ.LocalPrior(load_prior(plugin.prior_checkpoint, expect_latent_dim=act_dim).requires_grad_(False))
     if not plugin.prior.connect:
-        raise ValueError("method 'regularize' needs --prior-checkpoint RUN_DIR or --prior-connect ENDPOINT")
+        raise ValueError("method 'regularize' needs --prior-run-dir DIR or --prior-connect ENDPOINT")
     return ResilientPrior(plugin.prior)
 
 
@@ -167,8 +169,6 @@ def make_sac(spec, preset: str, overrides: dict, max_version_lag: int, seed: int
     ``overrides`` holds SACConfig fields and the plug-in's :data:`PLUGIN_KEYS` (method, prior, ...)."""
     from lsp_core.highlevel.sac import SACLearner
 
-    if device != "cpu":
-        raise ValueError(f"the SAC learner runs on cpu only, got device {device!r}")
     sac_overrides = {k: v for k, v in overrides.items() if k not in PLUGIN_KEYS}
     plugin = plugin_config(preset, {k: v for k, v in overrides.items() if k in PLUGIN_KEYS})
     row = method_row(plugin.method, distributed=True)
@@ -184,5 +184,5 @@ def make_sac(spec, preset: str, overrides: dict, max_version_lag: int, seed: int
     context = plugin.prior_context if row.learner_prior else 0
     feeder = ReplayFeeder(cfg, spec.obs_policy_dim, spec.act_dim, seed, context=context, regularize=regularize)
     keep_replay = plugin.checkpoint_replay if plugin.checkpoint_replay is not None else preset == "tiny"
-    learner = SACLearner(cfg, spec.obs_policy_dim, spec.act_dim, seed)
+    learner = SACLearner(cfg, spec.obs_policy_dim, spec.act_dim, seed, device)
     return SACAlgorithm(learner, feeder, plugin, keep_replay), feeder

@@ -1,4 +1,4 @@
-"""Prior sources for the distributed high level that survive a prior service going away (issue 6 Faults).
+"""Prior sources for the distributed high level that survive a prior service going away (docs/CONTRACTS.md).
 
 A prior source (:class:`lsp_core.interfaces.PriorSource`) answers ``sample(context [B,c,D], horizon, temperature,
 mixture_temperature, lengths, seed) -> [B,h,D]``. :class:`ResilientPrior` wraps the bus client
@@ -29,8 +29,9 @@ class PriorSourceConfig:
 
     connect: tuple[str, ...] = ()   # empty: query through the caller's own bus session (same router and run)
     run: str = "default"
-    timeout_s: float = 1.0       # an explore query answers in milliseconds (issue 6 targets)
+    timeout_s: float = 1.0       # an explore query answers in milliseconds (docs/results.md)
     retry_s: float = 1.0         # after a failure, fall back without asking for this long
+    zenoh_config: str | None = None   # the Zenoh json5 file (TLS, identity) of the client's own session
 
     def __post_init__(self) -> None:
         if self.timeout_s <= 0 or self.retry_s < 0:
@@ -58,7 +59,8 @@ class ResilientPrior:
     def _client(self):
         if self.client is None:
             self.client = PriorClient(connect=list(self.cfg.connect), run=self.cfg.run, timeout_s=self.cfg.timeout_s,
-                                      session=self.session, open_timeout_s=self.cfg.timeout_s)
+                                      session=self.session, open_timeout_s=self.cfg.timeout_s,
+                                      zenoh_config=self.cfg.zenoh_config)
         return self.client
 
     def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
