@@ -8,6 +8,7 @@ import logging
 import time
 from pathlib import Path
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
 from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
 
@@ -165,7 +166,8 @@ def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
     g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
                    help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
     add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
 
 
@@ -190,7 +192,8 @@ def _up_flags(p) -> None:
     g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
                    help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
                    "given, `lsp serve prior` always starts")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
 
 
 def cmd_router(args) -> int:

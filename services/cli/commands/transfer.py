@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from lsp_core.highlevel.methods import METHOD_NAMES
 from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, add_sampler_flags, print_json
 
 
@@ -13,8 +14,8 @@ def register(cli) -> None:
     p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)",
                 example="lsp compare --vae-run-dir runs/vae --task gototargets --methods none,explore --seeds 3 --preset tiny")
     _add_run_flags(p)
-    p.add_argument("--methods", default="none,explore", help="comma-separated: none, explore, regularize, options, repeat, "
-                   "explore-lstm, explore-dataset, raw (SAC on raw actions; physics low level only)")
+    p.add_argument("--methods", default="none,explore", help=f"comma-separated, from {', '.join(METHOD_NAMES)} (raw: "
+                   "SAC on raw actions, physics low level only; default: none,explore)")
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (--seed .. --seed + N-1)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
@@ -24,7 +25,7 @@ def register(cli) -> None:
     p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task",
                     example="lsp train highlevel --vae-run-dir runs/vae --method explore --preset tiny --run-dir runs/hl")
     _add_run_flags(p)
-    p.add_argument("--method", default="none", help="prior integration (Section 3): none, explore, regularize, options, ...")
+    p.add_argument("--method", default="none", choices=METHOD_NAMES, help="prior integration (Section 3; default: none)")
     p.add_argument("--seed", type=int, default=0, help="SAC, task and prior sampling seed")
     p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR",
                    help="the run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
