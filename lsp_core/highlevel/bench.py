@@ -63,8 +63,10 @@ def _count_flops(fn) -> float:
 
 
 @torch.no_grad()
-def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: int = 1, seed: int = 0) -> dict:
-    """Time and FLOPs of one plan query (sampling + decode), and of its sampling alone."""
+def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: int = 1, seed: int = 0,
+               flops: tuple[float, float] | None = None) -> dict:
+    """Time and FLOPs of one plan query (sampling + decode), and of its sampling alone; ``flops`` (query, sample)
+    from an earlier call with the same sizes skips counting them again."""
     g = torch.Generator().manual_seed(seed)
     ctx = torch.zeros(candidates, context, prior.latent_dim)
 
@@ -79,8 +81,7 @@ def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: i
     if sampler is not None:  # count the model's FLOPs on the reference path (same maths, no compiled graph)
         prior.sampler = None
     try:
-        sample_flops = _count_flops(sample)
-        total_flops = _count_flops(query)
+        total_flops, sample_flops = flops if flops is not None else (_count_flops(query), _count_flops(sample))
     finally:
         if sampler is not None:
             prior.sampler = sampler

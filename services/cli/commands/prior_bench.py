@@ -138,7 +138,8 @@ def cmd_bench_prior(args) -> int:
         if fast:
             prior.configure_sampling(sampler)
             plan_query(vae, prior, min(args.candidates, 64), 4)  # warm-up (compiles once)
-        plan = plan_query(vae, prior, args.candidates, args.horizon)
+        counted = None if reference is None else (reference["flops"], reference["sample_flops"])
+        plan = plan_query(vae, prior, args.candidates, args.horizon, flops=counted)
         flags = ["--precision", args.precision] + (["--compile"] if args.compile else [])
         explore = None if args.skip_explore else _explore_clients(run_dir, args.clients, args.seconds, flags)
     result = {"device": "cpu", "torch_threads": torch.get_num_threads(), "matmul": rates,
