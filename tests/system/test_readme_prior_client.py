@@ -35,7 +35,7 @@ def test_readme_prior_client_example_runs_against_a_local_service(tiny_models, t
     procs = [subprocess.Popen([sys.executable, "-m", "services.cli", *argv], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
              for argv in (["router", "--listen", f"tcp/127.0.0.1:{port}"],
-                          ["serve", "prior", "--checkpoint", str(run_dir), "--run", "readme",
+                          ["serve", "prior", "--run-dir", str(run_dir), "--namespace", "readme",
                            "--connect", f"tcp/127.0.0.1:{port}"])]
     try:
         with PriorClient(connect=f"tcp/127.0.0.1:{port}", run="readme", timeout_s=2.0) as probe:

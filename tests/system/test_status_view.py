@@ -20,7 +20,7 @@ LSP = [sys.executable, "-m", "services.cli"]
 @pytest.fixture
 def router():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([*LSP, "router", "--listen", endpoint, "--run", "view"], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([*LSP, "router", "--listen", endpoint, "--namespace", "view"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
     yield endpoint
     stop_group(proc, 10)
@@ -49,7 +49,7 @@ def test_router_counts_clients_and_status_prints_a_rounded_table(router):
             extra.close()
         for bus in (a1, a2):
             bus.publish_metrics({"env_steps_per_s": 1234.56789012, "policy_version": 7, "unrolls": 12})
-        out = subprocess.run([*LSP, "status", "--connect", router, "--run", "view", "--wait-s", "2.5"], capture_output=True,
+        out = subprocess.run([*LSP, "status", "--connect", router, "--namespace", "view", "--wait-s", "2.5"], capture_output=True,
                              text=True, timeout=60, env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
@@ -73,7 +73,7 @@ def test_fmt_rounds_like_a_table_should():
 
 def test_status_watch_redraws_until_ctrl_c(router):
     with _bus(router, "learner", "0") as learner:
-        proc = subprocess.Popen([*LSP, "status", "--connect", router, "--run", "view", "--watch", "0.5"],
+        proc = subprocess.Popen([*LSP, "status", "--connect", router, "--namespace", "view", "--watch", "0.5"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                                 env={**os.environ, "PYTHONPATH": os.getcwd()})
         try:

@@ -29,7 +29,7 @@ def _lsp(*args, timeout_s=120, cwd=None):
     (["--actors", "-1"], "--actors must be >= 0, got -1"),
     (["--envs-per-actor", "0"], "--envs-per-actor must be >= 1, got 0"),
     (["--method", "explore"], "--method 'explore' applies to --algo sac only"),
-    (["--algo", "sac", "--method", "optionz", "--vae-run", "."], "--method 'optionz' is not one of"),
+    (["--algo", "sac", "--method", "optionz", "--vae-run-dir", "."], "--method 'optionz' is not one of"),
     (["--algo", "sac"], "give --vae-run-dir"),
     (["--task", "gotomars"], "--task 'gotomars' is not one of"),
     (["--listen", "localhost7447"], "is not an endpoint like tcp/127.0.0.1:7447"),
@@ -80,7 +80,7 @@ def test_up_stops_when_a_child_has_a_configuration_error(small_store, tmp_path):
     run_dir = tmp_path / "run"
     start = time.monotonic()
     out = _lsp("up", "--preset", "tiny", "--data", str(small_store.path), "--actors", "1", "--envs-per-actor", "1",
-               "--run-dir", str(run_dir), "--listen", f"tcp/127.0.0.1:{free_port()}", "--run", "failfast",
+               "--run-dir", str(run_dir), "--listen", f"tcp/127.0.0.1:{free_port()}", "--namespace", "failfast",
                "--learner-arg=--set", "--learner-arg=lr=abc", timeout_s=180)
     assert out.returncode == EXIT_CONFIG, out.stderr[-2000:]
     assert "learner exited with code 78" in out.stderr and "restarting in" not in out.stderr
@@ -92,7 +92,7 @@ def test_up_stops_when_a_child_has_a_configuration_error(small_store, tmp_path):
 
 def test_kill_9_of_the_launcher_takes_its_children_along(small_store, tmp_path):
     proc = subprocess.Popen([*LSP, "up", "--preset", "tiny", "--data", str(small_store.path), "--actors", "2",
-                             "--envs-per-actor", "1", "--run-dir", str(tmp_path / "run"), "--run", "kill9",
+                             "--envs-per-actor", "1", "--run-dir", str(tmp_path / "run"), "--namespace", "kill9",
                              "--listen", f"tcp/127.0.0.1:{free_port()}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
                             env={**os.environ, "PYTHONPATH": os.getcwd()})
