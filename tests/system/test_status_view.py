@@ -49,8 +49,8 @@ def test_router_counts_clients_and_status_prints_a_rounded_table(router):
             extra.close()
         for bus in (a1, a2):
             bus.publish_metrics({"env_steps_per_s": 1234.56789012, "policy_version": 7, "unrolls": 12})
-        out = subprocess.run([*LSP, "status", "--connect", router, "--namespace", "view", "--wait-s", "2.5"], capture_output=True,
-                             text=True, timeout=60, env={**os.environ, "PYTHONPATH": os.getcwd()})
+        out = subprocess.run([*LSP, "status", "--connect", router, "--namespace", "view", "--wait-s", "2.5"],
+                             capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert lines[0].split()[:5] == ["role", "id", "state", "env", "steps/s"]
