@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from lsp_core.highlevel import integrations as integ
 from lsp_core.highlevel.sac import SACConfig
+from lsp_core.preset_names import STAGE_PRESETS
 from lsp_core.training.presets import check_preset
 
-SAC_PRESETS = ("paper", "tiny")
+SAC_PRESETS = STAGE_PRESETS["highlevel"]
 TINY_TOTAL_SAMPLES = 30_000
 
 # lsp plan: goals (fixed-seed GoToSphere instances), candidate sequences and their horizon (App. "Planning")
