@@ -59,7 +59,7 @@ def test_feeder_and_learner_algorithm_call_sequence():
     while (batch := feeder.next_batch(algo.version)) is not None:
         metrics = algo.step(batch)
         steps += 1
-    assert steps == 4 and algo.version == 4 and all(np.isfinite(v) for v in metrics.values())   # 2 at 10, 2 at 15
+    assert steps == 4 and algo.version == 4 and all(np.isfinite(float(v)) for v in metrics.values())   # 2 at 10, 2 at 15
     arch, params = algo.policy_weights()
     assert arch["obs_dim"] == 3 and params
     restored = SACAlgorithm(SACLearner(cfg, 3, 2, 1), ReplayFeeder(cfg, 3, 2), SACPluginConfig(), True)
