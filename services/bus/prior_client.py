@@ -86,7 +86,7 @@ class PriorClient:
                 except zenoh.ZError:  # the router may not be up yet
                     if time.monotonic() > deadline:
                         raise PriorUnavailable(f"no router at {connect} after {open_timeout_s:g}s (is `lsp up` or "
-                                               "`lsp router` running there? check --connect and --run)") from None
+                                               "`lsp router` running there? check --connect and --namespace)") from None
                     time.sleep(0.2)
         self.session = session
         self._seed = None if seed is None else int(seed) % (2**62)   # None: queries unseeded unless a call seeds one
