@@ -29,7 +29,7 @@ def _lsp(*args, timeout_s=120, cwd=None):
     (["--actors", "-1"], "--actors must be >= 0, got -1"),
     (["--envs-per-actor", "0"], "--envs-per-actor must be >= 1, got 0"),
     (["--method", "explore"], "--method 'explore' applies to --algo sac only"),
-    (["--algo", "sac", "--method", "optionz", "--vae-run-dir", "."], "--method 'optionz' is not one of"),
+    (["--algo", "sac", "--task", "gotomars", "--vae-run-dir", "."], "--task 'gotomars' is not one of"),
     (["--algo", "sac"], "give --vae-run-dir"),
     (["--task", "gotomars"], "--task 'gotomars' is not one of"),
     (["--listen", "localhost7447"], "is not an endpoint like tcp/127.0.0.1:7447"),

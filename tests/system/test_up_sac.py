@@ -40,13 +40,15 @@ def test_up_sac_refuses_bad_launches_with_named_errors(tiny_models, tmp_path, ca
     run_dir = tiny_models[0]
     base = ["up", "--algo", "sac", "--run-dir", str(tmp_path / "r"), "--preset", "tiny"]
     cases = [([], "--vae-run-dir DIR"), (["--vae-run-dir", str(tmp_path)], "holds no vae.pt"),
-             (["--vae-run-dir", str(run_dir), "--method", "bogus"], "--method 'bogus'"),
              (["--vae-run-dir", str(run_dir), "--method", "explore", "--prior-run-dir", str(tmp_path)], "holds no prior.pt"),
              (["--vae-run-dir", str(run_dir), "--preset", "small"], "--preset 'small' is not one of paper, tiny")]
     for flags, needle in cases:
         assert cli.main(base + flags) == EXIT_CONFIG, flags
         err = capsys.readouterr().err
         assert err.startswith("lsp up: ") and needle in err, (flags, err)
+    with pytest.raises(SystemExit):                          # argparse: --method has fixed choices
+        cli.main(base + ["--vae-run-dir", str(run_dir), "--method", "bogus"])
+    assert "invalid choice: 'bogus'" in capsys.readouterr().err
     assert cli.main(["actors", "--kind", "highlevel", "--count", "1"]) == EXIT_CONFIG
     assert "--vae-run-dir" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()                    # nothing was started or written
