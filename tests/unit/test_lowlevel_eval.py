@@ -81,7 +81,7 @@ def test_eval_lowlevel_reports_every_controller_and_the_warm_start_beats_the_unt
         assert set(report[name]) == {"walk", "run", "all"}
         for tag, row in report[name].items():
             assert all(np.isfinite(row[f]) for f in FIELDS) and 0.0 <= row["clip_end_fraction"] <= 1.0
-            assert row["median_steps"] <= row["ceiling_steps"] + 1e-9 or row["mean_steps"] <= row["ceiling_steps"]
+            assert row["mean_steps"] <= row["ceiling_steps"] + 1e-9     # no episode outlasts its clip
             assert row["episodes"] == (24 if tag == "all" else 12)
     walk = {name: report[name]["walk"] for name in CONTROLLERS}
     # behaviour measured here: the open-loop reference controller survives far longer than zero action
@@ -107,7 +107,8 @@ def test_train_lowlevel_cpu_preset_end_to_end_and_resumes(tmp_path, small_store)
     `lsp eval lowlevel`: the trained pi_lo beats zero action and the untrained pi_lo on the same starts."""
     run = tmp_path / "run"
     base = [sys.executable, "-m", "services.cli", "train", "lowlevel", "--preset", "cpu", "--run-dir", str(run),
-            "--data", str(small_store.path), "--latents", "no", "--actors", "1", "--json"]
+            "--data", str(small_store.path), "--latents", "no", "--actors", "1", "--warmstart-samples", "6000",
+            "--warmstart-steps", "300", "--json"]
     first = subprocess.run(base + ["--minutes", "3"], capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stderr[-2000:]
     v1 = json.loads(first.stdout.strip().splitlines()[-1])["final_version"]
