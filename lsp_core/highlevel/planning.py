@@ -11,6 +11,13 @@ Context (Alg. 1: z <- q(states)): on the kinematic low level the executed latent
 states they produced, so its latent window is used as is; on the physics low level the last frames' qpos
 become App. A features (:func:`lsp_core.body.features.qpos_to_features_torch`) and the VAE encoder's tanh(mu)
 of them is the context. Decoded root paths start from the character's real root X/Y and heading.
+
+Which plan latent drives which step (:func:`plan_latent_offset`): the newest context latent is that of the
+current frame t, so the plan's j-th latent z'_j (1-based) is the latent of frame t + j. The kinematic low level
+executes the latent of the next frame: step t + s follows z'_(s+1) (Alg. 1's z*_t, offset 0). pi_lo is trained on
+z_(t+k) (Sec. 2.3: "we provide the latent state z_{t+k} to the skill policy at time step t", k the encoder's half
+width), so the physics low level at step t + s gets z'_(s+k), the latent planned for the frame k ahead:
+offset k - 1 (0-based index s + k - 1).
 """
 from __future__ import annotations
 
@@ -36,17 +43,40 @@ class PlanConfig:
     mixture_temperature: float = 9.0  # "scale the logits of the mixture distribution by a factor of 9" (flatter)
     context: int = 8  # recent latents conditioning the prior
     max_steps: int = 1000  # "time limit of 1000 steps (30s)"
-    latent_offset: int = 0  # step t follows plan latent t + offset (Alg. 1: z*_t, offset 0)
+    # step s after a re-plan follows plan latent s + offset (0-based); None: derived from the low level
+    # (:func:`plan_latent_offset`: 0 kinematic, k - 1 for pi_lo trained on z_(t+k))
+    latent_offset: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("candidates", "horizon", "interval", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PlanConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.latent_offset < 0:
-            raise ValueError(f"PlanConfig.latent_offset must be >= 0, got {self.latent_offset}")
-        if self.interval + self.latent_offset > self.horizon:
-            raise ValueError(f"PlanConfig.interval {self.interval} + latent_offset {self.latent_offset} exceeds "
-                             f"horizon {self.horizon}")
+        check_offset(self, 0 if self.latent_offset is None else self.latent_offset)
+
+
+def check_offset(cfg: PlanConfig, offset: int) -> int:
+    """``offset`` if it is >= 0 and the plan holds ``interval + offset`` latents, else a ValueError naming all three."""
+    if offset < 0:
+        raise ValueError(f"PlanConfig.latent_offset must be >= 0, got {offset}")
+    if cfg.interval + offset > cfg.horizon:
+        raise ValueError(f"PlanConfig.interval {cfg.interval} + latent offset {offset} exceeds horizon {cfg.horizon}")
+    return offset
+
+
+def plan_latent_offset(task, vae) -> int:
+    """0-based index of the plan latent that the low level needs at the step right after a re-plan (module docstring).
+
+    Kinematic low level: 0 (it executes z'_1, the next frame's latent). Physics low level (a task with
+    ``recent_qpos``): k - 1 with k = the VAE encoder's half width (Sec. 2.3: pi_lo at step t sees z_(t+k); the tracking
+    env reads the same k from the latents' meta.json and refuses another)."""
+    if hasattr(task, "recent_qpos"):
+        return max(vae.cfg.encoder_half_width - 1, 0)
+    return 0
+
+
+def planned_latent(plan: np.ndarray, steps_since_plan: int, offset: int) -> np.ndarray:
+    """The latents [n, D] that drive the low level ``steps_since_plan`` steps after the re-plan that gave ``plan`` [n,h,D]."""
+    return plan[:, steps_since_plan + offset]
 
 
 def best_plan(paths: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,6 +136,7 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
     """One episode per env (fixed seeds): success within 500 and within ``max_steps`` steps, mean steps to success,
     mean closest distance to the goal reached (m; GoToSphere tasks report ``distance_m``)."""
     cfg = planner.cfg
+    offset = check_offset(cfg, plan_latent_offset(task, planner.vae) if cfg.latent_offset is None else cfg.latent_offset)
     task.reset(seeds)
     n = task.n
     success_step = np.full(n, -1)
@@ -118,7 +149,7 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
             plan, paths = planner.plan(task)
             if keep_paths and trace["first_paths"] is None:
                 trace["first_paths"], trace["first_choice"] = paths[:, :64], plan
-        z = plan[:, step % cfg.interval + cfg.latent_offset]
+        z = planned_latent(plan, step % cfg.interval, offset)
         _, _, term, trunc, info = task.step(z)
         newly = term & alive
         success_step[newly] = step + 1
@@ -133,7 +164,7 @@ def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = 
     result = {"goals": n, "success_500": float((reached & (success_step <= 500)).mean()),
               f"success_{cfg.max_steps}": float(reached.mean()),
               "mean_steps_to_success": float(success_step[reached].mean()) if reached.any() else None,
-              "mean_closest_distance_m": float(closest.mean())}
+              "mean_closest_distance_m": float(closest.mean()), "latent_offset": offset}
     return (result, trace) if keep_paths else result
 
 

@@ -145,5 +145,6 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
                      "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--out", str(tmp_path), "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2 and 0 <= last["success_12"] <= 1
+    assert last["latent_offset"] == vae.cfg.encoder_half_width - 1  # pi_lo is trained on z_(t+k) (Sec. 2.3)
     assert 0 < last["mean_closest_distance_m"] <= 4.0 + 1e-6  # goals start 4 m away; the closest point over the episode
     assert (tmp_path / "plots" / "planning.png").stat().st_size > 1000

@@ -32,7 +32,9 @@ def register(cli) -> None:
     p.add_argument("--candidates", type=int, default=None, help="candidate sequences per re-plan (paper 1024; tiny 128)")
     p.add_argument("--horizon", type=int, default=None, help="latents per candidate (paper 64; tiny 32)")
     p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
-    p.add_argument("--latent-offset", type=int, default=0, help="step t follows plan latent t + offset (Alg. 1: 0)")
+    p.add_argument("--latent-offset", type=int, default=None,
+                   help="step s after a re-plan follows plan latent s + offset (default: derived, 0 on the kinematic low "
+                        "level, k - 1 on the physics one, k the VAE encoder's half width: pi_lo is trained on z_(t+k))")
     p.add_argument("--out", default=None, help="folder for plan.json and the rollout PNG")
 
 
@@ -263,7 +265,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     if models["vae"] is None:
         raise SystemExit("lsp plan needs --run (the VAE and prior)")
     cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps,
-                     latent_offset=getattr(args, "latent_offset", 0))
+                     latent_offset=getattr(args, "latent_offset", None))
     low_level = getattr(args, "low_level", "kinematic")
     if low_level == "physics":
         task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
@@ -272,7 +274,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], 0), cfg)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
-    result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
+    result.update({"low_level": low_level, "seconds": round(time.time() - start, 1),
                    **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
