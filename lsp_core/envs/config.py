@@ -35,7 +35,10 @@ class TrackingConfig(TaskConfig):
 
     store: str = ""  # clip store directory (lsp data import)
     split: str = "train"  # "train", "valid" or "all"
-    latent_offset: int = 6  # k: the policy sees z_{t+k}, k = VAE window half width (Sec. 2.3; VAEConfig.encoder_half_width)
+    vae_run: str = ""  # the VAE run whose latents (`lsp encode --run VAE_RUN`, <vae_run>/latents) feed z_{t+k}
+    # k: the policy sees z_{t+k} (Sec. 2.3), k = the encoder's half width, read from the latents' meta.json
+    # (None); a set value that differs from it is refused, naming both
+    latent_offset: int | None = None
     use_latents: bool = True  # False: "latent" is all zeros (no `lsp encode` output needed)
     termination_error_threshold: float = 0.3  # CoMic early termination
     min_steps: int = 10  # latest start frame is T - 1 - min_steps (dm_control default)

@@ -8,8 +8,9 @@ and the walker is scored against the reference frame at the new index with the C
 and is truncated at the clip's last frame.
 
 Observation keys besides ``proprio``:
-- ``latent`` [32]: the reference's latent z_{t+k} = tanh(mu_{t+k}) (the store keeps the pre-tanh
-  posterior mean, App. C.2; k = ``latent_offset``, clamped to the clip's last frame); zeros when
+- ``latent`` [32]: the reference's latent z_{t+k} = tanh(mu_{t+k}) (``lsp encode`` keeps the pre-tanh
+  posterior mean in the VAE run ``vae_run``, App. C.2; k = the encoder's half width from that run's
+  latents/meta.json, see :func:`tracking_offset`; clamped to the clip's last frame); zeros when
   ``use_latents`` is False;
 - ``ref_offset_xy`` [2]: world X/Y of the current reference root minus the walker's root;
 - ``future_root`` [3 S]: world X/Y/Z of the reference root at t + s minus the walker's root, for
@@ -33,6 +34,18 @@ class MissingLatentsForTracking(FileNotFoundError):
     """The clip store lacks the latents the tracking task feeds the policy."""
 
 
+def tracking_offset(meta: dict, configured: int | None, where: str = "the latents") -> int:
+    """k of z_{t+k} (Sec. 2.3): the encoder half width recorded in the latents' meta.json; a configured k that differs
+    is refused with both values (the policy would see latents k' frames ahead while each encodes +-k frames)."""
+    if "encoder_half_width" not in meta:
+        raise ValueError(f"{where}: meta.json records no encoder_half_width; re-run `lsp encode`")
+    k = int(meta["encoder_half_width"])
+    if configured is not None and int(configured) != k:
+        raise ValueError(f"TrackingConfig.latent_offset = {configured}, but the VAE that encoded {where} has encoder "
+                         f"half width k = {k} (meta.json); pi_lo sees z_(t+k): leave latent_offset unset or make it {k}")
+    return k
+
+
 class Tracking(Task):
     kinematics = True
     info_keys = rewards.REWARD_TERMS + ("termination_error", "clip_end")
@@ -45,7 +58,16 @@ class Tracking(Task):
         ids = self.store.ids(None if cfg.split == "all" else cfg.split)
         if not ids:
             raise ValueError(f"clip store {cfg.store}: no clips in split {cfg.split!r}")
+        self.latent_offset = 0 if cfg.latent_offset is None else int(cfg.latent_offset)
         if cfg.use_latents:
+            if cfg.vae_run:
+                self.store = self.store.with_latents(cfg.vae_run)
+            if self.store.latents_dir is None:
+                raise MissingLatentsForTracking(
+                    f"clip store {cfg.store}: the tracking task feeds z_(t+k) to the policy: name the VAE run whose latents "
+                    f"to use (vae_run; `lsp encode --run VAE_RUN --data {cfg.store}` writes them), or pass use_latents=False")
+            meta = self.store.latents_meta(cfg.vae_run or None)
+            self.latent_offset = tracking_offset(meta, cfg.latent_offset, str(self.store.latents_dir))
             missing = [c for c in ids if not self.store.has_latents(c)]
             if missing:
                 raise MissingLatentsForTracking(
@@ -157,7 +179,7 @@ class Tracking(Task):
         rows = np.asarray(rows)
         root, f = buf.xpos[rows, self.idx.root], self._flat
         if self.cfg.use_latents:
-            out["latent"][rows] = f["mu"][self._frame_rows(rows, self.cfg.latent_offset)]
+            out["latent"][rows] = f["mu"][self._frame_rows(rows, self.latent_offset)]
         else:
             out["latent"][rows] = 0.0
         out["ref_offset_xy"][rows] = f["qpos"][self._frame_rows(rows), :2] - root[:, :2]

@@ -6,7 +6,12 @@ Layout of a store directory::
                          split, duplicate_of}]}
     clips/<id>.npz      qpos float64 [T, 63] (33.3 Hz) and features float32 [T, F]
     feature_stats.npz   mean, std float32 [F] over the default training clips
-    latents/<id>.npz    mu, std float32 [T, 32], written by ``lsp encode``
+
+Latents are not in the store: they belong to the VAE that encoded them, so ``lsp encode --run VAE_RUN`` writes
+``<VAE_RUN>/latents/<id>.npz`` (mu, std float32 [T, 32]) and ``<VAE_RUN>/latents/meta.json`` (absolute VAE run and
+store paths, the VAE checkpoint's sha1, the encoder half width k). Two VAEs' latents of one store coexist; a
+reader picks them with :meth:`ClipStore.with_latents` and :func:`check_latents_meta` refuses latents of another store
+or of a VAE checkpoint that changed since encoding.
 
 Every file is written to a temp file and renamed, so an interrupted import never leaves a
 half-written clip or index. The train/valid split is a deterministic function of the clip id
@@ -36,6 +41,55 @@ class StoreError(ValueError):
     """A store directory that is missing or malformed."""
 
 
+class LatentsMismatch(ValueError):
+    """Latents that were encoded from another store, or by another VAE checkpoint, than the one asked for."""
+
+
+def file_sha1(path: str | Path) -> str:
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def latents_dir_of(vae_run: str | Path) -> Path:
+    """Where ``lsp encode --run VAE_RUN`` writes the latents of that VAE: ``<VAE_RUN>/latents`` (absolute)."""
+    return Path(vae_run).resolve() / "latents"
+
+
+def read_latents_meta(latents_dir: str | Path) -> dict:
+    """``meta.json`` of a latents directory; MissingLatentsError naming ``lsp encode`` when absent."""
+    path = Path(latents_dir) / "meta.json"
+    if not path.exists():
+        run = Path(latents_dir).parent
+        raise MissingLatentsError(f"no encoded latents in {latents_dir} (no meta.json); make them with "
+                                  f"`lsp encode --run {run} --data STORE`")
+    return read_json(path)
+
+
+def check_latents_meta(meta: dict, store_path: str | Path, vae_run: str | Path | None = None,
+                       latents_dir: str | Path = "") -> dict:
+    """Refuse latents encoded from another store than ``store_path`` or (given ``vae_run``) by another VAE run or a
+    changed ``vae.pt`` (sha1 recorded at encoding time); every message names both sides. Returns ``meta``."""
+    where = f"the latents in {latents_dir}" if latents_dir else "the latents"
+    encoded_store = meta.get("store")
+    if encoded_store and Path(encoded_store).resolve() != Path(store_path).resolve():
+        raise LatentsMismatch(f"{where} were encoded from the clip store {encoded_store}, not {Path(store_path).resolve()}; "
+                              f"run `lsp encode --run RUN --data {store_path}`")
+    if vae_run is not None:
+        vae_run = Path(vae_run).resolve()
+        encoded_by = meta.get("vae_run")
+        if encoded_by and Path(encoded_by).resolve() != vae_run:
+            raise LatentsMismatch(f"{where} were encoded by the VAE of {encoded_by}, not by {vae_run}; "
+                                  f"run `lsp encode --run {vae_run} --data {store_path}` first")
+        ckpt = vae_run / "vae.pt"
+        if meta.get("vae_sha1") and ckpt.exists() and file_sha1(ckpt) != meta["vae_sha1"]:
+            raise LatentsMismatch(f"{where} were encoded by an earlier vae.pt of {vae_run} (sha1 {meta['vae_sha1'][:12]}, "
+                                  f"now {file_sha1(ckpt)[:12]}); re-run `lsp encode --run {vae_run} --data {store_path}`")
+    return meta
+
+
 def split_of(clip_id: str, valid_percent: int = VALID_PERCENT) -> str:
     """Deterministic split by clip id: sha1(id) mod 100 < valid_percent -> "valid"."""
     bucket = int(hashlib.sha1(clip_id.encode()).hexdigest(), 16) % 100
@@ -45,8 +99,9 @@ def split_of(clip_id: str, valid_percent: int = VALID_PERCENT) -> str:
 class ClipStore:
     """Read access to a clip store directory (see module docstring for the layout)."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+    def __init__(self, path: str | Path, latents_dir: str | Path | None = None) -> None:
+        self.path = Path(path).resolve()
+        self._latents_dir = None if latents_dir is None else Path(latents_dir).resolve()
         index_path = self.path / "index.json"
         if not index_path.exists():
             raise StoreError(f"{self.path} is not a clip store (no index.json); "
@@ -63,8 +118,27 @@ class ClipStore:
         return len(self.clips)
 
     @property
-    def latents_dir(self) -> Path:
-        return self.path / "latents"
+    def latents_dir(self) -> Path | None:
+        """The chosen VAE run's latents directory (None until :meth:`with_latents`)."""
+        return self._latents_dir
+
+    def with_latents(self, vae_run: str | Path) -> "ClipStore":
+        """This store reading (and :meth:`write_latents` writing) the latents of the VAE run ``vae_run``."""
+        view = ClipStore.__new__(ClipStore)
+        view.__dict__.update(self.__dict__)
+        view._latents_dir = latents_dir_of(vae_run)
+        return view
+
+    def latents_meta(self, vae_run: str | Path | None = None) -> dict:
+        """The chosen latents' meta.json, checked against this store (and ``vae_run``, see :func:`check_latents_meta`)."""
+        return check_latents_meta(read_latents_meta(self._need_latents_dir()), self.path, vae_run, self._latents_dir)
+
+    def _need_latents_dir(self) -> Path:
+        if self._latents_dir is None:
+            raise MissingLatentsError(f"clip store {self.path}: no VAE run chosen for latents; latents live in "
+                                      f"<VAE_RUN>/latents (`lsp encode --run VAE_RUN --data {self.path}`), pick them with "
+                                      f"store.with_latents(VAE_RUN)")
+        return self._latents_dir
 
     def ids(self, split: str | None = None, include_non_cmu: bool = False, include_duplicates: bool = False) -> list[str]:
         """Clip ids, optionally of one split ("train" / "valid"), CMU-only by default."""
@@ -108,22 +182,24 @@ class ClipStore:
         return self._stats
 
     def has_latents(self, clip_id: str | None = None) -> bool:
+        if self._latents_dir is None:
+            return False
         ids = [clip_id] if clip_id else self.ids()
-        return all((self.latents_dir / f"{i}.npz").exists() for i in ids)
+        return all((self._latents_dir / f"{i}.npz").exists() for i in ids)
 
     def latents(self, clip_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """(mu, std) float32 [T, 32] of a clip, as written by ``lsp encode``."""
-        path = self.latents_dir / f"{clip_id}.npz"
+        """(mu, std) float32 [T, 32] of a clip, as written by ``lsp encode`` (in the chosen VAE run)."""
+        path = self._need_latents_dir() / f"{clip_id}.npz"
         if not path.exists():
             raise MissingLatentsError(
-                f"clip store {self.path} has no latents for clip {clip_id!r}; "
-                f"make them with `lsp encode --run VAE_RUN --data {self.path}`")
+                f"{self._latents_dir} has no latents for clip {clip_id!r} of the store {self.path}; "
+                f"make them with `lsp encode --run {self._latents_dir.parent} --data {self.path}`")
         with np.load(path) as f:
             return f["mu"], f["std"]
 
     def write_latents(self, clip_id: str, mu: np.ndarray, std: np.ndarray) -> None:
         self.info(clip_id)
-        with atomic_path(self.latents_dir / f"{clip_id}.npz") as tmp:
+        with atomic_path(self._need_latents_dir() / f"{clip_id}.npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, mu=np.asarray(mu, np.float32), std=np.asarray(std, np.float32))
 

@@ -158,6 +158,14 @@ def _policy_weights(spec, preset: str) -> dict:
     return {"version": 0, "arch": arch, "params": params}
 
 
+def tracking_argv(task: str, store, task_kwargs: dict) -> list[str]:
+    """The env flags that give child processes the same task, store and latents (VAE run) as ``task_kwargs``."""
+    argv = ["--task", task, "--data", str(store), "--latents", "yes" if task_kwargs.get("use_latents") else "no"]
+    if task_kwargs.get("vae_run"):
+        argv += ["--vae-run", str(task_kwargs["vae_run"])]
+    return argv
+
+
 def measure_env_and_actor(store, task_kwargs: dict, task: str, envs_per_actor: int, preset: str, seconds: float) -> dict:
     """Same-run baselines on one core: the ``lsp bench env`` figure (BatchEnv steps/s with random
     actions, and raw mj_step) and one actor loop (policy inference, unroll assembly, encoding) without the bus."""
@@ -214,8 +222,7 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"benchpool{os.getpid()}"
     run_dir = Path("runs") / run
     learner_args = ["--preset", args.preset] + ([] if args.train else ["--no-train"])
-    env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
-                                                     "yes" if task_kwargs.get("use_latents") else "no"]
+    env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, args.envs_per_actor, env_args, learner_args))
     sup.start()
     try:
@@ -334,8 +341,7 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
     learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
-    env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
-                                                     "yes" if task_kwargs.get("use_latents") else "no"]
+    env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
     sup.start()
     start = time.monotonic()

@@ -199,6 +199,8 @@ def env_argv(args) -> list[str]:
     argv = ["--task", args.task, "--latents", args.latents]
     if getattr(args, "data", None):
         argv += ["--data", str(args.data)]
+    if getattr(args, "vae_run", None):
+        argv += ["--vae-run", str(Path(args.vae_run).resolve())]
     return argv
 
 

@@ -18,4 +18,4 @@ def test_demo_runs_every_stage_and_writes_its_outputs(mocap_dir, tmp_path):
     assert len(steps) >= 7 and not any("error" in s for s in steps.values())
     pngs = sorted(p.name for p in out.rglob("*.png"))
     assert {"prior_samples.png", "vae_reconstruction.png", "lowlevel_learning_curve.png"} <= set(pngs)
-    assert (out / "store" / "index.json").exists() and any((out / "store" / "latents").glob("*.npz"))
+    assert (out / "store" / "index.json").exists() and any((out / "models" / "latents").glob("*.npz"))  # per VAE run

@@ -24,17 +24,22 @@ def store_dir(tmp_path_factory, amc_dir):
 
 @pytest.fixture(scope="module")
 def latent_store(store_dir, tmp_path_factory):
-    """The same clips with latents written by hand (mu, std [T, 32]), as `lsp encode` would."""
+    """The same clips with latents written by hand (mu, std [T, 32]) into a VAE run directory, with the
+    meta.json `lsp encode` writes (encoder half width k = 6, the paper VAE's); returns (store dir, VAE run dir)."""
     from lsp_core.mocap.store import ClipStore
+    from lsp_core.runio import write_json
 
     out = tmp_path_factory.mktemp("envs_store_latents") / "store"
     shutil.copytree(store_dir, out)
-    store = ClipStore(out)
+    run = out.parent / "vae_run"
+    store = ClipStore(out).with_latents(run)
     for i, c in enumerate(store.ids()):
         T = len(store.qpos(c))
         mu = np.linspace(-2, 2, T * 32).reshape(T, 32) + i
         store.write_latents(c, mu, np.full((T, 32), 0.1))
-    return out
+    write_json(store.latents_dir / "meta.json", {"vae_run": str(run.resolve()), "store": str(store.path),
+                                                 "encoder_half_width": 6, "latent_dim": 32})
+    return out, run
 
 
 def _env(store, n=2, seed=0, **kw):
@@ -159,11 +164,14 @@ def test_missing_latents_name_the_command(store_dir):
 
 
 def test_latent_offset_and_root_observations(latent_store):
+    """k = 6 comes from the latents' meta.json (no latent_offset given): the policy sees tanh(mu) of frame t + 6."""
     from lsp_core.mocap.store import ClipStore
 
-    env = _env(latent_store, n=2, seed=6, use_latents=True, latent_offset=6, future_root_steps=(1, 3))
+    store_dir, run = latent_store
+    env = _env(store_dir, n=2, seed=6, use_latents=True, vae_run=str(run), future_root_steps=(1, 3))
+    assert env.task.latent_offset == 6
     obs = env.reset()
-    store = ClipStore(latent_store)
+    store = ClipStore(store_dir).with_latents(run)
     for i in range(2):
         ref, t = env.task.refs[i], env.task.t[i]
         mu, _ = store.latents(ref.clip_id)
@@ -175,6 +183,41 @@ def test_latent_offset_and_root_observations(latent_store):
     qpos[:2] += (0.3, -0.2)
     obs = env.set_state(0, qpos)
     np.testing.assert_allclose(obs["ref_offset_xy"][0], (-0.3, 0.2), atol=1e-5)
+
+
+def test_a_latent_offset_other_than_the_encoders_half_width_is_refused(latent_store, tmp_path):
+    store_dir, run = latent_store
+    with pytest.raises(ValueError, match=r"latent_offset = 4, but the VAE .* half width k = 6"):
+        _env(store_dir, use_latents=True, vae_run=str(run), latent_offset=4)
+    assert _env(store_dir, use_latents=True, vae_run=str(run), latent_offset=6).task.latent_offset == 6
+    with pytest.raises(MissingLatentsForTracking, match="VAE run"):
+        _env(store_dir, use_latents=True)                  # latents belong to a VAE run: it must be named
+    other = tmp_path / "store_copy"                        # latents of another clip store are refused
+    shutil.copytree(store_dir, other)
+    with pytest.raises(ValueError, match="encoded from the clip store"):
+        _env(other, use_latents=True, vae_run=str(run))
+
+
+def test_cli_env_flags_pick_the_latents_of_the_named_vae_run(latent_store):
+    """`--vae-run RUN` (actors, learner, `lsp up --algo vmpo`) feeds that run's latents with its k; without it, zeros;
+    the flags handed to child processes carry the same run."""
+    import argparse
+
+    from services.actors.lowlevel import make_envs
+    from services.cli.commands.bus import _task_kwargs
+    from services.launch.lowlevel_runs import tracking_argv
+
+    store_dir, run = latent_store
+    args = argparse.Namespace(task="tracking", latents="auto", vae_run=str(run), data=str(store_dir))
+    kwargs = _task_kwargs(args)
+    assert kwargs == {"use_latents": True, "vae_run": str(run.resolve())}
+    env = make_envs("tracking", 1, 0, str(store_dir), **kwargs)
+    assert env.task.latent_offset == 6 and np.abs(env.reset()["latent"]).max() > 0
+    assert tracking_argv("tracking", store_dir, kwargs)[-2:] == ["--vae-run", str(run.resolve())]
+    assert _task_kwargs(argparse.Namespace(task="tracking", latents="auto", vae_run=None, data=str(store_dir))) == {
+        "use_latents": False}
+    with pytest.raises(SystemExit, match="--vae-run"):
+        _task_kwargs(argparse.Namespace(task="tracking", latents="yes", vae_run=None, data=str(store_dir)))
 
 
 def test_finite_difference_velocities_match_hand_computed_rates():

@@ -34,7 +34,7 @@ def _branching_latents(length: int, rng: np.random.Generator) -> np.ndarray:
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("prior_store")
     import_clips([f"{AMC}/{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
-    s = ClipStore(root)
+    s = ClipStore(root).with_latents(root.parent / "vae_run")  # latents live in a VAE run, as `lsp encode` writes them
     rng = np.random.default_rng(0)
     for cid in s.ids():
         mu = _branching_latents(s.info(cid)["frames"], rng)

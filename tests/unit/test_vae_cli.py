@@ -30,22 +30,22 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     run, data = tmp_path / "run", str(store_dir)
     assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "early")] + SMALL) == 2
     err = capsys.readouterr().err
-    assert "no latents for clip" in err and "lsp encode --run" in err
+    assert "no encoded latents in" in err and "lsp encode --run" in err
 
     assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4
     config = read_json(run / "config.json")
     assert config["preset"] == "tiny" and config["vae_train"]["steps"] == 4 and config["vae"]["latent_dim"] == 32
+    assert config["data"] == str(store_dir.resolve())  # absolute, whatever the working directory
 
     assert main(["encode", "--run", str(run), "--data", data, "--no-progress"]) == 0
     meta = _last_json(capsys)
-    store = ClipStore(store_dir)
+    store = ClipStore(store_dir).with_latents(run)
     mu, std = store.latents(store.ids()[0])
     assert mu.shape == (store.info(store.ids()[0])["frames"], 32) and (std > 0).all()
-    assert meta["squash"] == "tanh" and read_json(store_dir / "latents" / "meta.json")["vae_run"] == str(run.resolve())
-
-    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(tmp_path / "other")] + SMALL) == 2
-    assert f"were encoded by the VAE of {run.resolve()}, not by {tmp_path / 'other'}" in capsys.readouterr().err
+    written = read_json(run / "latents" / "meta.json")
+    assert meta["squash"] == "tanh" and written["vae_run"] == str(run.resolve()) and written["encoder_half_width"] == 6
+    assert written["store"] == str(store_dir.resolve()) and not (store_dir / "latents").exists()
     assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(run)] + SMALL) == 0
     assert _last_json(capsys)["steps"] == 4 and (run / "prior.pt").exists()
 
@@ -65,6 +65,31 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
     assert _last_json(capsys)["nll_lstm"] == prior_eval["nll_lstm"]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"vae/loss", "prior/nll", "lstm_prior/nll", "gaussian_prior/nll"} <= {k for r in rows for k in r}
+
+
+def test_two_vaes_latents_coexist_and_mismatches_are_refused(store_dir, tmp_path, capsys):
+    """Latents live in their VAE run: two VAEs' latents of one store coexist; latents of another store, or of a
+    vae.pt trained further after encoding, are refused with both sides named."""
+    import shutil
+
+    data, runs = str(store_dir), [tmp_path / "a", tmp_path / "b"]
+    for i, run in enumerate(runs):
+        assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(run), "--seed", str(i)] + SMALL) == 0
+        assert main(["encode", "--run", str(run), "--data", data, "--no-progress"]) == 0
+    capsys.readouterr()
+    clip = ClipStore(store_dir).ids()[0]
+    mu_a, mu_b = (ClipStore(store_dir).with_latents(run).latents(clip)[0] for run in runs)
+    assert mu_a.shape == mu_b.shape and not (mu_a == mu_b).all()      # both encodings are there, each its own VAE's
+    other = tmp_path / "other_store"
+    shutil.copytree(store_dir, other)
+    assert main(["train", "prior", "--preset", "tiny", "--data", str(other), "--run", str(runs[0])] + SMALL) == 2
+    assert f"encoded from the clip store {store_dir.resolve()}, not {other.resolve()}" in capsys.readouterr().err
+    assert main(["train", "vae", "--preset", "tiny", "--data", data, "--out", str(runs[1]), "--steps", "6",
+                 "--batch", "4", "--window", "16", "--no-progress"]) == 0       # vae.pt changes after encoding
+    capsys.readouterr()
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(runs[1])] + SMALL) == 2
+    assert "were encoded by an earlier vae.pt" in capsys.readouterr().err
+    assert main(["train", "prior", "--preset", "tiny", "--data", data, "--run", str(runs[0])] + SMALL) == 0
 
 
 def test_train_vae_with_another_preset_on_an_existing_run_is_refused(store_dir, tmp_path, capsys):

@@ -16,21 +16,28 @@ def _logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+VAE_RUN_HELP = ("VAE run directory (default: none): with --algo vmpo / tracking its latents (`lsp encode --run DIR`) feed "
+                "the policy's z_(t+k), k from the latents' meta.json; with --algo sac the frozen kinematic low level")
+
+
 def _env_flags(p) -> None:
     add_data_flag(p)
     p.add_argument("--task", default="tracking", help="BatchEnv task (default tracking)")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
-                   help="feed the clip store's latents (auto: when `lsp encode` has written them)")
+                   help="feed the latents of --vae-run to the tracking policy (auto, the default: when --vae-run is given)")
+    p.add_argument("--vae-run", default=None, help=VAE_RUN_HELP)
 
 
 def _task_kwargs(args) -> dict:
+    """Tracking-task options: which VAE run's latents feed z_(t+k) (Sec. 2.3), or none."""
     if args.task != "tracking":
         return {}
-    if args.latents == "auto":
-        from services.cli.commands.data import open_store
-
-        return {"use_latents": open_store(args.data).has_latents()}
-    return {"use_latents": args.latents == "yes"}
+    vae_run = getattr(args, "vae_run", None)
+    if args.latents == "no" or (args.latents == "auto" and not vae_run):
+        return {"use_latents": False}
+    if not vae_run:
+        raise SystemExit("--latents yes needs --vae-run VAE_RUN (the VAE whose `lsp encode` latents feed z_(t+k))")
+    return {"use_latents": True, "vae_run": str(Path(vae_run).resolve())}
 
 
 def _store_path(args) -> str | None:
@@ -138,7 +145,6 @@ def _learner_flags(p) -> None:
 
 def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--algo sac / --kind highlevel)")
-    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
     g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
     g.add_argument("--preset", default="paper", choices=["paper", "tiny"], help="SAC and task preset (App. C.4; tiny: CI)")
 
@@ -158,7 +164,6 @@ def _up_flags(p) -> None:
     _env_flags(p)
     p.set_defaults(task=None)              # tracking for vmpo, gototargets for sac
     g = p.add_argument_group("high level (--algo sac)")
-    g.add_argument("--vae-run", default=None, help="run dir with vae.pt: the frozen kinematic low level")
     g.add_argument("--prior-run", default=None, help="run dir with prior.pt to serve (default: --vae-run, when the "
                    "method queries the prior); given, `lsp serve prior` always starts")
     g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
@@ -279,6 +284,7 @@ def demo_lowlevel(args, out_dir: Path) -> dict:
 
     args.data = getattr(args, "store", None) or getattr(args, "data", None)
     args.task, args.latents = "tracking", "auto"
+    args.vae_run = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
     args.updates, args.seconds, args.run_dir = None, 45.0, str(out_dir / "lowlevel")
     start = time.monotonic()

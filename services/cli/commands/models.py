@@ -55,7 +55,7 @@ def _save_config(run_dir: Path, preset: str, data: Path, configs: dict) -> None:
     from lsp_core.runio import config_to_dict, read_json, write_json
 
     saved = read_json(run_dir / "config.json") if (run_dir / "config.json").exists() else {}
-    saved.update({"preset": preset, "data": str(data)})
+    saved.update({"preset": preset, "data": str(Path(data).resolve())})
     for name, cfg in configs.items():
         saved[name] = {k: v for k, v in config_to_dict(cfg).items() if k != "head"}
     write_json(run_dir / "config.json", saved)
@@ -97,7 +97,7 @@ def cmd_encode(args) -> int:
     _threads()
     store = _store(args)
     meta = encode_store(load_vae(args.run), store, args.run, progress=not args.no_progress)
-    print_json({"latents": str(store.latents_dir), **meta})
+    print_json({"latents": str(store.with_latents(args.run).latents_dir), **meta})
     return 0
 
 
@@ -106,8 +106,7 @@ def cmd_train_prior(args) -> int:
 
     _threads()
     run_dir = Path(args.run)
-    store = _store(args)
-    _check_latents_from(store, run_dir)
+    store = _latents_store(args, run_dir)
     preset, cfgs = _configs(run_dir, args.preset, args, ("prior", "prior_train"))
     model_cfg = _prior_model_config(run_dir, cfgs["prior"], args.kind, args.components)
     _save_config(run_dir, preset, store.path, cfgs)
@@ -118,16 +117,11 @@ def cmd_train_prior(args) -> int:
     return 0
 
 
-def _check_latents_from(store, run_dir: Path) -> None:
-    """Refuse a store whose latents were encoded by another VAE run than ``run_dir`` (names both)."""
-    from lsp_core.runio import read_json
-
-    meta_path = store.latents_dir / "meta.json"
-    if meta_path.exists():
-        encoded_by = read_json(meta_path).get("vae_run")
-        if encoded_by and Path(encoded_by).resolve() != run_dir.resolve():
-            raise ValueError(f"the latents in {store.latents_dir} were encoded by the VAE of {encoded_by}, not by {run_dir}; "
-                             f"run `lsp encode --run {run_dir} --data {store.path}` first")
+def _latents_store(args, run_dir: Path):
+    """The store reading the latents of the VAE run ``run_dir``; refuses latents of another store or VAE checkpoint."""
+    store = _store(args).with_latents(run_dir)
+    store.latents_meta(run_dir)
+    return store
 
 
 def _prior_model_config(run_dir: Path, cfg, kind: str, components: int | None):
@@ -175,8 +169,8 @@ def cmd_eval_prior(args) -> int:
     from lsp_core.training.data import WindowSampler
 
     _threads()
-    run_dir, store = Path(args.run), _store(args)
-    _check_latents_from(store, run_dir)
+    run_dir = Path(args.run)
+    store = _latents_store(args, run_dir)
     preset, cfgs = _configs(run_dir, None, args, ("prior", "prior_train"))
     vae = load_vae(run_dir, expect_num_features=len(store.feature_stats[0]))
     source = Path(args.baselines_from) if args.baselines_from else run_dir
@@ -257,7 +251,7 @@ def register(cli) -> None:
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--out", required=True, help="run directory")
     _add_train_flags(p)
-    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) next to the clip store")
+    p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) into <run>/latents")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run", required=True, help="VAE run directory")
     p.add_argument("--no-progress", action="store_true")
@@ -306,7 +300,7 @@ def _demo_vae(args, out_dir: Path) -> dict:
           "--no-progress"])
     _run(["encode", "--run", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
-    return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(Path(data) / "latents")}
+    return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(run.resolve() / "latents")}
 
 
 def _demo_prior(args, out_dir: Path) -> dict:

@@ -36,7 +36,7 @@ def _task_kwargs(task: str, data: str | None) -> dict:
     from lsp_core.mocap.store import ClipStore
 
     store = ClipStore(resolve_data(data))
-    return {"store": str(store.path), "split": "all", "use_latents": store.has_latents()}
+    return {"store": str(store.path), "split": "all", "use_latents": False}  # latents belong to a VAE run: zeros here
 
 
 def _load_policy(spec: str):
