@@ -13,6 +13,9 @@ Kinds:
   ``actions`` [T, B, A], ``rewards`` [T, B, K] (one column per reward term),
   ``terminated`` / ``truncated`` [T, B] bool; ``reward_names`` (K strings);
   ``episode_lengths`` / ``episode_returns`` (episodes that finished during the unroll).
+  Optional, all three together: the true final observations of the truncated steps (V-MPO bootstraps a
+  time limit from V(final obs), not from the next episode's first obs): ``final_index`` [M, 2] int32 (t, b)
+  of every truncated step, ``final_obs_policy`` [M, Dp], ``final_obs_value_extra`` [M, De] float32.
 - ``transitions``: N off-policy transitions of one actor (high-level SAC, paper App. C.4):
   ``obs`` / ``next_obs`` [N, O] (``next_obs`` is the observation at the episode end for envs that
   ended), ``actions`` [N, A], ``rewards`` [N], ``terminated`` [N] bool (no bootstrap), the policy
@@ -111,6 +114,7 @@ FIELDS: dict[str, dict[str, Any]] = {
 }
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {
+    "unroll": {"final_index": Array(("int32",), 2), "final_obs_policy": _F32_2, "final_obs_value_extra": _F32_2},
     "transitions": {"step_index": Array(("int32",), 1), "discount": _F32_1, "context": _F32},
     "weights": {"incarnation": _scalar(str)},   # one id per learner process: actors follow a restarted learner
 }
@@ -235,6 +239,34 @@ def _check_unroll_shapes(msg: dict) -> None:
     for name in ("obs_policy", "obs_value_extra", "actions", "rewards"):
         if not np.isfinite(msg[name]).all():
             raise WireError(name, "holds NaN or inf")
+    _check_unroll_final_obs(msg)
+
+
+def _check_unroll_final_obs(msg: dict) -> None:
+    """The optional final observations of truncated steps: all three fields, one row per truncated step."""
+    names = ("final_index", "final_obs_policy", "final_obs_value_extra")
+    present = [n for n in names if n in msg]
+    if not present:
+        return
+    if len(present) != len(names):
+        raise WireError(sorted(set(names) - set(present))[0], "missing (the final-observation fields come together)")
+    index = msg["final_index"]
+    rows = index.shape[0]
+    if index.shape != (rows, 2):
+        raise WireError("final_index", f"shape {index.shape}, expected (M, 2) of (t, b)")
+    for name, source in (("final_obs_policy", "obs_policy"), ("final_obs_value_extra", "obs_value_extra")):
+        if msg[name].shape != (rows, msg[source].shape[2]):
+            raise WireError(name, f"shape {msg[name].shape}, expected {(rows, msg[source].shape[2])} (from final_index, "
+                                  f"{source})")
+        if not np.isfinite(msg[name]).all():
+            raise WireError(name, "holds NaN or inf")
+    steps, batch = msg["truncated"].shape
+    if rows and ((index < 0).any() or (index[:, 0] >= steps).any() or (index[:, 1] >= batch).any()):
+        raise WireError("final_index", f"holds (t, b) outside ({steps}, {batch})")
+    marked = np.zeros((steps, batch), bool)
+    marked[index[:, 0], index[:, 1]] = True
+    if rows != int(marked.sum()) or (marked != msg["truncated"]).any():
+        raise WireError("final_index", "must name every truncated step exactly once")
 
 
 def _check_transition_shapes(msg: dict) -> None:

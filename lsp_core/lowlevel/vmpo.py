@@ -3,7 +3,9 @@ discrete and continuous control") as the paper trains its low-level policy (Sect
 
 Per update on a batch of B unrolls of T steps (Song et al. Sec. 4):
 - n-step returns G_t^k per reward term k from the value head V^k (one output per reward term,
-  App. C.3), bootstrapped from V at the unroll's end; advantages A_t = sum_k (G_t^k - V^k(s_t)).
+  App. C.3), bootstrapped from V at the unroll's end and, at a time-limit truncation, from V of the
+  true final observation (which the actor sends, since the unroll's next observation already belongs
+  to the new episode); advantages A_t = sum_k (G_t^k - V^k(s_t)).
 - E-step: keep the top half of advantages; weights psi = softmax(A / eta) over that half (Eq. 2).
 - temperature loss L_eta = eta * eps_eta + eta * log mean_top exp(A / eta) (Eq. 4).
 - policy loss L_pi = -sum_top psi * log pi(a | s) (Eq. 3).
@@ -69,15 +71,49 @@ class VMPOConfig:
         return cls(**values)
 
 
+FINAL_KEYS = ("final_index", "final_obs_policy", "final_obs_value_extra")
+
+
+def dense_final_obs(msg: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(value input of the true final observation [T, B, Dp + De] at truncated steps, zeros elsewhere; known [T, B] bool)
+    from an ``unroll`` message's optional final-observation fields (all False when it has none)."""
+    steps, batch = msg["truncated"].shape
+    dim = msg["obs_policy"].shape[2] + msg["obs_value_extra"].shape[2]
+    dense, known = np.zeros((steps, batch, dim), np.float32), np.zeros((steps, batch), bool)
+    if "final_index" in msg:
+        t, b = msg["final_index"][:, 0], msg["final_index"][:, 1]
+        dense[t, b] = np.concatenate([msg["final_obs_policy"], msg["final_obs_value_extra"]], axis=-1)
+        known[t, b] = True
+    return dense, known
+
+
+def split_unroll_columns(msg: dict, width: int, column_keys: tuple[str, ...]) -> tuple[dict, dict]:
+    """(first ``width`` envs, the rest) of an ``unroll`` message: ``column_keys`` [T(+1), B, ...] are sliced on B and
+    the final-observation rows (:data:`FINAL_KEYS`) go with their env, re-indexed."""
+    head = {**msg, **{k: msg[k][:, :width] for k in column_keys}}
+    rest = {**msg, **{k: msg[k][:, width:] for k in column_keys}}
+    if "final_index" in msg:
+        left = msg["final_index"][:, 1] < width
+        for part, rows, shift in ((head, left, 0), (rest, ~left, width)):
+            part["final_index"] = (msg["final_index"][rows] - np.array([0, shift], np.int32)).astype(np.int32)
+            for k in FINAL_KEYS[1:]:
+                part[k] = msg[k][rows]
+    return head, rest
+
+
 @dataclass
 class Unroll:
-    """A batch of trajectories: obs_* [T+1, B, D], actions [T, B, A], rewards [T, B, K], flags [T, B] bool."""
+    """A batch of trajectories: obs_* [T+1, B, D], actions [T, B, A], rewards [T, B, K], flags [T, B] bool;
+    ``final_obs_value`` [T, B, D] the value input of the true final observation at truncated steps where
+    ``final_known`` [T, B] (None: no unroll of the batch carried them)."""
     obs_policy: torch.Tensor
     obs_value: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
     terminated: torch.Tensor
     truncated: torch.Tensor
+    final_obs_value: torch.Tensor | None = None
+    final_known: torch.Tensor | None = None
 
     @classmethod
     def from_arrays(cls, parts: list[dict], device: str | torch.device = "cpu") -> "Unroll":
@@ -86,11 +122,17 @@ class Unroll:
         def cat(name: str) -> torch.Tensor:
             return torch.from_numpy(np.concatenate([p[name] for p in parts], axis=1)).to(device)
         obs_policy = cat("obs_policy")
+        final = None, None
+        if any("final_index" in p for p in parts):
+            dense = [dense_final_obs(p) for p in parts]
+            final = tuple(torch.from_numpy(np.concatenate([d[i] for d in dense], axis=1)).to(device) for i in (0, 1))
         return cls(obs_policy=obs_policy, obs_value=torch.cat([obs_policy, cat("obs_value_extra")], dim=-1),
-                   actions=cat("actions"), rewards=cat("rewards"), terminated=cat("terminated"), truncated=cat("truncated"))
+                   actions=cat("actions"), rewards=cat("rewards"), terminated=cat("terminated"), truncated=cat("truncated"),
+                   final_obs_value=final[0], final_known=final[1])
 
     def to(self, device: str | torch.device) -> "Unroll":
-        return Unroll(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return Unroll(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                         for f in fields(self)})
 
     @property
     def batch_size(self) -> int:
@@ -98,22 +140,25 @@ class Unroll:
 
 
 def nstep_returns(rewards: torch.Tensor, values: torch.Tensor, terminated: torch.Tensor,
-                  truncated: torch.Tensor, discount: float) -> torch.Tensor:
+                  truncated: torch.Tensor, discount: float, final_values: torch.Tensor | None = None) -> torch.Tensor:
     """Per-term n-step returns within an unroll, bootstrapped at its end (Song et al. Sec. 4.2).
 
-    rewards [T, B, K], values [T+1, B, K] (V^k(s_0..s_T)), terminated / truncated [T, B] bool.
+    rewards [T, B, K], values [T+1, B, K] (V^k(s_0..s_T)), terminated / truncated [T, B] bool,
+    final_values [T, B, K]: V^k of the true final observation at truncated steps (read there only).
     G_t = r_t + gamma * G_{t+1}; at a terminal step G_t = r_t; at a truncated step (time limit,
-    the next observation already belongs to a new episode) G_t = r_t + gamma * V(s_t).
-    Returns [T, B, K], detached.
+    the next observation already belongs to a new episode) G_t = r_t + gamma * V(s_final), the
+    episode's true last observation. Without ``final_values`` (unrolls from actors that do not send
+    the final observation) the fallback is V(s_t). Returns [T, B, K], detached.
     """
     values = values.detach()
+    bootstrap = values[:-1] if final_values is None else final_values.detach()
     steps = rewards.shape[0]
     returns = torch.empty_like(rewards)
     next_return = values[steps]
     for t in range(steps - 1, -1, -1):
         term = terminated[t].unsqueeze(-1).to(rewards.dtype)
         trunc = truncated[t].unsqueeze(-1)
-        following = torch.where(trunc, values[t], next_return)
+        following = torch.where(trunc, bootstrap[t], next_return)
         next_return = rewards[t] + discount * (1.0 - term) * following
         returns[t] = next_return
     return returns
@@ -180,6 +225,21 @@ def gaussian_log_prob(mean: torch.Tensor, std: torch.Tensor, actions: torch.Tens
     return (-0.5 * z ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
+@torch.no_grad()
+def truncation_values(critic: nn.Module, batch: Unroll, values: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """(bootstrap values [T, B, K] for truncated steps: V(true final obs) where the unroll carried it, else the
+    documented V(s_t) fallback; how many truncated steps fell back)."""
+    fallback = values[:-1].detach()
+    truncated = batch.truncated.bool()
+    if batch.final_known is None:
+        return fallback, int(truncated.sum())
+    known = batch.final_known.bool() & truncated
+    out = fallback.clone()
+    if known.any():
+        out[known] = critic(batch.final_obs_value[known]).to(out.dtype)
+    return out, int((truncated & ~known).sum())
+
+
 class VMPOLearner:
     """V-MPO learner. Call sequence: ``step(batch)`` repeatedly; ``policy_weights()`` whenever the
     caller wants to broadcast; ``state_dict()`` / ``load_state_dict()`` to checkpoint and resume.
@@ -205,7 +265,8 @@ class VMPOLearner:
         cfg = self.cfg
         batch = batch.to(self.device)
         values = self.critic(batch.obs_value)                                   # [T+1, B, K]
-        returns = nstep_returns(batch.rewards, values, batch.terminated, batch.truncated, cfg.discount)
+        final_values, unknown = truncation_values(self.critic, batch, values)
+        returns = nstep_returns(batch.rewards, values, batch.terminated, batch.truncated, cfg.discount, final_values)
         value_loss = cfg.value_loss_scale * ((returns - values[:-1]) ** 2).sum(-1).mean()
         adv = (returns - values[:-1].detach()).sum(-1)                          # [T, B]
         log_eta, log_alpha_mu, log_alpha_sigma = self.log_duals[0], self.log_duals[1], self.log_duals[2]
@@ -238,7 +299,8 @@ class VMPOLearner:
                 "loss/total": float(total.detach()), "dual/eta": eta, **kl_stats,
                 "train/advantage_mean": float(adv.mean()), "train/return_mean": float(returns.sum(-1).mean()),
                 "train/reward_mean": float(batch.rewards.sum(-1).mean()), "train/grad_norm": float(grad_norm),
-                "train/policy_std": float(std.detach().mean()), "train/version": self.version}
+                "train/policy_std": float(std.detach().mean()), "train/version": self.version,
+                "train/truncations_without_final_obs": unknown}
 
     def policy_weights(self) -> tuple[dict, dict[str, np.ndarray]]:
         """(arch, params as float32 numpy arrays) of the online policy, for the ``weights`` message."""

@@ -112,13 +112,18 @@ class EpisodeStats:
 
 
 def collect_unroll(cfg: ActorConfig, envs, policy, obs: dict, gen, episodes: EpisodeStats) -> tuple[dict, dict]:
-    """Step ``envs`` for ``cfg.unroll_len`` steps with ``policy``; returns (unroll fields, next obs)."""
+    """Step ``envs`` for ``cfg.unroll_len`` steps with ``policy``; returns (unroll fields, next obs).
+
+    For every truncated step (time limit, clip end) the unroll also carries the true final observation
+    (``final_index`` (t, b), ``final_obs_policy``, ``final_obs_value_extra``; the env's ``info["final_obs"]``),
+    since the next observation already belongs to the new episode and V-MPO bootstraps from V(final obs)."""
     import torch
 
     steps = cfg.unroll_len
     obs_p, obs_v, actions, rewards, term, trunc = [], [], [], [], [], []
+    final_index, final_p, final_v = [], [], []
     names = None
-    for _ in range(steps):
+    for t in range(steps):
         p = flatten_obs(obs, cfg.policy_keys)
         obs_p.append(p)
         obs_v.append(flatten_obs(obs, cfg.value_extra_keys))
@@ -131,14 +136,26 @@ def collect_unroll(cfg: ActorConfig, envs, policy, obs: dict, gen, episodes: Epi
         rewards.append(terms)
         term.append(np.asarray(terminated, bool))
         trunc.append(np.asarray(truncated, bool) & ~np.asarray(terminated, bool))
+        rows = np.flatnonzero(trunc[-1])
+        if rows.size:
+            final = info["final_obs"]
+            final_index += [(t, int(b)) for b in rows]
+            final_p.append(flatten_obs(final, cfg.policy_keys)[rows])
+            final_v.append(flatten_obs(final, cfg.value_extra_keys)[rows])
         episodes.step(np.asarray(reward, np.float64), term[-1] | trunc[-1])
     obs_p.append(flatten_obs(obs, cfg.policy_keys))
     obs_v.append(flatten_obs(obs, cfg.value_extra_keys))
     lengths, returns = episodes.drain()
     unroll = dict(obs_policy=np.stack(obs_p), obs_value_extra=np.stack(obs_v), actions=np.stack(actions).astype(np.float32),
                   rewards=np.stack(rewards), terminated=np.stack(term), truncated=np.stack(trunc), reward_names=names,
-                  episode_lengths=lengths, episode_returns=returns)
+                  episode_lengths=lengths, episode_returns=returns,
+                  final_index=np.array(final_index, np.int32).reshape(-1, 2),
+                  final_obs_policy=_rows(final_p, obs_p[0].shape[1]), final_obs_value_extra=_rows(final_v, obs_v[0].shape[1]))
     return unroll, obs
+
+
+def _rows(parts: list[np.ndarray], dim: int) -> np.ndarray:
+    return np.concatenate(parts).astype(np.float32) if parts else np.zeros((0, dim), np.float32)
 
 
 def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySink, stop: threading.Event,

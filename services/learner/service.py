@@ -77,7 +77,7 @@ class TrajectoryBatcher:
             self.counts["dropped_buffer_full"] += 1
 
     def next_batch(self, version: int):
-        from lsp_core.lowlevel.vmpo import Unroll
+        from lsp_core.lowlevel.vmpo import Unroll, split_unroll_columns
 
         while self.buffer and version - self.buffer[0]["policy_version"] > self.max_version_lag:
             self.counts["dropped_stale"] += 1
@@ -90,8 +90,8 @@ class TrajectoryBatcher:
             msg = self.buffer.popleft()
             width = msg["obs_policy"].shape[1]
             if width > need:      # split: the rest of this unroll's columns stay for the next batch
-                self.buffer.appendleft({**msg, **{k: msg[k][:, need:] for k in _COLUMN_KEYS}})
-                msg = {**msg, **{k: msg[k][:, :need] for k in _COLUMN_KEYS}}
+                msg, rest = split_unroll_columns(msg, need, _COLUMN_KEYS)  # final-obs rows go with their env
+                self.buffer.appendleft(rest)
                 width = need
             parts.append(msg)
             self.lags.append(version - msg["policy_version"])
