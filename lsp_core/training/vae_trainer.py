@@ -1,7 +1,11 @@
 """Training the convolutional VAE (paper Section 2.2, App. C.1).
 
-Loss per window: the App. C.1 kinematic reconstruction loss (:mod:`lsp_core.training.vae_loss`) plus
-``kl_weight`` x KL(q(u|x) || N(0, 1)) averaged over latent dimensions and frames. Adam 3e-4 with a
+Loss per window: the App. C.1 kinematic reconstruction loss (:mod:`lsp_core.training.vae_loss`, per frame) plus
+``kl_weight`` x KL(q(u|x) || N(0, 1)) per frame, averaged over frames. The KL of the factorised posterior of a
+frame is the *sum* over its latent dimensions (the ELBO's D_KL, Sec. 2.2); the paper only says "the KL term is
+weighted with a factor of 0.2" (App. C.1) and does not spell out the reduction, so ``kl_reduction`` makes it a
+config choice: "sum" (default, the ELBO's reading) or "mean" over the 32 dimensions (32 x weaker per nat; what
+this code did before). Adam 3e-4 with a
 100-update linear warm-up, windows of 256 frames, batches of 128, 100k updates (paper values; the
 ``tiny`` preset shrinks window, batch and updates only). :class:`VAELearner` is handed batches and
 returns metrics; :func:`train_vae` owns the run directory (config, atomic checkpoints, metrics,
@@ -21,11 +25,27 @@ from lsp_core.training import vae_loss
 from lsp_core.training.data import TrainingDiverged, WindowBatch, WindowSampler, masked_mean, WarmupAdamLearner  # noqa: F401
 
 
+KL_REDUCTIONS = ("sum", "mean")
+
+
+def kl_per_frame(mu: torch.Tensor, std: torch.Tensor, reduction: str = "sum") -> torch.Tensor:
+    """KL(q(u|x) || N(0, 1)) of each frame [..., D] -> [...]: summed (the ELBO) or averaged over the D latent dims."""
+    kl = kl_to_standard_normal(mu, std)
+    if reduction == "sum":
+        return kl.sum(-1)
+    if reduction == "mean":
+        return kl.mean(-1)
+    raise ValueError(f"KL reduction must be one of {KL_REDUCTIONS}, got {reduction!r}")
+
+
 @dataclass(frozen=True)
 class VAETrainConfig:
     """VAE optimisation (App. C.1)."""
 
     kl_weight: float = 0.2  # App. C.1: "The KL term is weighted with a factor of 0.2"
+    # KL per frame over latent dims: "sum" (the ELBO's KL of the factorised posterior, Sec. 2.2; default) or "mean"
+    # (32 x weaker per nat); App. C.1 does not state the reduction
+    kl_reduction: str = "sum"
     window: int = 256  # App. C.1: "window length of 256"
     batch_size: int = 128  # App. C.1: "mini-batches of 128 trajectories"
     lr: float = 3e-4  # App. C.1: Adam, learning rate 0.0003
@@ -39,13 +59,17 @@ class VAETrainConfig:
         for name in ("window", "batch_size", "steps", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"VAETrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.kl_reduction not in KL_REDUCTIONS:
+            raise ValueError(f"VAETrainConfig.kl_reduction must be one of {KL_REDUCTIONS}, got {self.kl_reduction!r}")
         if self.lr <= 0 or self.kl_weight < 0 or self.warmup_steps < 0:
             raise ValueError(f"VAETrainConfig: lr must be > 0 and kl_weight, warmup_steps >= 0 (got {self.lr}, "
                              f"{self.kl_weight}, {self.warmup_steps})")
 
 
-def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: torch.Generator | None = None):
-    """Loss and metrics of one batch (``batch.data['x']`` features [B,W,F], mask [B,W])."""
+def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: torch.Generator | None = None,
+                   kl_reduction: str = "sum"):
+    """Loss and metrics of one batch (``batch.data['x']`` features [B,W,F], mask [B,W]): masked frame means of the
+    reconstruction loss and of ``kl_weight`` x the per-frame KL (:func:`kl_per_frame` with ``kl_reduction``)."""
     x, mask = batch.data["x"], batch.mask
     recon, mu, std = model(x, generator)
     pos, rot = vae_loss.pose_from_features(recon)
@@ -53,7 +77,7 @@ def vae_batch_loss(model: VAE, batch: WindowBatch, kl_weight: float, generator: 
         ref_pos, ref_rot = vae_loss.pose_from_features(x)
     terms = vae_loss.reconstruction_terms(pos, rot, ref_pos, ref_rot)
     recons = masked_mean(terms["loss"], mask)
-    kl = masked_mean(kl_to_standard_normal(mu, std).mean(-1), mask)
+    kl = masked_mean(kl_per_frame(mu, std, kl_reduction), mask)
     loss = recons + kl_weight * kl
     metrics = {"vae/loss": loss.item(), "vae/recons": recons.item(), "vae/kl": kl.item(),
                "vae/joint_error_cm": 100 * masked_mean(vae_loss.joint_position_error(pos, ref_pos), mask).item()}
@@ -71,7 +95,7 @@ class VAELearner(WarmupAdamLearner):
 
     def step(self, batch: WindowBatch) -> dict[str, float]:
         self.model.train()
-        loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator)
+        loss, metrics = vae_batch_loss(self.model, batch, self.cfg.kl_weight, self.generator, self.cfg.kl_reduction)
         self.update(loss, "VAE", batch)
         return metrics
 
@@ -80,7 +104,8 @@ class VAELearner(WarmupAdamLearner):
 
 
 @torch.no_grad()
-def evaluate_vae_windows(model: VAE, batches: list[WindowBatch], kl_weight: float) -> dict[str, float]:
+def evaluate_vae_windows(model: VAE, batches: list[WindowBatch], kl_weight: float,
+                         kl_reduction: str = "sum") -> dict[str, float]:
     """Mean loss and joint error over fixed held-out windows (posterior means, no sampling noise)."""
     model.eval()
     totals: dict[str, float] = {}
@@ -92,7 +117,7 @@ def evaluate_vae_windows(model: VAE, batches: list[WindowBatch], kl_weight: floa
         frames = batch.mask.sum().item()
         recons = masked_mean(vae_loss.reconstruction_terms(pos, rot, ref_pos, ref_rot)["loss"], batch.mask).item()
         err = masked_mean(vae_loss.joint_position_error(pos, ref_pos), batch.mask).item()
-        kl = masked_mean(kl_to_standard_normal(mu, std).mean(-1), batch.mask).item()
+        kl = masked_mean(kl_per_frame(mu, std, kl_reduction), batch.mask).item()
         for key, value in (("recons", recons), ("joint_error_cm", 100 * err), ("loss", recons + kl_weight * kl)):
             totals[key] = totals.get(key, 0.0) + value * frames
         count += frames
@@ -144,7 +169,7 @@ def _vae_loop(run_dir: Path, learner: VAELearner, sampler: WindowSampler, valid_
             step = learner.num_steps
             if step % cfg.log_every == 0 or step == cfg.steps:
                 if valid_batches and (step % (cfg.log_every * 4) == 0 or step == cfg.steps):
-                    metrics.update(evaluate_vae_windows(learner.model, valid_batches, cfg.kl_weight))
+                    metrics.update(evaluate_vae_windows(learner.model, valid_batches, cfg.kl_weight, cfg.kl_reduction))
                 metrics.update({"step": step, "time/elapsed_s": time.time() - start})
                 writer.write(metrics)
                 bar.set_postfix(loss=f"{metrics['vae/loss']:.3f}", err_cm=f"{metrics['vae/joint_error_cm']:.1f}")

@@ -1,0 +1,56 @@
+"""The VAE's KL term (Sec. 2.2 ELBO, App. C.1 weight 0.2) for both reductions over latent dimensions, against
+numbers computed by hand from a VAE whose posterior is pinned: the stats layer's weights are zeroed, so every frame's
+q(u|x) = N(mu, std^2) comes from its bias alone."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lsp_core.models.vae import VAE, VAEConfig
+from lsp_core.training.data import WindowBatch
+from lsp_core.training.vae_trainer import VAETrainConfig, kl_per_frame, vae_batch_loss
+
+torch.set_num_threads(1)
+
+
+def test_kl_per_frame_by_hand():
+    # dim 1: mu 1, std 1 -> 0.5 (1 + 1 - 1) - log 1 = 0.5; dim 2: mu 0, std 0.5 -> 0.5 (0.25 - 1) - log 0.5 = 0.318147
+    mu, std = torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 0.5]])
+    second = 0.5 * (0.25 - 1.0) + math.log(2.0)
+    assert float(kl_per_frame(mu, std, "sum")[0]) == pytest.approx(0.5 + second, abs=1e-6)
+    assert float(kl_per_frame(mu, std, "mean")[0]) == pytest.approx((0.5 + second) / 2, abs=1e-6)
+    with pytest.raises(ValueError, match="kl_reduction"):
+        VAETrainConfig(kl_reduction="max")
+
+
+def test_paper_default_is_the_summed_kl_with_weight_0_2():
+    cfg = VAETrainConfig()
+    assert (cfg.kl_reduction, cfg.kl_weight) == ("sum", 0.2)
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_batch_loss_adds_0_2_times_the_hand_computed_kl(small_store, reduction):
+    cfg = VAEConfig(channels=8, num_res_blocks=1)
+    mean, std = small_store.feature_stats
+    vae = VAE(cfg, mean, std)
+    D = cfg.latent_dim
+    mu = np.linspace(-1.0, 1.0, D)
+    raw = np.linspace(-2.0, 1.0, D)                                   # pre-softplus log-std
+    log_std = cfg.min_log_std + np.log1p(np.exp(raw - cfg.min_log_std))  # the encoder's floor, by hand
+    with torch.no_grad():
+        vae.to_stats.weight.zero_()
+        vae.to_stats.bias.copy_(torch.as_tensor(np.concatenate([mu, raw]), dtype=torch.float32))
+    per_dim = 0.5 * (mu ** 2 + np.exp(2 * log_std) - 1.0) - log_std
+    expected = per_dim.sum() if reduction == "sum" else per_dim.mean()
+    x = torch.as_tensor(small_store.features(small_store.ids()[0])[:24], dtype=torch.float32)[None].repeat(2, 1, 1)
+    mask = torch.ones(2, 24)
+    mask[1, 20:] = 0.0                                                # padded frames do not count
+    batch = WindowBatch({"x": x}, mask, ["a", "b"], [0, 0])
+    loss, metrics = vae_batch_loss(vae, batch, 0.2, torch.Generator().manual_seed(0), reduction)
+    assert metrics["vae/kl"] == pytest.approx(expected, rel=1e-5)
+    assert loss.item() == pytest.approx(metrics["vae/recons"] + 0.2 * expected, rel=1e-5, abs=1e-6)
+    if reduction == "sum":                                            # the two readings differ by a factor of D = 32
+        assert expected == pytest.approx(D * per_dim.mean())
