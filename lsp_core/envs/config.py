@@ -35,7 +35,7 @@ class TrackingConfig(TaskConfig):
 
     store: str = ""  # clip store directory (lsp data import)
     split: str = "train"  # "train", "valid" or "all"
-    vae_run: str = ""  # the VAE run whose latents (`lsp encode --run VAE_RUN`, <vae_run>/latents) feed z_{t+k}
+    vae_run: str = ""  # the VAE run whose latents (`lsp encode --run-dir VAE_RUN`, <vae_run>/latents) feed z_{t+k}
     # k: the policy sees z_{t+k} (Sec. 2.3), k = the encoder's half width, read from the latents' meta.json
     # (None); a set value that differs from it is refused, naming both
     latent_offset: int | None = None

@@ -64,8 +64,8 @@ class Tracking(Task):
                 self.store = self.store.with_latents(cfg.vae_run)
             if self.store.latents_dir is None:
                 raise MissingLatentsForTracking(
-                    f"clip store {cfg.store}: the tracking task feeds z_(t+k) to the policy: name the VAE run whose latents "
-                    f"to use (vae_run; `lsp encode --run VAE_RUN --data {cfg.store}` writes them), or pass use_latents=False")
+                    f"clip store {cfg.store}: the tracking task feeds z_(t+k) to the policy: name the VAE run whose latents"
+                    f" to use (vae_run; `lsp encode --run-dir VAE_RUN --data {cfg.store}` writes them) or use_latents=False")
             meta = self.store.latents_meta(cfg.vae_run or None)
             self.latent_offset = tracking_offset(meta, cfg.latent_offset, str(self.store.latents_dir))
             missing = [c for c in ids if not self.store.has_latents(c)]
@@ -73,7 +73,7 @@ class Tracking(Task):
                 raise MissingLatentsForTracking(
                     f"clip store {cfg.store}: no latents for {len(missing)} of {len(ids)} clips (first: {missing[0]}); "
                     f"the tracking task feeds z_(t+k) to the policy: make them with "
-                    f"`lsp encode --run VAE_RUN --data {cfg.store}` "
+                    f"`lsp encode --run-dir VAE_RUN --data {cfg.store}` "
                     f"(or pass use_latents=False)")
         frames = np.array([int(self.store.info(c)["frames"]) for c in ids])
         keep = frames >= cfg.min_steps + 2

@@ -75,6 +75,21 @@ class SACConfig:
             raise ValueError(f"SACConfig.warmup_samples must be >= 0, got {self.warmup_samples}")
 
 
+def grad_steps_due(samples: int, cfg: SACConfig) -> int:
+    """The App. C.4 update schedule, the one definition: after ``samples`` environment samples, how many
+    gradient steps are due. None during the first ``warmup_samples``; then ``grad_steps`` at warm-up's end
+    and ``grad_steps`` more every ``samples_per_update`` samples. The in-process trainer and the
+    distributed learner's feeder both step until they have taken this many."""
+    after = samples - cfg.warmup_samples
+    return 0 if after < 0 else (after // cfg.samples_per_update + 1) * cfg.grad_steps
+
+
+def samples_when_due(steps_taken: int, cfg: SACConfig) -> int:
+    """The sample count at which the gradient step after ``steps_taken`` falls due (inverse of
+    :func:`grad_steps_due`: the smallest ``s`` with ``grad_steps_due(s) > steps_taken``)."""
+    return cfg.warmup_samples + (steps_taken // cfg.grad_steps) * cfg.samples_per_update
+
+
 class TanhGaussianPolicy(nn.Module):
     """pi(z | s): z = tanh(u), u ~ N(mu(s), sigma(s)^2); ``forward(obs [B,O]) -> (mean, log_std) [B,D]``."""
 
@@ -114,6 +129,16 @@ def tanh_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.T
     return (normal - log_det).sum(-1)
 
 
+def soft_q_target(reward: torch.Tensor, done: torch.Tensor, discount: torch.Tensor, next_q1: torch.Tensor,
+                  next_q2: torch.Tensor, next_log_prob: torch.Tensor, alpha: torch.Tensor | float) -> torch.Tensor:
+    """Soft TD target (Haarnoja et al. 2018, Eq. 3 with twin critics): r + (1 - done) discount (min(Q1', Q2') - alpha log pi').
+
+    All [B]: ``done`` 1 = no bootstrap; ``discount`` per row (gamma, or gamma^(k-i) for an option step, Sec. 3.3).
+    """
+    value = torch.min(next_q1, next_q2) - alpha * next_log_prob
+    return reward + (1.0 - done) * discount * value
+
+
 class TwinCritic(nn.Module):
     """Q_1, Q_2 (s, z[, i]) -> [B] each; i one-hot over the option length when k > 1."""
 
@@ -131,6 +156,16 @@ class TwinCritic(nn.Module):
             parts.append(F.one_hot(index.clamp(0, self.option_length - 1), self.option_length).to(obs.dtype))
         x = torch.cat(parts, dim=-1)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def _finite_step(loss: torch.Tensor, params, optimizer) -> bool:
+    """``optimizer.step()`` when ``loss`` and every gradient are finite, else clear the gradients; whether it stepped."""
+    params = list(params)
+    if bool(torch.isfinite(loss)) and all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params):
+        optimizer.step()
+        return True
+    optimizer.zero_grad(set_to_none=True)
+    return False
 
 
 class SACLearner:
@@ -158,15 +193,19 @@ class SACLearner:
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp())
 
-    def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
-        alpha = self.log_alpha.exp().detach()
+    @torch.no_grad()
+    def td_target(self, batch) -> torch.Tensor:
+        """The value the critics regress to, [B]: :func:`soft_q_target` with z' ~ pi(. | s') (one sample drawn from
+        ``self.generator``), the target critics at (s', z', 0) (a new option starts, Sec. 3.3), per-row
+        ``discount`` (gamma when absent) and the current temperature."""
         discount = batch.get("discount")
         discount = torch.full_like(batch["reward"], self.cfg.gamma) if discount is None else discount
-        with torch.no_grad():
-            next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
-            tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
-            value = torch.min(tq1, tq2) - alpha * next_logp
-            target = batch["reward"] + (1.0 - batch["done"]) * discount * value
+        next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
+        tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
+        return soft_q_target(batch["reward"], batch["done"], discount, tq1, tq2, next_logp, self.log_alpha.exp())
+
+    def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
+        target = self.td_target(batch)
         q1, q2 = self.critic(batch["obs"], batch["action"], batch.get("step_index"))
         loss = 0.5 * ((q1 - target).square().mean() + (q2 - target).square().mean())
         return loss, {"loss/critic": loss.item(), "sac/q_mean": q1.mean().item(), "sac/target_mean": target.mean().item()}
@@ -185,21 +224,28 @@ class SACLearner:
         return loss, logp.detach(), metrics
 
     def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One gradient step on critics, policy and temperature; returns flat metrics."""
+        """One gradient step on critics, policy and temperature; returns flat metrics.
+
+        Each of the three updates happens only when its loss and gradients are finite; otherwise the step stops
+        there (version unchanged) and returns ``{"train/skipped_nonfinite": 1}`` (DESIGN.md "Trust")."""
+        skipped = {"train/skipped_nonfinite": 1.0, "sac/version": float(self.version)}
         critic_loss, metrics = self._critic_loss(batch)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        if not _finite_step(critic_loss, self.critic.parameters(), self.critic_opt):
+            return skipped
         self.critic.requires_grad_(False)
         policy_loss, logp, pol_metrics = self._policy_loss(batch)
         self.policy_opt.zero_grad(set_to_none=True)
         policy_loss.backward()
-        self.policy_opt.step()
         self.critic.requires_grad_(True)
+        if not _finite_step(policy_loss, self.policy.parameters(), self.policy_opt):
+            return skipped
         alpha_loss = -(self.log_alpha * (logp + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        if not _finite_step(alpha_loss, [self.log_alpha], self.alpha_opt):
+            return skipped
         with torch.no_grad():
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
                 tp.lerp_(p, self.cfg.tau)

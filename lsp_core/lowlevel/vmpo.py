@@ -36,7 +36,7 @@ class VMPOConfig:
     batch_trajectories: int = 160         # App. C.3: each gradient step on 160 trajectories
     target_update_interval: int = 100     # App. C.3: 100 gradient steps per target policy
     top_fraction: float = 0.5             # Song et al. Sec. 4.1: top 50% of advantages
-    eps_eta: float = 0.1                  # Song et al. Table 4 / issue 5: temperature constraint
+    eps_eta: float = 0.1                  # Song et al. Table 4: temperature constraint
     eps_alpha_mu: float = 0.1             # mean KL bound
     eps_alpha_sigma: float = 1e-5         # std KL bound
     discount: float = 0.95                # not stated in the paper; our choice for per-step tracking rewards
@@ -238,6 +238,9 @@ def truncation_values(critic: nn.Module, batch: Unroll, values: torch.Tensor) ->
     if known.any():
         out[known] = critic(batch.final_obs_value[known]).to(out.dtype)
     return out, int((truncated & ~known).sum())
+def grads_finite(params) -> bool:
+    """True when every gradient of ``params`` (tensors with ``.grad``) is finite (None counts as finite)."""
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
 
 
 class VMPOLearner:
@@ -261,7 +264,10 @@ class VMPOLearner:
         self.version = 0
 
     def step(self, batch: Unroll) -> dict[str, float]:
-        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``)."""
+        """One gradient update on ``batch``; returns a flat metrics dict (``loss/...``, ``kl/...``, ``dual/...``).
+
+        A batch whose loss or gradients are not finite changes nothing (no optimiser step, same version) and
+        returns ``{"train/skipped_nonfinite": 1}`` (DESIGN.md "Trust": never adopt non-finite weights)."""
         cfg = self.cfg
         batch = batch.to(self.device)
         values = self.critic(batch.obs_value)                                   # [T+1, B, K]
@@ -287,6 +293,10 @@ class VMPOLearner:
         self.dual_optimizer.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = nn.utils.clip_grad_norm_([*self.policy.parameters(), *self.critic.parameters()], cfg.max_grad_norm)
+        if not (torch.isfinite(total) and torch.isfinite(grad_norm) and grads_finite([self.log_duals])):
+            self.optimizer.zero_grad(set_to_none=True)      # a batch that would poison the networks: skipped
+            self.dual_optimizer.zero_grad(set_to_none=True)
+            return {"train/skipped_nonfinite": 1.0, "train/version": self.version}
         self.optimizer.step()
         self.dual_optimizer.step()
         with torch.no_grad():

@@ -7,7 +7,7 @@ Layout of a store directory::
     clips/<id>.npz      qpos float64 [T, 63] (33.3 Hz) and features float32 [T, F]
     feature_stats.npz   mean, std float32 [F] over the default training clips
 
-Latents are not in the store: they belong to the VAE that encoded them, so ``lsp encode --run VAE_RUN`` writes
+Latents are not in the store: they belong to the VAE that encoded them, so ``lsp encode --run-dir VAE_RUN`` writes
 ``<VAE_RUN>/latents/<id>.npz`` (mu, std float32 [T, 32]) and ``<VAE_RUN>/latents/meta.json`` (absolute VAE run and
 store paths, the VAE checkpoint's sha1, the encoder half width k). Two VAEs' latents of one store coexist; a
 reader picks them with :meth:`ClipStore.with_latents` and :func:`check_latents_meta` refuses latents of another store
@@ -54,7 +54,7 @@ def file_sha1(path: str | Path) -> str:
 
 
 def latents_dir_of(vae_run: str | Path) -> Path:
-    """Where ``lsp encode --run VAE_RUN`` writes the latents of that VAE: ``<VAE_RUN>/latents`` (absolute)."""
+    """Where ``lsp encode --run-dir VAE_RUN`` writes the latents of that VAE: ``<VAE_RUN>/latents`` (absolute)."""
     return Path(vae_run).resolve() / "latents"
 
 
@@ -64,7 +64,7 @@ def read_latents_meta(latents_dir: str | Path) -> dict:
     if not path.exists():
         run = Path(latents_dir).parent
         raise MissingLatentsError(f"no encoded latents in {latents_dir} (no meta.json); make them with "
-                                  f"`lsp encode --run {run} --data STORE`")
+                                  f"`lsp encode --run-dir {run} --data STORE`")
     return read_json(path)
 
 
@@ -76,17 +76,17 @@ def check_latents_meta(meta: dict, store_path: str | Path, vae_run: str | Path |
     encoded_store = meta.get("store")
     if encoded_store and Path(encoded_store).resolve() != Path(store_path).resolve():
         raise LatentsMismatch(f"{where} were encoded from the clip store {encoded_store}, not {Path(store_path).resolve()}; "
-                              f"run `lsp encode --run RUN --data {store_path}`")
+                              f"run `lsp encode --run-dir RUN --data {store_path}`")
     if vae_run is not None:
         vae_run = Path(vae_run).resolve()
         encoded_by = meta.get("vae_run")
         if encoded_by and Path(encoded_by).resolve() != vae_run:
             raise LatentsMismatch(f"{where} were encoded by the VAE of {encoded_by}, not by {vae_run}; "
-                                  f"run `lsp encode --run {vae_run} --data {store_path}` first")
+                                  f"run `lsp encode --run-dir {vae_run} --data {store_path}` first")
         ckpt = vae_run / "vae.pt"
         if meta.get("vae_sha1") and ckpt.exists() and file_sha1(ckpt) != meta["vae_sha1"]:
             raise LatentsMismatch(f"{where} were encoded by an earlier vae.pt of {vae_run} (sha1 {meta['vae_sha1'][:12]}, "
-                                  f"now {file_sha1(ckpt)[:12]}); re-run `lsp encode --run {vae_run} --data {store_path}`")
+                                  f"now {file_sha1(ckpt)[:12]}); re-run `lsp encode --run-dir {vae_run} --data {store_path}`")
     return meta
 
 
@@ -136,7 +136,7 @@ class ClipStore:
     def _need_latents_dir(self) -> Path:
         if self._latents_dir is None:
             raise MissingLatentsError(f"clip store {self.path}: no VAE run chosen for latents; latents live in "
-                                      f"<VAE_RUN>/latents (`lsp encode --run VAE_RUN --data {self.path}`), pick them with "
+                                      f"<VAE_RUN>/latents (`lsp encode --run-dir VAE_RUN --data {self.path}`), pick them with "
                                       f"store.with_latents(VAE_RUN)")
         return self._latents_dir
 
@@ -193,7 +193,7 @@ class ClipStore:
         if not path.exists():
             raise MissingLatentsError(
                 f"{self._latents_dir} has no latents for clip {clip_id!r} of the store {self.path}; "
-                f"make them with `lsp encode --run {self._latents_dir.parent} --data {self.path}`")
+                f"make them with `lsp encode --run-dir {self._latents_dir.parent} --data {self.path}`")
         with np.load(path) as f:
             return f["mu"], f["std"]
 

@@ -1,4 +1,4 @@
-"""Measured runs of the distributed low-level setup (issue 5 items 8-10): ``lsp bench bus``,
+"""Measured runs of the distributed low-level setup (docs/results.md, Bus and pool): ``lsp bench bus``,
 ``lsp bench pool``, ``lsp train lowlevel`` (and its evaluation on fixed seeds), ``lsp demo``'s step.
 
 Every figure is measured in the same run as its baseline and reported as a ratio to it.
@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from lsp_core.lowlevel.policy import weights_from_checkpoint
+from lsp_core.lowlevel.presets import LOWLEVEL_RUN_SIZES
 from lsp_core.runio import save_png
 from services.launch.supervisor import Supervisor, free_port, lsp_argv, make_children, supervise
 
@@ -115,7 +116,7 @@ def bench_bus(num_actors: int, envs_per_actor: int, seconds: float, hidden: int)
 def _router_child(endpoint: str, run: str):
     from services.launch.supervisor import ChildSpec
 
-    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--run", run))
+    return ChildSpec("router", lsp_argv("router", "--listen", endpoint, "--namespace", run))
 
 
 def _wait_for(predicate, timeout_s: float) -> bool:
@@ -162,7 +163,7 @@ def tracking_argv(task: str, store, task_kwargs: dict) -> list[str]:
     """The env flags that give child processes the same task, store and latents (VAE run) as ``task_kwargs``."""
     argv = ["--task", task, "--data", str(store), "--latents", "yes" if task_kwargs.get("use_latents") else "no"]
     if task_kwargs.get("vae_run"):
-        argv += ["--vae-run", str(task_kwargs["vae_run"])]
+        argv += ["--vae-run-dir", str(task_kwargs["vae_run"])]
     return argv
 
 
@@ -257,8 +258,7 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
 
 
-LOWLEVEL_DEFAULTS = {"tiny": {"envs_per_actor": 8, "seconds": 150.0}, "small": {"envs_per_actor": 16, "seconds": 1800.0},
-                     "paper": {"envs_per_actor": 160, "seconds": None}}
+LOWLEVEL_DEFAULTS = LOWLEVEL_RUN_SIZES     # per preset: envs per actor and run length (lsp_core.lowlevel.presets)
 EVAL_SEED = 12345
 
 
@@ -342,6 +342,7 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
     learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
     env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
+    env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
     sup.start()
     start = time.monotonic()

@@ -1,4 +1,4 @@
-"""Mocap tracking task (issue 4): the CoMic reward against dm_control's, termination, latents, references."""
+"""Mocap tracking task (App. C.3): the CoMic reward against dm_control's, termination, latents, references."""
 from __future__ import annotations
 
 import shutil
@@ -208,16 +208,16 @@ def test_cli_env_flags_pick_the_latents_of_the_named_vae_run(latent_store):
     from services.launch.lowlevel_runs import tracking_argv
 
     store_dir, run = latent_store
-    args = argparse.Namespace(task="tracking", latents="auto", vae_run=str(run), data=str(store_dir))
+    args = argparse.Namespace(task="tracking", latents="auto", vae_run_dir=str(run), data=str(store_dir))
     kwargs = _task_kwargs(args)
     assert kwargs == {"use_latents": True, "vae_run": str(run.resolve())}
     env = make_envs("tracking", 1, 0, str(store_dir), **kwargs)
     assert env.task.latent_offset == 6 and np.abs(env.reset()["latent"]).max() > 0
-    assert tracking_argv("tracking", store_dir, kwargs)[-2:] == ["--vae-run", str(run.resolve())]
-    assert _task_kwargs(argparse.Namespace(task="tracking", latents="auto", vae_run=None, data=str(store_dir))) == {
+    assert tracking_argv("tracking", store_dir, kwargs)[-2:] == ["--vae-run-dir", str(run.resolve())]
+    assert _task_kwargs(argparse.Namespace(task="tracking", latents="auto", vae_run_dir=None, data=str(store_dir))) == {
         "use_latents": False}
     with pytest.raises(SystemExit, match="--vae-run"):
-        _task_kwargs(argparse.Namespace(task="tracking", latents="yes", vae_run=None, data=str(store_dir)))
+        _task_kwargs(argparse.Namespace(task="tracking", latents="yes", vae_run_dir=None, data=str(store_dir)))
 
 
 def test_finite_difference_velocities_match_hand_computed_rates():

@@ -10,7 +10,8 @@ import torch
 from lsp_core import wire
 from lsp_core.lowlevel.vmpo import Unroll, nstep_returns, split_unroll_columns, truncation_values
 from services.actors.lowlevel import ActorConfig, EpisodeStats, collect_unroll, make_envs, obs_spec_from_env
-from services.learner.service import _COLUMN_KEYS, make_vmpo
+from lsp_core.lowlevel.batcher import _COLUMN_KEYS
+from services.learner.service import make_vmpo
 
 torch.set_num_threads(1)
 
