@@ -9,6 +9,12 @@ from pathlib import Path
 from lsp_core.preset_names import PRESET_NAMES, STAGE_PRESETS  # noqa: F401  (STAGE_PRESETS re-exported)
 
 DATA_ENV = "LSP_DATA"
+EXIT_CONFIG = 78          # sysexits.h EX_CONFIG: the command cannot run as configured; launchers do not restart it
+
+
+class ConfigError(Exception):
+    """Bad flags, names or files: ``lsp`` prints ``lsp <command>: <message>`` on one line and exits
+    :data:`EXIT_CONFIG`, and a launcher (``lsp up``, ``lsp actors``) stops instead of restarting the child."""
 
 
 def add_data_flag(parser, help: str = "clip store or raw mocap folder (default: $LSP_DATA)") -> None:
@@ -55,3 +61,14 @@ def print_json(obj) -> None:
     from lsp_core.runio import _json_default
 
     print(json.dumps(obj, sort_keys=True, default=_json_default), flush=True)
+
+
+def add_sampler_flags(parser) -> None:
+    """``--precision``, ``--compile``, ``--device`` for commands that sample from the prior
+    (lsp_core.models.prior_sampler.SamplerConfig; docs/CONTRACTS.md "Prior sampling precision")."""
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="prior sampling arithmetic: fp32 (reference) or bf16 matmuls (default fp32)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the prior's per-token step, eager if compiling fails (default off)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
+                        help="device of the prior's sampler (default cpu)")

@@ -37,7 +37,7 @@ def test_prior_loss_inputs_targets_and_entropy_gradient_on_a_real_batch(tiny_mod
         mix = prior.next_step_mixture(sampled)
         nll_means = masked_mean(-gmm.squashed_log_prob(mix, torch.tanh(mu)), batch.mask).item()
         nll_samples = masked_mean(-gmm.squashed_log_prob(mix, sampled), batch.mask).item()
-    assert abs(metrics["prior/nll"] - nll_means) < 1e-4 * max(1.0, abs(nll_means))
+    assert abs(float(metrics["prior/nll"]) - nll_means) < 1e-4 * max(1.0, abs(nll_means))
     assert abs(nll_samples - nll_means) > 1e-3
     # the entropy term: same draws, weight 0.02 vs 0; the gradients differ, so -0.02 H has a non-zero gradient
     grads = []
@@ -48,4 +48,4 @@ def test_prior_loss_inputs_targets_and_entropy_gradient_on_a_real_batch(tiny_mod
         grads.append(torch.cat([p.grad.flatten() for p in prior.parameters() if p.grad is not None]))
     entropy_grad = (grads[0] - grads[1]).norm().item()
     assert entropy_grad > 1e-6 * grads[1].norm().item() and entropy_grad > 0
-    assert abs(metrics["prior/loss"] - (metrics["prior/nll"] - 0.02 * metrics["prior/entropy"])) < 1e-4
+    assert abs(float(metrics["prior/loss"]) - (float(metrics["prior/nll"]) - 0.02 * float(metrics["prior/entropy"]))) < 1e-4

@@ -49,8 +49,8 @@ def test_batch_loss_adds_0_2_times_the_hand_computed_kl(small_store, reduction):
     mask = torch.ones(2, 24)
     mask[1, 20:] = 0.0                                                # padded frames do not count
     batch = WindowBatch({"x": x}, mask, ["a", "b"], [0, 0])
-    loss, metrics = vae_batch_loss(vae, batch, 0.2, torch.Generator().manual_seed(0), reduction)
-    assert metrics["vae/kl"] == pytest.approx(expected, rel=1e-5)
-    assert loss.item() == pytest.approx(metrics["vae/recons"] + 0.2 * expected, rel=1e-5, abs=1e-6)
+    loss, metrics = vae_batch_loss(vae, batch, 0.2, torch.Generator().manual_seed(0), kl_reduction=reduction)
+    assert float(metrics["vae/kl"]) == pytest.approx(expected, rel=1e-5)
+    assert loss.item() == pytest.approx(float(metrics["vae/recons"]) + 0.2 * expected, rel=1e-5, abs=1e-6)
     if reduction == "sum":                                            # the two readings differ by a factor of D = 32
         assert expected == pytest.approx(D * per_dim.mean())

@@ -17,7 +17,8 @@ from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, p
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
-TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed"}
+TRAIN_FLAGS = {"steps": "steps", "batch": "batch_size", "window": "window", "lr": "lr", "seed": "seed",
+               "precision": "precision", "device": "device"}
 
 
 def _add_train_flags(parser, preset: bool = True) -> None:
@@ -29,6 +30,9 @@ def _add_train_flags(parser, preset: bool = True) -> None:
     parser.add_argument("--window", type=int, default=None, help="window length in frames (default: the preset's)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
     parser.add_argument("--seed", type=int, default=None, help="initialisation and batch sampling (default: the preset's)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                        help="fp32, or bf16 autocast for the network's forward pass (default: saved, else fp32)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default: saved, else cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -82,11 +86,15 @@ def cmd_train_vae(args) -> int:
     from lsp_core.training.vae_trainer import train_vae
 
     _threads()
+    from lsp_core.runio import new_run_dir
+
     run_dir = Path(args.run_dir)
     store = _store(args)
-    preset, cfgs = _configs(run_dir, args.preset, args, ("vae", "vae_train"))
-    _save_config(run_dir, preset, store.path, cfgs)
-    summary = train_vae(run_dir, store, cfgs["vae"], cfgs["vae_train"], progress=not args.no_progress, log=_err)
+    store.verify()                          # a damaged clip file fails here, before the run directory exists
+    with new_run_dir(run_dir):
+        preset, cfgs = _configs(run_dir, args.preset, args, ("vae", "vae_train"))
+        _save_config(run_dir, preset, store.path, cfgs)
+        summary = train_vae(run_dir, store, cfgs["vae"], cfgs["vae_train"], progress=not args.no_progress, log=_err)
     print_json({"run": str(run_dir), "preset": preset, **summary})
     return 0
 
@@ -193,6 +201,13 @@ def cmd_eval_prior(args) -> int:
         priors[key] = load_prior(run_dir if key == "gmm8" else source, name, expect_latent_dim=vae.latent_dim)
         result[f"nll_{key}"] = heldout_nll(priors[key], windows)
     result["gmm8_beats_gaussian"] = result["nll_gmm8"] < result["nll_gaussian"]
+    result.update(prior_budgets({"gmm8": run_dir / "prior.pt", "gaussian": source / "gaussian_prior.pt",
+                                 "lstm": source / "lstm_prior.pt"}))
+    _err(f"GMM-8 beats Gaussian: {result['gmm8_beats_gaussian']} (held-out NLL {result['nll_gmm8']:.3f} vs "
+         f"{result['nll_gaussian']:.3f}); updates gmm8 / gaussian / lstm: {result['budget_updates']['gmm8']} / "
+         f"{result['budget_updates']['gaussian']} / {result['budget_updates']['lstm']}"
+         + ("" if result["equal_budgets"] else " (unequal budgets: the verdict compares models trained for different "
+                                               "numbers of updates)"))
     with torch.no_grad():
         result.update(ev.evaluate_samples(priors["gmm8"], vae, store, num_samples=args.samples, seed=args.seed or 0))
     clip = _showcase_clip(store)
@@ -201,6 +216,15 @@ def cmd_eval_prior(args) -> int:
     result["plots"] = [str(p) for p in plots]
     _emit(result, args.json)
     return 0
+
+
+def prior_budgets(checkpoints: dict) -> dict:
+    """The number of updates each prior checkpoint was trained for (``num_steps``), printed beside the verdict so that
+    a comparison of models trained for different budgets is visible: ``budget_updates`` and ``equal_budgets``."""
+    from lsp_core.runio import load_torch
+
+    steps = {key: int(load_torch(path).get("num_steps", 0)) for key, path in checkpoints.items()}
+    return {"budget_updates": steps, "equal_budgets": len(set(steps.values())) == 1}
 
 
 def _showcase_clip(store) -> str:
@@ -306,7 +330,7 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
     return {"run": str(run), "vae": str(run / "vae.pt"), "latents": str(run.resolve() / "latents")}
@@ -315,7 +339,7 @@ def _demo_vae(args, out_dir: Path) -> dict:
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
@@ -323,8 +347,7 @@ def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
     _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
-          str(DEMO_PRIOR_STEPS),
-          "--no-progress"])
+          str(DEMO_PRIOR_STEPS), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 
