@@ -8,12 +8,14 @@ import logging
 import time
 from pathlib import Path
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
+from services.cli.common import STAGE_PRESETS, ConfigError, add_data_flag, add_preset_flag, print_json
 
 
 def _logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)      # "no OpenGL_accelerate" at every start
 
 
 def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking") -> None:
@@ -78,9 +80,11 @@ def register(cli) -> None:
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses",
                 example="lsp status --namespace run1 --json")
-    add_bus_flags(p)
-    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering")
+    add_bus_flags(p, timeout_s=5.0)
+    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering (default 2.5)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="SECONDS",
+                   help="redraw the table every SECONDS (default 2) until Ctrl-C")
 
     p = cli.command("bench", "bus", cmd_bench_bus, help="unroll msgs/s and MB/s through the router; weight broadcast latency",
                     example="lsp bench bus --seconds 4 --json")
@@ -165,7 +169,8 @@ def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
     g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
                    help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
     add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
 
 
@@ -183,6 +188,8 @@ def _up_flags(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="learner seed; actors derive theirs from it and their id")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--learner-arg", action="append", default=[], help="extra flag for the learner (repeatable)")
+    p.add_argument("--timeout", type=float, default=60.0, metavar="SECONDS",
+                   help="stop when the launcher sees no router within this long (default 60)")
     _env_flags(p, None, "tracking for --algo vmpo, gototargets for sac")
     g = p.add_argument_group("high level (--algo sac)", "what the SAC actors and learner train on (paper Sec. 3, App. C.4)")
     g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
@@ -190,16 +197,23 @@ def _up_flags(p) -> None:
     g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
                    help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
                    "given, `lsp serve prior` always starts")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
 
 
 def cmd_router(args) -> int:
     from services.bus.router import RouterConfig, serve
 
+    import zenoh
+
     _logging()
-    return serve(RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                              max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
-                              ident=args.id))
+    try:
+        cfg = RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
+                           max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
+                           ident=args.id)
+        return serve(cfg)
+    except (ValueError, zenoh.ZError) as exc:      # bad flags, or the endpoint cannot be bound (in use, bad address)
+        raise ConfigError(f"cannot serve on {args.listen or ['tcp/127.0.0.1:7447']}: {str(exc).split(' at /')[0]}") from None
 
 
 def cmd_actor(args) -> int:
@@ -207,10 +221,15 @@ def cmd_actor(args) -> int:
     from services.bus.session import bus_config_from_args
 
     _logging()
-    cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
-    store, kwargs = _store_path(args), _task_kwargs(args)
-    return serve(cfg, bus_config_from_args(args),
-                 lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
+    try:
+        cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
+        store, kwargs, bus_cfg = _store_path(args), _task_kwargs(args), bus_config_from_args(args)
+        from lsp_core.envs import make_config
+
+        make_config(args.task, **kwargs, **({"store": store} if store else {}))   # the task name and its fields
+    except (ValueError, SystemExit) as exc:
+        raise ConfigError(str(exc)) from None
+    return serve(cfg, bus_cfg, lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
 
 
 def cmd_actors(args) -> int:
@@ -223,35 +242,52 @@ def cmd_actors(args) -> int:
 def cmd_learner(args) -> int:
     import torch
 
-    from services.bus.session import bus_config_from_args
-    from services.learner.service import ObsSpec, config_from_args, serve
+    from services.learner.service import serve
 
     _logging()
     torch.set_num_threads(args.threads)
     try:
-        cfg = config_from_args(args)
-    except ValueError as exc:
-        raise SystemExit(f"lsp learner: {exc}") from None
+        cfg, spec, overrides, bus_cfg = _learner_setup(args)
+    except (ValueError, KeyError, TypeError, SystemExit) as exc:   # flags, --set, --obs-spec, task or store
+        raise ConfigError(str(exc)) from None
+    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
+    return serve(cfg, bus_cfg, spec, run_dir, overrides, ident=args.id)
+
+
+def _learner_setup(args):
+    """(LearnerConfig, ObsSpec, algorithm overrides, BusConfig) from the flags; ValueError names a bad one."""
+    from services.bus.session import bus_config_from_args
+    from services.cli.commands.highlevel_bus import sac_learner_overrides
+    from services.learner.service import VMPO_PRESETS, ObsSpec, config_from_args
+
+    cfg = config_from_args(args)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: the value must be JSON (e.g. lr=0.001, name=\"x\")") from None
+    if args.algo == "vmpo":
+        from lsp_core.lowlevel.vmpo import VMPOConfig
+
+        VMPOConfig.from_dict({**VMPO_PRESETS[cfg.preset], **overrides})       # unknown keys, bad values
     if args.algo == "sac" and not args.obs_spec:
-        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
+        raise ValueError("--algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
     if args.obs_spec:
-        raw = json.loads(args.obs_spec)
-        spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        try:
+            raw = json.loads(args.obs_spec)
+            spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--obs-spec is not an ObsSpec JSON object ({type(exc).__name__}: {exc})") from None
     else:
         from services.actors.lowlevel import make_envs, obs_spec_from_env
 
         spec = obs_spec_from_env(make_envs(args.task, 1, 0, _store_path(args), **_task_kwargs(args)))
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value)
-    from services.cli.commands.highlevel_bus import sac_learner_overrides
-
     overrides.update(sac_learner_overrides(args))
     if args.precision is not None:
         overrides["precision"] = args.precision  # VMPOConfig / SACConfig field
-    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
-    return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
+    return cfg, spec, overrides, bus_config_from_args(args)
 
 
 def cmd_up(args) -> int:
@@ -262,20 +298,16 @@ def cmd_up(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from services.launch import supervisor as launcher
-    from services.bus.session import bus_config_from_args
+    from services.bus.session import StopOnSignal, bus_config_from_args
+    from services.launch import status
 
-    snap = launcher.read_status(bus_config_from_args(args), args.wait_s)
-    if args.json:
-        print_json(snap)
-    else:
-        from services.launch.supervisor import status_line
-
-        for s in snap["services"]:
-            extra = {k: v for k, v in s.items() if k in ("env_steps_per_s", "policy_version", "updates_per_s",
-                                                         "rollout/episode_return", "prior/queries", "prior/queries_per_s")}
-            print(f"{s['role']:8s} {s['id']:>4s} {'alive' if s['alive'] else 'gone '} {extra}")
-        print(status_line(snap))
+    bus_cfg = bus_config_from_args(args)
+    if args.watch is not None:
+        with StopOnSignal() as stop:
+            status.watch_status(bus_cfg, args.watch, stop)
+        return 0
+    snap = status.read_status(bus_cfg, args.wait_s)
+    print_json(snap) if args.json else print(status.status_table(snap))
     return 0
 
 

@@ -26,6 +26,8 @@ def register(cli) -> None:
     b.add_argument("--seconds", type=float, default=10.0, help="total measuring time, raw and env interleaved")
     b.add_argument("--seed", type=int, default=0, help="env seed")
     b.add_argument("--json", action="store_true", help="print only the JSON object")
+    b.add_argument("--gym", action="store_true", help="measure the single Gymnasium env (gym.make) instead of "
+                   "BatchEnv, against raw mj_step on one core (default: off)")
     b.add_argument("--composer", action="store_true",
                    help="also time dm_control's composer GoToTarget with the same walker (context, 1 env)")
     add_data_flag(b, help="clip store for --task tracking (default: $LSP_DATA)")
@@ -73,6 +75,7 @@ def cmd_render(args) -> int:
     if not ok:
         print(f"lsp render: skipped: {message}")
         return 0
+    args.out = _render_target(Path(args.out))
     env = BatchEnv(args.task, 1, seed=args.seed, **_task_kwargs(args.task, args.data))
     renderer = Renderer(env)
     result = record_episode(env, _load_policy(args.policy), args.steps, every=max(1, args.every), renderer=renderer)
@@ -80,6 +83,23 @@ def cmd_render(args) -> int:
     renderer.close()
     print(f"wrote {out}: {result['steps']} steps, return {result['return']:.3f}")
     return 0
+
+
+def _render_target(out: Path) -> Path:
+    """Checked before simulating: a known suffix, and ffmpeg for .mp4 (without it: the same name as .gif, said so)."""
+    import shutil
+
+    from services.cli.common import ConfigError
+
+    suffix = out.suffix.lower()
+    if suffix not in (".png", ".gif", ".mp4"):
+        raise ConfigError(f"--out {out}: use .png (a strip of frames), .gif or .mp4")
+    if suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        gif = out.with_suffix(".gif")
+        print(f"lsp render: ffmpeg is not on PATH, so writing {gif} instead of {out} "
+              "(apt-get install -y ffmpeg for .mp4)", flush=True)
+        return gif
+    return out
 
 
 def cmd_bench_env(args) -> int:
@@ -91,6 +111,11 @@ def cmd_bench_env(args) -> int:
     kwargs = _task_kwargs(args.task, args.data)
     if not args.json:
         print(f"bench env {args.task}: n={args.n}, {args.seconds} s (raw mj_step and BatchEnv interleaved)", flush=True)
+    if args.gym:
+        from lsp_core.envs.bench import bench_gym_single
+
+        print_json(bench_gym_single(args.task, seconds=args.seconds, seed=args.seed, **kwargs))
+        return 0
     result = bench_env(args.task, n=args.n, seconds=args.seconds, seed=args.seed, composer=args.composer, **kwargs)
     print_json(result)
     return 0
