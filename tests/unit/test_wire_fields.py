@@ -22,7 +22,11 @@ def _unroll() -> dict:
                 actions=rng.standard_normal((T, B, A), dtype=np.float32),
                 rewards=rng.random((T, B, K), dtype=np.float32),
                 terminated=np.zeros((T, B), bool), truncated=np.eye(T, B, dtype=bool),
-                reward_names=["a", "b"], episode_lengths=[3], episode_returns=[1.5])
+                reward_names=["a", "b"], episode_lengths=[3], episode_returns=[1.5],
+                # the true final observation of each truncated step (t, b) (V-MPO's time-limit bootstrap)
+                final_index=np.argwhere(np.eye(T, B, dtype=bool)).astype(np.int32),
+                final_obs_policy=rng.standard_normal((min(T, B), DP), dtype=np.float32),
+                final_obs_value_extra=rng.standard_normal((min(T, B), DV), dtype=np.float32))
 
 
 def _transitions() -> dict:
@@ -94,6 +98,11 @@ UNROLL_SHAPES = [
     ("reward_names", ["a"]),                          # K = 2 reward columns
     ("reward_names", ["a", "b", "c"]),
     ("episode_returns", [1.0, 2.0]),                  # one episode length
+    ("final_index", np.zeros((min(T, B), 3), np.int32)),   # (t, b) pairs
+    ("final_index", np.array([[0, 0], [0, 0], [2, 2]], np.int32)),  # names (0, 0) twice, misses (1, 1)
+    ("final_obs_policy", _zeros((min(T, B) + 1, DP))),  # one row per truncated step
+    ("final_obs_policy", _zeros((min(T, B), DP + 1))),
+    ("final_obs_value_extra", _zeros((min(T, B), DV - 1))),
 ]
 TRANSITION_SHAPES = [
     ("next_obs", _zeros((N + 1, O))),
