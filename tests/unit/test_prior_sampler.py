@@ -66,7 +66,7 @@ def test_bf16_log_likelihood_of_same_latents_stays_close():
     with torch.no_grad():
         bf16 = gmm.squashed_log_prob(FastSampler(prior, SamplerConfig("bf16")).next_step_mixture(z), z)
     diff = (bf16 - reference).abs()
-    assert diff.mean() < 0.05 and diff.max() < 0.5  # nats per step; measured 0.018 / 0.13 for this prior
+    assert diff.mean() < 0.05 and diff.max() < 0.5  # nats per step; measured 0.014 / 0.057 for this prior
     assert diff.max() > 0  # bf16 really is a different arithmetic
 
 
