@@ -252,6 +252,11 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
 
 
 LOWLEVEL_DEFAULTS = LOWLEVEL_RUN_SIZES     # per preset: envs per actor and run length (lsp_core.lowlevel.presets)
+# The cpu preset keeps a checkpoint every 2 minutes (the curve of `lsp eval lowlevel --curve`).
+# Its learner reuses each batch 3 times: measured on the loaded 2-core host, one update (0.9 s) takes a seventh of
+# the time the actor needs to collect its 1024 steps (6.4 s), so the learner would otherwise sit idle.
+LEARNER_ARGS = {"cpu": ["--checkpoint-every-s", "120", "--keep-checkpoints", "40", "--reuse", "3"]}
+WARMSTART_NAME = "warmstart.pt"
 EVAL_SEED = 12345
 
 
@@ -322,6 +327,37 @@ def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
     return save_png(fig, out_png)
 
 
+def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None) -> dict | None:
+    """The cpu preset's first stage (``lsp_core.lowlevel.warmstart``), in this process on one thread: the
+    untrained learner as version 0 (the baseline), then the warm-started one as version 1 (also kept as
+    ``warmstart.pt``), which the V-MPO learner resumes from. Skipped (None) when the run has checkpoints."""
+    import torch
+
+    from lsp_core.lowlevel.warmstart import WarmStartConfig, warm_start
+    from lsp_core.runio import save_torch, write_json
+    from services.actors.lowlevel import make_envs, obs_spec_from_env
+    from services.learner.service import Checkpoints, make_vmpo
+
+    checkpoints = Checkpoints(run_dir / "checkpoints", 1 << 30)
+    if checkpoints.paths():
+        log.info("warm start: %s has checkpoints; resuming from the newest", run_dir)
+        return None
+    torch.set_num_threads(1)
+    cfg = cfg or WarmStartConfig()
+    envs = make_envs("tracking", cfg.envs, cfg.seed, store, **task_kwargs)
+    learner, _ = make_vmpo(obs_spec_from_env(envs), "cpu", {}, 0, seed=0)    # the learner service's seed
+    checkpoints.save(learner.state_dict(), 0)
+    start = time.monotonic()
+    stats = warm_start(learner, envs, cfg, log=lambda m: print(m, flush=True))
+    learner.version = 1
+    state = learner.state_dict()
+    save_torch(run_dir / WARMSTART_NAME, state)
+    checkpoints.save(state, 1)
+    stats["warmstart/wall_s"] = round(time.monotonic() - start, 1)
+    write_json(run_dir / "warmstart.json", {"config": cfg, "stats": stats})
+    return stats
+
+
 def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
     """``lsp train lowlevel``: router, V-MPO learner and ``--actors`` actor processes through the router for
     ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds."""
@@ -333,7 +369,13 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     seconds = args.seconds if args.seconds is not None else (None if args.updates else defaults["seconds"])
     run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
-    learner_args = ["--preset", args.preset, "--checkpoint-every-s", "30"]
+    learner_args = ["--preset", args.preset, *LEARNER_ARGS.get(args.preset, ["--checkpoint-every-s", "30"])]
+    if args.preset == "cpu":
+        from lsp_core.lowlevel.warmstart import WarmStartConfig
+
+        chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
+        prepare_warm_start(run_dir, store, task_kwargs, WarmStartConfig(seed=getattr(args, "seed", 0) or 0,
+                                                                      **{k: v for k, v in chosen.items() if v}))
     env_args = env_argv(args) if store is None else ["--task", args.task, "--data", str(store), "--latents",
                                                      "yes" if task_kwargs.get("use_latents") else "no"]
     env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
