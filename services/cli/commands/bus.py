@@ -18,21 +18,29 @@ def _logging(level: str = "INFO") -> None:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)      # "no OpenGL_accelerate" at every start
 
 
+VAE_RUN_HELP = ("VAE run directory (default: none): with --algo vmpo / tracking its latents (`lsp encode --run-dir DIR`) "
+                "feed the policy's z_(t+k), k from the latents' meta.json; with --algo sac / --kind highlevel the frozen "
+                "kinematic low level (needed there)")
+
+
 def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking") -> None:
     add_data_flag(p)
     p.add_argument("--task", default=task, help=f"BatchEnv task (docs/envs.md; default: {task_default})")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
-                   help="feed the clip store's latents (auto: when `lsp encode` has written them)")
+                   help="feed the latents of --vae-run-dir to the tracking policy (auto, the default: when it is given)")
+    p.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR", help=VAE_RUN_HELP)
 
 
 def _task_kwargs(args) -> dict:
+    """Tracking-task options: which VAE run's latents feed z_(t+k) (Sec. 2.3), or none."""
     if args.task != "tracking":
         return {}
-    if args.latents == "auto":
-        from services.cli.commands.data import open_store
-
-        return {"use_latents": open_store(args.data).has_latents()}
-    return {"use_latents": args.latents == "yes"}
+    vae_run = getattr(args, "vae_run_dir", None)
+    if args.latents == "no" or (args.latents == "auto" and not vae_run):
+        return {"use_latents": False}
+    if not vae_run:
+        raise SystemExit("--latents yes needs --vae-run-dir VAE_RUN (the VAE whose `lsp encode` latents feed z_(t+k))")
+    return {"use_latents": True, "vae_run": str(Path(vae_run).resolve())}
 
 
 def _store_path(args) -> str | None:
@@ -167,8 +175,6 @@ def _learner_flags(p) -> None:
 
 def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
-    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
-                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
     g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
                    help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
     add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
@@ -192,8 +198,6 @@ def _up_flags(p) -> None:
                    help="stop when the launcher sees no router within this long (default 60)")
     _env_flags(p, None, "tracking for --algo vmpo, gototargets for sac")
     g = p.add_argument_group("high level (--algo sac)", "what the SAC actors and learner train on (paper Sec. 3, App. C.4)")
-    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
-                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --algo sac)")
     g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
                    help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
                    "given, `lsp serve prior` always starts")
@@ -345,6 +349,7 @@ def demo_lowlevel(args, out_dir: Path) -> dict:
 
     args.data = getattr(args, "store", None) or getattr(args, "data", None)
     args.task, args.latents = "tracking", "auto"
+    args.vae_run_dir = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
     args.updates, args.seconds, args.run_dir = None, 45.0, str(out_dir / "lowlevel")
     start = time.monotonic()

@@ -21,7 +21,9 @@ def register(cli) -> None:
     p.add_argument("--tags", default="walk,run,jump,turn", help="comma-separated tags (default walk,run,jump,turn)")
     p.add_argument("--split", default="valid", choices=["valid", "train", "all"], help="clip split (default valid)")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
-                   help="feed the store's latents to pi_lo (auto: when `lsp encode` wrote them) (default: auto)")
+                   help="feed the latents of --vae-run-dir to pi_lo (auto, the default: when it is given)")
+    p.add_argument("--vae-run-dir", default=None, metavar="DIR",
+                   help="VAE run whose latents (`lsp encode --run-dir DIR`) feed z_(t+k), as in training (default: none)")
     p.add_argument("--curve", action="store_true",
                    help="also score every kept checkpoint on --curve-tag (the PNG's curve over training time)")
     p.add_argument("--curve-tag", default="walk", help="tag of the curve (default walk)")
@@ -37,11 +39,16 @@ def cmd_eval_lowlevel(args) -> int:
     from services.cli.commands.data import open_store
 
     store = open_store(args.data)
-    use_latents = store.has_latents() if args.latents == "auto" else args.latents == "yes"
+    if args.latents == "no" or (args.latents == "auto" and not args.vae_run_dir):
+        env_kwargs = {"use_latents": False}
+    elif not args.vae_run_dir:
+        raise SystemExit("lsp eval lowlevel: --latents yes needs --vae-run-dir VAE_RUN (the VAE whose latents feed z_(t+k))")
+    else:
+        env_kwargs = {"use_latents": True, "vae_run": str(Path(args.vae_run_dir).resolve())}
     try:
         cfg = evaluate.EvalConfig(split=args.split, starts_per_tag=args.starts_per_tag, seed=args.seed,
                                   max_steps=args.max_steps, tags=tuple(t for t in args.tags.split(",") if t))
-        report = evaluate.evaluate_run(args.run_dir, store.path, cfg, use_latents=use_latents)
+        report = evaluate.evaluate_run(args.run_dir, store.path, cfg, env_kwargs)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"lsp eval lowlevel: {exc}") from None
     run_dir = Path(args.run_dir)
@@ -49,7 +56,7 @@ def cmd_eval_lowlevel(args) -> int:
     if args.curve:
         curve_cfg = evaluate.EvalConfig(split=args.split, starts_per_tag=args.curve_starts, seed=args.seed,
                                         max_steps=args.max_steps, tags=(args.curve_tag,))
-        curve = evaluate.checkpoint_curve(run_dir, store.path, curve_cfg, use_latents=use_latents)
+        curve = evaluate.checkpoint_curve(run_dir, store.path, curve_cfg, env_kwargs)
         report["curve"] = [{"version": r["version"], "minutes": round(r["minutes"], 2), **r[args.curve_tag]} for r in curve]
     png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
                                tag=args.curve_tag, label=args.host_label)
