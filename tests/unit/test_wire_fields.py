@@ -105,6 +105,7 @@ TRANSITION_SHAPES = [
     ("discount", np.full(N - 1, 0.9, np.float32)),
     ("context", _zeros((N + 1, C, A))),
     ("context", _zeros((N, C, A + 1))),
+    ("context_len", _zeros(N + 1, np.int32)),
     ("episode_returns", []),                          # one episode length
 ]
 
