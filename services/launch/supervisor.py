@@ -123,14 +123,36 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
+# What `lsp status` believes (DESIGN.md "Trust": monitors check what they read too). Rates above these are
+# impossible on any machine this runs on (physics: ~2.9k control steps/s per core, docs/DESIGN.md "Measured
+# ceilings"), so a metrics message claiming more is refused and counted, not shown.
+PLAUSIBLE_MAX = {"env_steps_per_s": 1e6, "updates_per_s": 1e5, "unrolls_per_s": 1e5, "prior/queries_per_s": 1e7}
+
+
+def implausible(role: str, values: dict) -> str | None:
+    """Why a metrics message of ``role`` cannot be true (a forged or broken peer), or None: a rate beyond
+    :data:`PLAUSIBLE_MAX`, or a negative rate."""
+    for key, value in values.items():
+        if isinstance(value, str):
+            continue
+        if key in PLAUSIBLE_MAX and not 0 <= value <= PLAUSIBLE_MAX[key]:
+            return f"{key} = {value:g} is outside [0, {PLAUSIBLE_MAX[key]:g}]"
+        if key.endswith("_per_s") and value < 0:
+            return f"{key} = {value:g} is negative"
+    return None
+
+
 class StatusMonitor:
-    """Latest metrics per (role, id) and the live services of one run, from a bus session."""
+    """Latest metrics per (role, id) and the live services of one run, from a bus session.
+
+    Metrics that fail :func:`implausible` are refused (``refused_metrics`` in the snapshot, with the last reason)."""
 
     def __init__(self, bus) -> None:
         from services.bus.session import AliveSet
 
         self.metrics: dict[tuple[str, str], dict] = {}
         self.seen_at: dict[tuple[str, str], float] = {}
+        self.refused, self.refused_reason = 0, None
         self._lock = threading.Lock()
         self.alive = AliveSet(bus, "alive/**")
         bus.declare(bus.session.declare_subscriber("metrics/**", self._on_metrics))
@@ -144,6 +166,12 @@ class StatusMonitor:
             log.debug("ignored bad metrics on %s: %s", sample.key_expr, exc)
             return
         key, now, values = (msg["role"], msg["id"]), time.monotonic(), dict(msg["values"])
+        why = implausible(msg["role"], values)
+        if why is not None:
+            with self._lock:
+                self.refused, self.refused_reason = self.refused + 1, f"{msg['role']}/{msg['id']}: {why}"
+            log.debug("refused metrics on %s: %s", sample.key_expr, why)
+            return
         with self._lock:
             if msg["role"] == "prior" and key in self.metrics and now > self.seen_at[key]:
                 done = values.get("prior/queries", 0) - self.metrics[key].get("prior/queries", 0)
@@ -170,6 +198,7 @@ class StatusMonitor:
         lags = [max(0, version - v) for v in versions] if version is not None else []   # metrics are ~1 s apart
         prior = next((s for s in services if s["role"] == "prior"), None)
         return {"services": services, "num_actors_alive": len(actors),
+                "refused_metrics": self.refused, "refused_metrics_reason": self.refused_reason,
                 "env_steps_per_s": float(sum(s.get("env_steps_per_s", 0.0) for s in actors)),
                 "learner_updates": learner.get("learner/updates", 0),
                 "learner_updates_per_s": learner.get("updates_per_s", 0.0),

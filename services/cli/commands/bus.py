@@ -265,6 +265,8 @@ def cmd_status(args) -> int:
                                                          "rollout/episode_return", "prior/queries", "prior/queries_per_s")}
             print(f"{s['role']:8s} {s['id']:>4s} {'alive' if s['alive'] else 'gone '} {extra}")
         print(status_line(snap))
+        if snap.get("refused_metrics"):
+            print(f"refused {snap['refused_metrics']} implausible metrics messages (last: {snap['refused_metrics_reason']})")
     return 0
 
 
