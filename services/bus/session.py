@@ -233,8 +233,11 @@ class ZenohWeightsSource:
     ``validate(msg)`` (e.g. :func:`services.actors.weights_check.check_weights` for the actor's network) runs on
     every decoded message before it may supersede the held weights; a ValueError refuses it. ``counts`` holds
     ``refused_wire`` (not a valid message), ``refused_arch`` (does not fit the network), ``refused_identity``
-    (another learner id) and ``held_back`` (a new incarnation waiting for the learner's liveliness to change).
+    (another learner id) and ``held_back`` (a new incarnation that arrived while no learner token changed; taken if
+    a learner token is declared within ``PENDING_S``, else dropped).
     """
+
+    PENDING_S = 2.0
 
     def __init__(self, bus: Bus, policy: str = "lowlevel", validate: Callable[[dict], None] | None = None) -> None:
         import zenoh
@@ -256,11 +259,14 @@ class ZenohWeightsSource:
         return self.counts["refused_wire"] + self.counts["refused_arch"] + self.counts["refused_identity"]
 
     def _on_learner(self, sample) -> None:
+        """A learner token came or went. A new incarnation's weights that arrived just before its token (within
+        ``PENDING_S``) are taken now; older held-back weights are dropped (a restart declares its token first)."""
         with self._lock:
             self._events += 1
             pending, self._pending = self._pending, None
-            if pending is not None and replaces(self._latest, pending, restarted=True):
-                self._adopt(pending)
+            if pending is not None and sample.kind == self._kind_put and time.monotonic() - pending[1] < self.PENDING_S \
+                    and replaces(self._latest, pending[0], restarted=True):
+                self._adopt(pending[0])
 
     def _adopt(self, msg: dict) -> None:
         if self._latest is not None and msg["version"] <= self._latest["version"]:
@@ -290,8 +296,8 @@ class ZenohWeightsSource:
             elif replaces(self._latest, msg, restarted=self._events > self._events_at_adoption):
                 self._adopt(msg)
             elif msg.get("incarnation") != self._latest.get("incarnation"):
-                self.counts["held_back"] += 1          # adopted if the learner's liveliness changes (a restart)
-                self._pending = msg
+                self.counts["held_back"] += 1          # adopted if a learner token is declared soon (a restart)
+                self._pending = (msg, time.monotonic())
 
     def fetch(self, timeout_s: float = 2.0) -> bool:
         """Query the learner for its current weights; True when a valid reply arrived."""

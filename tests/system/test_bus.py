@@ -21,7 +21,7 @@ zenoh = pytest.importorskip("zenoh")
 
 
 def _router(port):
-    return zenoh.open(make_router_config(RouterConfig(listen=[f"tcp/127.0.0.1:{port}"])))
+    return zenoh.open(make_router_config(RouterConfig(listen=[f"tcp/127.0.0.1:{port}"]))[0])
 
 
 @pytest.fixture

@@ -125,7 +125,7 @@ def test_deploy_router_config_serves_clients(tmp_path):
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = RouterConfig(listen=[endpoint], config_file=str(DEPLOY / "zenoh" / "router.json5"))
-    router = zenoh.open(make_router_config(cfg))
+    router = zenoh.open(make_router_config(cfg)[0])
     try:
         got = []
         with Bus(BusConfig(connect=[endpoint], run="r"), "learner", "0") as a, Bus(BusConfig(connect=[endpoint], run="r"),
@@ -147,3 +147,29 @@ def test_deploy_readme_documents_multi_host_use():
     for needle in ("lsp up --algo sac", "lsp serve prior", "lsp-highlevel-actor@", "supervisord-highlevel.conf",
                    "lsp actors --kind highlevel", "lsp eval highlevel"):
         assert needle in section, needle
+
+
+def test_router_flags_override_the_config_file_only_when_given(tmp_path):
+    """A config file's listen endpoints and limits hold unless a flag is given; a file without endpoints is an
+    error (was: a silent plain tcp/127.0.0.1:7447 under a TLS config); the effective TLS state is reported."""
+    pytest.importorskip("zenoh")
+    from services.bus.router import RouterConfig, describe, make_router_config
+
+    own = tmp_path / "router.json5"
+    own.write_text('{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:17999"] },'
+                   ' transport: { unicast: { max_sessions: 77 } } }')
+    _, eff = make_router_config(RouterConfig(config_file=str(own)))
+    assert eff["listen"] == ["tcp/127.0.0.1:17999"] and eff["transport/unicast/max_sessions"] == 77
+    assert eff["transport/unicast/accept_pending"] == 400 and not eff["tls"]
+    _, eff = make_router_config(RouterConfig(config_file=str(own), max_sessions=5, listen=["tcp/127.0.0.1:18000"]))
+    assert eff["listen"] == ["tcp/127.0.0.1:18000"] and eff["transport/unicast/max_sessions"] == 5
+    tls_text = (DEPLOY / "zenoh" / "router-tls.json5").read_text()
+    _, eff = make_router_config(RouterConfig(config_file=str(DEPLOY / "zenoh" / "router-tls.json5")))
+    assert eff["tls"] and eff["listen"][0].startswith("tls/") and "TLS on" in describe(eff)
+    bare = tmp_path / "no-listen.json5"
+    bare.write_text(tls_text.replace('listen: { endpoints: ["tls/0.0.0.0:7447"] },', ""))
+    with pytest.raises(ValueError, match="names no listen/endpoints"):
+        make_router_config(RouterConfig(config_file=str(bare)))
+    out = subprocess.run([sys.executable, "-m", "services.cli", "router", "--zenoh-config", str(bare)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "names no listen/endpoints" in out.stderr

@@ -44,10 +44,13 @@ def _store_path(args) -> str | None:
 def register(cli) -> None:
     p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services",
                 example="lsp router --listen tcp/0.0.0.0:7447 --namespace run1")
-    p.add_argument("--listen", action="append", default=None, help="endpoint, repeatable (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", default=None,
+                   help="endpoint, repeatable (default: the config file's listen/endpoints, else tcp/127.0.0.1:7447)")
     p.add_argument("--zenoh-config", default=None, help="json5 config file (default: none; see deploy/zenoh/router.json5)")
-    p.add_argument("--max-sessions", type=int, default=1024, help="transport/unicast/max_sessions")
-    p.add_argument("--accept-pending", type=int, default=400, help="transport/unicast/accept_pending (accept backlog)")
+    p.add_argument("--max-sessions", type=int, default=None,
+                   help="transport/unicast/max_sessions (default: the config file's, else 1024)")
+    p.add_argument("--accept-pending", type=int, default=None,
+                   help="transport/unicast/accept_pending, the accept backlog (default: the config file's, else 400)")
     p.add_argument("--namespace", "--run", dest="namespace", default=None, metavar="NAME",
                    help="also announce alive/router/<id> in this run's namespace (default: announce nothing)")
     p.add_argument("--id", default="0", help="router id in alive/router/<id>")
@@ -188,9 +191,12 @@ def cmd_router(args) -> int:
     from services.bus.router import RouterConfig, serve
 
     _logging()
-    return serve(RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                              max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
-                              ident=args.id))
+    try:
+        cfg = RouterConfig(listen=args.listen, config_file=args.zenoh_config, max_sessions=args.max_sessions,
+                           accept_pending=args.accept_pending, run=args.namespace, ident=args.id)
+        return serve(cfg)
+    except ValueError as exc:
+        raise SystemExit(f"lsp router: {exc}") from None
 
 
 def cmd_actor(args) -> int:
