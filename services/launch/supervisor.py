@@ -232,9 +232,12 @@ def env_argv(args) -> list[str]:
 
 
 def make_children(run: str, endpoint: str, run_dir: Path, num_actors: int, envs_per_actor: int, env_args: list[str],
-                  learner_args: list[str], router: bool = True, first_actor: int = 0) -> list[ChildSpec]:
-    """Router (optional), learner and actors as ``lsp`` child processes; logs in ``run_dir/logs``."""
-    bus = ["--namespace", run, "--connect", endpoint]
+                  learner_args: list[str], router: bool = True, first_actor: int = 0,
+                  bus_argv: list[str] | None = None) -> list[ChildSpec]:
+    """Router (optional), learner and actors as ``lsp`` child processes; logs in ``run_dir/logs``. ``bus_argv``
+    (default: namespace and endpoint) are the children's bus flags, e.g. a pool's whole ``--zenoh-config --mode
+    --connect`` set."""
+    bus = bus_argv or ["--namespace", run, "--connect", endpoint]
     logs = Path(run_dir) / "logs"
     children = []
     if router:
@@ -314,7 +317,7 @@ def run_up(args) -> int:
 
 def run_actor_pool(args) -> int:
     """``lsp actors --count N``: N local actor processes (``--kind highlevel``: high-level ones), restarted when they die."""
-    from services.bus.session import bus_config_from_args
+    from services.bus.session import bus_config_from_args, bus_flags_to_argv
 
     bus_cfg = bus_config_from_args(args)
     run_dir = Path("runs") / bus_cfg.run
@@ -329,7 +332,8 @@ def run_actor_pool(args) -> int:
         args.task, args.policy = args.task or "tracking", args.policy or "lowlevel"
         extra = ["--seed", str(args.seed or 0), "--unroll-len", str(args.unroll_len), "--policy", args.policy]
         children = make_children(bus_cfg.run, bus_cfg.connect[0], run_dir, args.count, args.envs_per_actor,
-                                 env_argv(args) + extra, None, router=False, first_actor=args.start_id)
+                                 env_argv(args) + extra, None, router=False, first_actor=args.start_id,
+                                 bus_argv=bus_flags_to_argv(bus_cfg))     # TLS config, mode, every endpoint
     sup = Supervisor(children)
     sup.start()
     try:
