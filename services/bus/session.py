@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -54,8 +55,9 @@ def add_bus_flags(parser, mode: str = "client") -> None:
     group.add_argument("--namespace", "--run", dest="namespace", default="default", metavar="NAME",
                        help="the run's Zenoh namespace; two runs on one router never see each other")
     group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
-    group.add_argument("--zenoh-config", default=None,
-                       help="Zenoh json5 config file applied before the flags (default: none; see deploy/zenoh/)")
+    group.add_argument("--zenoh-config", default=os.environ.get("LSP_ZENOH_CONFIG") or None,
+                       help="Zenoh json5 config file applied before the flags: TLS, this service's login "
+                       "(default: $LSP_ZENOH_CONFIG, else none; see deploy/zenoh/)")
 
 
 def bus_config_from_args(args) -> BusConfig:

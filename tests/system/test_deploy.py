@@ -32,7 +32,8 @@ def _ctl(env, *args, conf: Path = DEPLOY / "supervisord.conf") -> str:
 def test_deploy_supervisord_runs_scales_and_restarts_the_pool(small_store, tmp_path):
     run, endpoint = f"deploy{os.getpid()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "LSP_HOME": str(ROOT), "LSP_PYTHON": sys.executable, "LSP_STATE": str(tmp_path), "LSP_RUN": run,
-           "LSP_ENDPOINT": endpoint, "LSP_DATA": str(small_store.path), "LSP_ACTORS": "2", "LSP_SPARE_ACTORS": "1",
+           "LSP_LISTEN": endpoint, "LSP_CONNECT": endpoint, "LSP_DATA": str(small_store.path), "LSP_ACTORS": "2",
+           "LSP_SPARE_ACTORS": "1",
            "LSP_ENVS_PER_ACTOR": "2", "LSP_PRESET": "tiny"}
     sup = subprocess.Popen([str(BIN / "supervisord"), "-c", str(DEPLOY / "supervisord.conf")], env=env,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -68,7 +69,8 @@ def test_deploy_supervisord_runs_highlevel_training(tiny_models, tmp_path):
     conf = DEPLOY / "supervisord-highlevel.conf"
     run, endpoint = f"deployhl{os.getpid()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "LSP_HOME": str(ROOT), "LSP_PYTHON": sys.executable, "LSP_STATE": str(tmp_path), "LSP_RUN": run,
-           "LSP_ENDPOINT": endpoint, "LSP_VAE_RUN": str(tiny_models[0]), "LSP_PRIOR_RUN": str(tiny_models[0]),
+           "LSP_LISTEN": endpoint, "LSP_CONNECT": endpoint, "LSP_VAE_RUN": str(tiny_models[0]),
+           "LSP_PRIOR_RUN": str(tiny_models[0]),
            "LSP_HL_TASK": "gototargets", "LSP_HL_PRESET": "tiny", "LSP_METHOD": "explore", "LSP_ACTORS": "2",
            "LSP_SPARE_ACTORS": "1", "LSP_HL_ENVS_PER_ACTOR": "2", "OMP_NUM_THREADS": "1"}
     sup = subprocess.Popen([str(BIN / "supervisord"), "-c", str(conf)], env=env, stdout=subprocess.DEVNULL,

@@ -151,6 +151,7 @@ def test_forged_weights_poisoned_unrolls_forged_metrics_and_a_corrupt_checkpoint
 
     # kill -9 the learner, flip a byte of its newest checkpoint: it is moved aside and the older sound one resumed
     ckpts = run_dir / "checkpoints"
+    held = max(learner()["policy_version"], actor(0)["policy_version"], actor(1)["policy_version"])
     victim = _child(proc, r"services.cli learner")
     victim.kill()
     victim.wait(10)
@@ -163,11 +164,9 @@ def test_forged_weights_poisoned_unrolls_forged_metrics_and_a_corrupt_checkpoint
     assert resumed and "moved aside" in log_text(), log_text()[-2000:]
     assert int(resumed.group(1)) == sound_version
     assert (ckpts / f"{newest[-1].name}.corrupt").exists()
-    assert _until(lambda: learner().get("policy_version", 0) > sound_version + 2, 90), "no training after the restart"
-    for i in (0, 1):      # the restarted learner (same learner_id, new token) is followed; the forgeries never were
-        actor_log = run_dir / "logs" / f"actor-{i}.log"
-        assert _until(lambda: "a restarted learner" in actor_log.read_text(), 60), actor_log.read_text()[-2000:]
-        assert _until(lambda: sound_version <= actor(i).get("policy_version", -1) < 10**6, 60), actor(i)
+    assert _until(lambda: learner().get("policy_version", 0) > held + 2, 120), "no training after the restart"
+    for i in (0, 1):      # every weights message of the restarted learner has a new incarnation: actors took them
+        assert _until(lambda: held < actor(i).get("policy_version", -1) < 10**6, 60), actor(i)   # (forgeries: never)
     for path in ckpts.glob("learner_*.pt"):
         state = load_checked(path)
         assert state["algo"] == "vmpo"

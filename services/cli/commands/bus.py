@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -46,7 +47,8 @@ def register(cli) -> None:
                 example="lsp router --listen tcp/0.0.0.0:7447 --namespace run1")
     p.add_argument("--listen", action="append", default=None,
                    help="endpoint, repeatable (default: the config file's listen/endpoints, else tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-config", default=None, help="json5 config file (default: none; see deploy/zenoh/router.json5)")
+    p.add_argument("--zenoh-config", default=os.environ.get("LSP_ROUTER_CONFIG") or None,
+                   help="json5 config file (default: $LSP_ROUTER_CONFIG, else none; see deploy/zenoh/router*.json5)")
     p.add_argument("--max-sessions", type=int, default=None,
                    help="transport/unicast/max_sessions (default: the config file's, else 1024)")
     p.add_argument("--accept-pending", type=int, default=None,
