@@ -95,6 +95,25 @@ def make_zenoh_config(cfg: BusConfig, namespace: bool = True):
     return zc
 
 
+def why_no_session(endpoints: list[str]) -> str:
+    """Why a Zenoh session did not open: nothing listens at the endpoints yet, or a router listens there but
+    refused this session (Zenoh reports both alike), which means a TLS handshake or login that does not match."""
+    import socket
+
+    for ep in endpoints:
+        proto, _, address = ep.partition("/")
+        host, _, port = address.split("#", 1)[0].rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            continue
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return (f"the router at {ep} is up but refused this session: a TLS handshake (CA, the certificate's "
+                        "name or IP) or a login (user/password) that does not match its config; check --zenoh-config")
+        except OSError:
+            continue
+    return f"no router at {endpoints} yet"
+
+
 class StopOnSignal:
     """``with StopOnSignal() as stop:`` -- SIGINT/SIGTERM set ``stop`` (an Event); handlers restored on exit."""
 
@@ -148,8 +167,8 @@ class Bus:
             except zenoh.ZError as exc:
                 if time.monotonic() > deadline:
                     return None
-                log.warning("%s %s: no router at %s yet (%s); retrying in %.1fs", self.role, self.ident,
-                            self.cfg.connect, str(exc).split(" at ")[0], delay)
+                log.warning("%s %s: %s (%s); retrying in %.1fs", self.role, self.ident, why_no_session(self.cfg.connect),
+                            str(exc).split(" at ")[0], delay)
                 self.stop.wait(delay)
                 delay = min(2.0, delay * 2)
         return None

@@ -95,3 +95,25 @@ def test_only_the_learner_identity_may_put_weights(acl_router):
     finally:
         for s in (learner, actor, monitor):
             s.close()
+
+
+def test_a_refused_login_or_handshake_is_reported_as_such(acl_router, caplog):
+    """Zenoh says "Unable to connect" for a wrong password, a foreign CA and a router that is not up alike;
+    the services tell the first two apart from the last."""
+    import logging
+
+    from services.bus.session import Bus
+
+    folder, endpoint = acl_router
+    wrong = folder / "wrong-password.json5"
+    wrong.write_text((folder / "lsp-actor.json5").read_text().replace('password: "pw-lsp-actor"', 'password: "nope"'))
+    with caplog.at_level(logging.WARNING, logger="lsp.bus"), pytest.raises(ConnectionError):
+        with Bus(BusConfig(connect=[endpoint], run="acl", config_file=str(wrong), open_timeout_s=2.0), "actor", "5"):
+            pass
+    assert any("is up but refused this session" in r.getMessage() for r in caplog.records), caplog.text
+    caplog.clear()
+    nowhere = f"tls/127.0.0.1:{free_port()}"
+    with caplog.at_level(logging.WARNING, logger="lsp.bus"), pytest.raises(ConnectionError):
+        with Bus(BusConfig(connect=[nowhere], run="acl", config_file=str(wrong), open_timeout_s=1.0), "actor", "5"):
+            pass
+    assert any("no router at" in r.getMessage() for r in caplog.records), caplog.text
