@@ -141,10 +141,14 @@ def test_options_learner_killed_resumes_samples_replay_and_schedule(tiny_models,
         _wait(lambda: c.get("learner/0", "learner/updates") >= 8, 45, procs, "options learner updates")
         for data in _bad_extensions(c.spec.obs_policy_dim, c.spec.act_dim):
             injector.put(data)
+        poisoned = _option_fields(c.spec.obs_policy_dim, c.spec.act_dim)
+        for _ in range(12):       # finite float32 of absurd size: once 27,616 of 28,864 parameters went NaN
+            injector.put(wire.encode("transitions", **{**poisoned, "obs": np.full_like(poisoned["obs"], 3e38),
+                                                        "rewards": np.full(4, 3e38, np.float32)}))
         plain = {k: v for k, v in _option_fields(c.spec.obs_policy_dim, c.spec.act_dim).items()
                  if k not in ("step_index", "discount")}
         injector.put(wire.encode("transitions", **{**plain, "actor_id": 78}))   # one-step data: no step fields
-        _wait(lambda: c.get("learner/0", "learner/dropped_bad") >= 3
+        _wait(lambda: c.get("learner/0", "learner/dropped_bad") >= 3 + 12
               and c.get("learner/0", "learner/dropped_no_step_fields") >= 1, 15, procs, "malformed extensions counted")
         learner = dict(c.watch.latest["learner/0"])
         assert learner["learner/from_actor_1"] > 0 and "learner/from_actor_77" not in learner, learner
@@ -164,7 +168,9 @@ def test_options_learner_killed_resumes_samples_replay_and_schedule(tiny_models,
         assert first["learner/samples"] >= saved["num_added"] and first["learner/replay_size"] >= saved["replay"]["size"]
         assert first["policy_version"] >= state["version"], (first, state["version"])
         weights = next(r.ok for r in c.session.get("weights/highlevel", timeout=5.0) if r.ok is not None)
-        schedule = wire.decode(weights.payload.to_bytes(), expect="weights")["schedule"]
+        decoded = wire.decode(weights.payload.to_bytes(), expect="weights")
+        assert all(np.isfinite(v).all() for v in decoded["params"].values())
+        schedule = decoded["schedule"]
         assert schedule["samples"] >= saved["num_added"] and schedule["option_length"] == 2, schedule
         _wait(lambda: c.get("learner/0", "policy_version") >= state["version"] + 8, 30, [c.procs["learner"]],
               "training after the restart")
