@@ -90,13 +90,15 @@ class LearnerConfig:
     max_updates: int | None = None
     seed: int = 0
     device: str = "cpu"                   # torch device of the learner's networks (e.g. cuda)
+    reuse: int = 1                        # gradient updates per batch (1: the paper's on-policy V-MPO; the cpu
+    #                                       preset uses 3 because its actor, not the learner, is the bottleneck)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"LearnerConfig.algo {self.algo!r} is not registered; choose from {sorted(ALGORITHMS)}")
         if self.algo == "vmpo" and self.preset not in VMPO_PRESETS:
             raise ValueError(f"LearnerConfig.preset {self.preset!r} is not a V-MPO preset; choose from {sorted(VMPO_PRESETS)}")
-        for name in ("publish_every", "keep_checkpoints", "inbox_capacity"):
+        for name in ("publish_every", "keep_checkpoints", "inbox_capacity", "reuse"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_version_lag < 0:
@@ -202,12 +204,13 @@ class LearnerCore:
         batch = self.feeder.next_batch(self.algo.version)
         if batch is None:
             return None
-        metrics = self.algo.step(batch)
-        if metrics.get("train/skipped_nonfinite"):     # the algorithm refused a batch with non-finite loss/gradients
-            self.counts["skipped_nonfinite"] += 1
-            return metrics
-        self.last_metrics = metrics
-        self.counts["updates"] += 1
+        for _ in range(self.cfg.reuse):
+            metrics = self.algo.step(batch)
+            if metrics.get("train/skipped_nonfinite"):     # the algorithm refused a batch with non-finite loss/gradients
+                self.counts["skipped_nonfinite"] += 1
+                return metrics
+            self.last_metrics = metrics
+            self.counts["updates"] += 1
         return self.last_metrics
 
     def weights_sound(self) -> bool:
@@ -248,7 +251,9 @@ class LearnerCore:
             out["rollout/episode_length"] = float(np.mean(self.episode_lengths))
         if self.episode_returns:
             out["rollout/episode_return"] = float(np.mean(self.episode_returns))
-        out.update({k: v for k, v in self.last_metrics.items() if isinstance(v, (int, float))})
+        from lsp_core.hardware import floats
+
+        out.update({k: v for k, v in floats(self.last_metrics).items() if isinstance(v, (int, float))})
         return out
 
 

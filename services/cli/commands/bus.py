@@ -9,12 +9,14 @@ import os
 import time
 from pathlib import Path
 
+from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
+from services.cli.common import STAGE_PRESETS, ConfigError, add_data_flag, add_preset_flag, print_json
 
 
 def _logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)      # "no OpenGL_accelerate" at every start
 
 
 def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking") -> None:
@@ -83,9 +85,11 @@ def register(cli) -> None:
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses",
                 example="lsp status --namespace run1 --json")
-    add_bus_flags(p)
-    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering")
+    add_bus_flags(p, timeout_s=5.0)
+    p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering (default 2.5)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="SECONDS",
+                   help="redraw the table every SECONDS (default 2) until Ctrl-C")
 
     p = cli.command("bench", "bus", cmd_bench_bus, help="unroll msgs/s and MB/s through the router; weight broadcast latency",
                     example="lsp bench bus --seconds 4 --json")
@@ -108,13 +112,19 @@ def register(cli) -> None:
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
                     "evaluates before/after on fixed seeds (App. C.3)",
                     example="lsp train lowlevel --preset tiny --data runs/store --run-dir runs/lowlevel_tiny")
-    add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget)", STAGE_PRESETS["lowlevel"],
+    add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget; cpu: warm start, then V-MPO, "
+                    "docs/CONTRACTS.md)", STAGE_PRESETS["lowlevel"],
                     "the V-MPO learner")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/lowlevel_<preset>)")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--envs-per-actor", type=int, default=None, help="envs per actor (default: the preset's: 8/16/160)")
     p.add_argument("--updates", type=int, default=None, help="stop after this many learner updates (default: time budget)")
     p.add_argument("--seconds", type=float, default=None, help="wall-clock budget (default: the preset's; paper: none)")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget in minutes (default: --seconds)")
+    p.add_argument("--warmstart-samples", type=int, default=None,
+                   help="cpu preset: (state, action) pairs of the warm start (default: 30000)")
+    p.add_argument("--warmstart-steps", type=int, default=None,
+                   help="cpu preset: gradient steps of the warm start (default: 1200)")
     p.add_argument("--seed", type=int, default=0, help="learner and actor seeds (actors derive theirs from it and their id)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
@@ -135,7 +145,7 @@ def _actor_flags(p, pool: bool = False) -> None:
 
 def _learner_flags(p) -> None:
     p.add_argument("--algo", default="vmpo", help="registered algorithm (vmpo; sac: high-level, needs --obs-spec)")
-    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, cpu, tiny; sac: paper, tiny)")
     p.add_argument("--policy", default="lowlevel", help="weights/<policy> to publish")
     p.add_argument("--id", default="0", help="learner id in alive/learner/<id>")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the run directory (default: runs/<namespace>)")
@@ -149,8 +159,11 @@ def _learner_flags(p) -> None:
     p.add_argument("--no-train", dest="train", action="store_false", default=None,
                    help="ingest and validate only (bench pool)")
     p.add_argument("--obs-spec", default=None, help="JSON ObsSpec (default: read it off an env of --task)")
+    p.add_argument("--reuse", type=int, default=None, help="gradient updates per batch (default: 1, on-policy)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--device", default=None, help="torch device for the networks (default cpu)")
+    p.add_argument("--device", default=None, help="torch device for the networks: cpu or cuda (default cpu)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                   help="fp32, or bf16 autocast of the networks' forward passes (default: the preset's, fp32)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="algorithm config override, repeatable")
     from services.cli.commands.highlevel_bus import add_sac_learner_flags
 
@@ -161,7 +174,8 @@ def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
     g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
                    help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
     add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
 
 
@@ -174,11 +188,13 @@ def _up_flags(p) -> None:
     p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--algo", default="vmpo",
                    help="vmpo: low-level actors; sac: high-level actors on a transfer task (needs --vae-run-dir)")
-    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, tiny; sac: paper, tiny)")
+    add_preset_flag(p, "paper", "the algorithm's preset (vmpo: paper, small, cpu, tiny; sac: paper, tiny)")
     p.add_argument("--run-dir", default=None, metavar="DIR", help="the learner's run directory (default: runs/<namespace>)")
     p.add_argument("--seed", type=int, default=0, help="learner seed; actors derive theirs from it and their id")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--learner-arg", action="append", default=[], help="extra flag for the learner (repeatable)")
+    p.add_argument("--timeout", type=float, default=60.0, metavar="SECONDS",
+                   help="stop when the launcher sees no router within this long (default 60)")
     _env_flags(p, None, "tracking for --algo vmpo, gototargets for sac")
     g = p.add_argument_group("high level (--algo sac)", "what the SAC actors and learner train on (paper Sec. 3, App. C.4)")
     g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
@@ -186,19 +202,25 @@ def _up_flags(p) -> None:
     g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
                    help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
                    "given, `lsp serve prior` always starts")
-    g.add_argument("--method", default="none", help="Section 3 integration: none, explore, regularize, options, repeat")
+    g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
+                   help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
 
 
 def cmd_router(args) -> int:
     from services.bus.router import RouterConfig, serve
+
+    import zenoh
 
     _logging()
     try:
         cfg = RouterConfig(listen=args.listen, config_file=args.zenoh_config, max_sessions=args.max_sessions,
                            accept_pending=args.accept_pending, run=args.namespace, ident=args.id)
         return serve(cfg)
-    except ValueError as exc:
-        raise SystemExit(f"lsp router: {exc}") from None
+    except ValueError as exc:                      # bad flags, or a config file without listen endpoints
+        raise ConfigError(str(exc)) from None
+    except zenoh.ZError as exc:                    # the endpoint cannot be bound (in use, bad address)
+        where = args.listen or (f"the endpoints of {args.zenoh_config}" if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+        raise ConfigError(f"cannot serve on {where}: {str(exc).split(' at /')[0]}") from None
 
 
 def cmd_actor(args) -> int:
@@ -206,10 +228,15 @@ def cmd_actor(args) -> int:
     from services.bus.session import bus_config_from_args
 
     _logging()
-    cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
-    store, kwargs = _store_path(args), _task_kwargs(args)
-    return serve(cfg, bus_config_from_args(args),
-                 lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
+    try:
+        cfg = ActorConfig(actor_id=args.id, envs_per_actor=args.envs_per_actor, unroll_len=args.unroll_len, seed=args.seed)
+        store, kwargs, bus_cfg = _store_path(args), _task_kwargs(args), bus_config_from_args(args)
+        from lsp_core.envs import make_config
+
+        make_config(args.task, **kwargs, **({"store": store} if store else {}))   # the task name and its fields
+    except (ValueError, SystemExit) as exc:
+        raise ConfigError(str(exc)) from None
+    return serve(cfg, bus_cfg, lambda: make_envs(args.task, cfg.envs_per_actor, cfg.env_seed, store, **kwargs), args.policy)
 
 
 def cmd_actors(args) -> int:
@@ -222,33 +249,52 @@ def cmd_actors(args) -> int:
 def cmd_learner(args) -> int:
     import torch
 
-    from services.bus.session import bus_config_from_args
-    from services.learner.service import ObsSpec, config_from_args, serve
+    from services.learner.service import serve
 
     _logging()
     torch.set_num_threads(args.threads)
     try:
-        cfg = config_from_args(args)
-    except ValueError as exc:
-        raise SystemExit(f"lsp learner: {exc}") from None
+        cfg, spec, overrides, bus_cfg = _learner_setup(args)
+    except (ValueError, KeyError, TypeError, SystemExit) as exc:   # flags, --set, --obs-spec, task or store
+        raise ConfigError(str(exc)) from None
+    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
+    return serve(cfg, bus_cfg, spec, run_dir, overrides, ident=args.id)
+
+
+def _learner_setup(args):
+    """(LearnerConfig, ObsSpec, algorithm overrides, BusConfig) from the flags; ValueError names a bad one."""
+    from services.bus.session import bus_config_from_args
+    from services.cli.commands.highlevel_bus import sac_learner_overrides
+    from services.learner.service import VMPO_PRESETS, ObsSpec, config_from_args
+
+    cfg = config_from_args(args)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: the value must be JSON (e.g. lr=0.001, name=\"x\")") from None
+    if args.algo == "vmpo":
+        from lsp_core.lowlevel.vmpo import VMPOConfig
+
+        VMPOConfig.from_dict({**VMPO_PRESETS[cfg.preset], **overrides})       # unknown keys, bad values
     if args.algo == "sac" and not args.obs_spec:
-        raise SystemExit("lsp learner --algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
+        raise ValueError("--algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
     if args.obs_spec:
-        raw = json.loads(args.obs_spec)
-        spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        try:
+            raw = json.loads(args.obs_spec)
+            spec = ObsSpec(raw["obs_policy_dim"], raw["obs_value_dim"], raw["act_dim"], tuple(raw["reward_names"]))
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--obs-spec is not an ObsSpec JSON object ({type(exc).__name__}: {exc})") from None
     else:
         from services.actors.lowlevel import make_envs, obs_spec_from_env
 
         spec = obs_spec_from_env(make_envs(args.task, 1, 0, _store_path(args), **_task_kwargs(args)))
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value)
-    from services.cli.commands.highlevel_bus import sac_learner_overrides
-
     overrides.update(sac_learner_overrides(args))
-    run_dir = Path(args.run_dir or Path("runs") / args.namespace)
-    return serve(cfg, bus_config_from_args(args), spec, run_dir, overrides, ident=args.id)
+    if args.precision is not None:
+        overrides["precision"] = args.precision  # VMPOConfig / SACConfig field
+    return cfg, spec, overrides, bus_config_from_args(args)
 
 
 def cmd_up(args) -> int:
@@ -259,22 +305,16 @@ def cmd_up(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from services.launch import supervisor as launcher
-    from services.bus.session import bus_config_from_args
+    from services.bus.session import StopOnSignal, bus_config_from_args
+    from services.launch import status
 
-    snap = launcher.read_status(bus_config_from_args(args), args.wait_s)
-    if args.json:
-        print_json(snap)
-    else:
-        from services.launch.supervisor import status_line
-
-        for s in snap["services"]:
-            extra = {k: v for k, v in s.items() if k in ("env_steps_per_s", "policy_version", "updates_per_s",
-                                                         "rollout/episode_return", "prior/queries", "prior/queries_per_s")}
-            print(f"{s['role']:8s} {s['id']:>4s} {'alive' if s['alive'] else 'gone '} {extra}")
-        print(status_line(snap))
-        if snap.get("refused_metrics"):
-            print(f"refused {snap['refused_metrics']} implausible metrics messages (last: {snap['refused_metrics_reason']})")
+    bus_cfg = bus_config_from_args(args)
+    if args.watch is not None:
+        with StopOnSignal() as stop:
+            status.watch_status(bus_cfg, args.watch, stop)
+        return 0
+    snap = status.read_status(bus_cfg, args.wait_s)
+    print_json(snap) if args.json else print(status.status_table(snap))
     return 0
 
 
@@ -299,6 +339,8 @@ def cmd_train_lowlevel(args) -> int:
     from services.launch import lowlevel_runs as lowlevel
 
     _logging()
+    if args.minutes is not None:
+        args.seconds = 60.0 * args.minutes
     result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args))
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1

@@ -6,15 +6,16 @@ import json
 import time
 from pathlib import Path
 
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json
+from lsp_core.highlevel.methods import METHOD_NAMES
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, add_sampler_flags, print_json
 
 
 def register(cli) -> None:
     p = cli.top("compare", cmd_compare, help="train high-level methods side by side and plot their curves (App. C.4)",
                 example="lsp compare --vae-run-dir runs/vae --task gototargets --methods none,explore --seeds 3 --preset tiny")
     _add_run_flags(p)
-    p.add_argument("--methods", default="none,explore", help="comma-separated: none, explore, regularize, options, repeat, "
-                   "explore-lstm, explore-dataset, raw (SAC on raw actions; physics low level only)")
+    p.add_argument("--methods", default="none,explore", help=f"comma-separated, from {', '.join(METHOD_NAMES)} (raw: "
+                   "SAC on raw actions, physics low level only; default: none,explore)")
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (--seed .. --seed + N-1)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
@@ -24,7 +25,7 @@ def register(cli) -> None:
     p = cli.command("train", "highlevel", cmd_train_highlevel, help="train one high-level SAC policy on a transfer task",
                     example="lsp train highlevel --vae-run-dir runs/vae --method explore --preset tiny --run-dir runs/hl")
     _add_run_flags(p)
-    p.add_argument("--method", default="none", help="prior integration (Section 3): none, explore, regularize, options, ...")
+    p.add_argument("--method", default="none", choices=METHOD_NAMES, help="prior integration (Section 3; default: none)")
     p.add_argument("--seed", type=int, default=0, help="SAC, task and prior sampling seed")
     p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR",
                    help="the run directory (config.json, highlevel.pt, metrics.jsonl, plots/)")
@@ -44,6 +45,7 @@ def register(cli) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the prior's candidate sampling (goals are fixed)")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
                    help="folder for plan.json and the rollout PNG (default: <vae-run-dir>/plan)")
+    add_sampler_flags(p)
 
 
     from services.bus.session import add_bus_flags
@@ -61,6 +63,7 @@ def register(cli) -> None:
                    help="queries waiting or in service before new ones get a 'busy' reply (default 256)")
     p.add_argument("--deadline-s", type=float, default=10.0,
                    help="a query not answered this long after it arrived gets a 'deadline' reply (default 10)")
+    add_sampler_flags(p)
     add_bus_flags(p)
 
     p = cli.command("prior", "sample", cmd_prior_sample, help="query a running prior service and print the answer",
@@ -77,7 +80,7 @@ def register(cli) -> None:
     p.add_argument("--timeout-s", type=float, default=10.0, help="query timeout")
     p.add_argument("--out", default=None, help="write the arrays to this .npz file (default: none)")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
-    add_bus_flags(p)
+    add_bus_flags(p, timeout_s=5.0)
 
 
 def _add_run_flags(p) -> None:
@@ -91,6 +94,8 @@ def _add_run_flags(p) -> None:
                    "default: none)")
     add_preset_flag(p, "tiny", "value set (App. C.4; tiny: CPU minutes)", STAGE_PRESETS["highlevel"], "the high level")
     p.add_argument("--samples", type=int, default=None, help="total environment samples (default: the preset's)")
+    p.add_argument("--prior-context", type=int, default=None, help="c: past latents that condition the prior in "
+                   "Explore, Regularize and Options (Sec. 4: 1, 4 or 8; default: the preset's, 1)")
     p.add_argument("--vae-run-dir", "--run", dest="vae_run_dir", default=None, metavar="DIR",
                    help="run directory with vae.pt and prior.pt (lsp train vae / prior); needed by the kinematic low "
                    "level, prior methods and planning (default: none)")
@@ -156,6 +161,8 @@ def _makers(args, models):
     overrides = {"total_samples": args.samples} if args.samples else {}
     if getattr(args, "eval_episodes", None):
         overrides["eval_episodes"] = args.eval_episodes
+    if getattr(args, "prior_context", None) is not None:
+        overrides["prior_context"] = args.prior_context
 
     def make_cfg(method):
         return harness.preset(args.preset, method=method, **overrides)
@@ -174,7 +181,7 @@ def _makers(args, models):
 
 
 def cmd_compare(args) -> int:
-    from lsp_core.highlevel.compare import compare, plot_curves
+    from lsp_core.highlevel.compare import compare, describe_difference, plot_curves
     from lsp_core.runio import write_json
 
     models = _load(args)
@@ -184,10 +191,20 @@ def cmd_compare(args) -> int:
     out = Path(args.run_dir or Path(args.vae_run_dir or args.lowlevel_run_dir) / "compare")
     png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
     write_json(out / "curves.json", {"summary": summary, "curves": curves})
-    summary_out = {**summary, "_plot": str(png)}
-    for method, row in summary.items():
+    summary_out = {**summary, "_plot": str(png), "_low_level": args.low_level, "_preset": args.preset,
+                   "_task": args.task}
+    budget = summary["_budget"]
+    print(f"budget per method: {len(budget['seeds'])} seeds x {budget['samples_per_run']} samples "
+          f"({budget['grad_steps_per_run']} gradient steps per run), evaluation {budget['eval_episodes']} fixed "
+          f"instances every {budget['eval_every']} samples; {args.low_level} low level, preset {args.preset}")
+    for method in methods:
+        row = summary[method]
+        seeds = ", ".join(f"{r:.3f}" for r in row["seed_returns"])
         print(f"{method}: mean return {row['mean_return']:.3f} +- {row['std_return']:.3f} over {args.seeds} seeds "
-              f"(auc {row['auc_return']:.3f})")
+              f"[{seeds}] (auc {row['auc_return']:.3f})")
+    for method in methods:
+        if "vs_none" in summary[method]:
+            print(describe_difference(method, "none", summary[method]["vs_none"]))
     if args.json:
         print_json(summary_out)
     return 0
@@ -230,20 +247,31 @@ def cmd_train_highlevel(args) -> int:
 
 
 def cmd_serve_prior(args) -> int:
+    from services.cli.common import ConfigError
     from services.prior.service import main
 
+    for name in ("vae", args.prior_name):
+        if not (Path(args.checkpoint) / f"{name}.pt").is_file():
+            raise ConfigError(f"--checkpoint {args.checkpoint} holds no {name}.pt (train it with `lsp train "
+                              f"{'vae' if name == 'vae' else 'prior'}`)")
     return main(args)
 
 
 def cmd_prior_sample(args) -> int:
     import numpy as np
 
+    from lsp_core.highlevel.integrations import PriorUnavailable
     from services.bus.prior_client import PriorClient
+    from services.bus.session import BusUnavailable
 
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     ctx = np.zeros((args.batch, args.context, args.latent_dim), np.float32)
-    with PriorClient(connect=connect, run=args.namespace, timeout_s=args.timeout_s,
-                     zenoh_config=args.zenoh_config) as client:
+    try:
+        client = PriorClient(connect=connect, run=args.namespace, timeout_s=args.timeout_s,
+                             zenoh_config=args.zenoh_config, open_timeout_s=args.timeout)
+    except PriorUnavailable as exc:
+        raise BusUnavailable(str(exc)) from None
+    with client:
         start = time.perf_counter()
         if args.op == "explore":
             arrays = {"latents": client.explore(ctx, args.n, args.horizon, args.temperature)}
@@ -295,14 +323,18 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
     result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
-                   **sizes})
+                   "precision": getattr(args, "precision", "fp32"), "compile": getattr(args, "compile", False), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
     return result
 
 
 def cmd_plan(args) -> int:
+    from lsp_core.models.prior_sampler import configure_prior
+
     models = _load(args)
+    if models["prior"] is not None:
+        configure_prior(models["prior"], args.precision, args.compile, args.device)
     out = Path(args.run_dir or Path(args.vae_run_dir) / "plan")
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
@@ -335,9 +367,10 @@ def demo_transfer(args, out_dir: Path) -> dict:
 
         return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=500)
 
-    summary, curves = compare(["none", "explore"], [0], small_cfg, make_task, models, log=print)
+    summary, curves = compare(["none", "explore"], [getattr(args, "seed", 0)], small_cfg, make_task, models, log=print)
     png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
-    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200)
+    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200,
+                                   seed=getattr(args, "seed", 0))
     plan = run_plan(plan_args, models, out, log=print)
     return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
             "none_mean_return": summary["none"]["mean_return"], "explore_mean_return": summary["explore"]["mean_return"],
