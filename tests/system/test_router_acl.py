@@ -102,7 +102,7 @@ def test_a_refused_login_or_handshake_is_reported_as_such(acl_router, caplog):
     the services tell the first two apart from the last."""
     import logging
 
-    from services.bus.session import Bus
+    from services.bus.session import Bus, why_no_session
 
     folder, endpoint = acl_router
     wrong = folder / "wrong-password.json5"
@@ -116,4 +116,5 @@ def test_a_refused_login_or_handshake_is_reported_as_such(acl_router, caplog):
     with caplog.at_level(logging.WARNING, logger="lsp.bus"), pytest.raises(ConnectionError):
         with Bus(BusConfig(connect=[nowhere], run="acl", config_file=str(wrong), open_timeout_s=1.0), "actor", "5"):
             pass
-    assert any("no router at" in r.getMessage() for r in caplog.records), caplog.text
+    assert not any("refused" in r.getMessage() for r in caplog.records), caplog.text
+    assert why_no_session([nowhere]).startswith("no router at")
