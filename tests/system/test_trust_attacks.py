@@ -6,6 +6,7 @@ show what was refused. (No access control here: these are the in-process defence
 rule is missing or wrong.)"""
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -167,7 +168,8 @@ def test_forged_weights_poisoned_unrolls_forged_metrics_and_a_corrupt_checkpoint
     assert _until(lambda: learner().get("policy_version", 0) > held + 2, 120), "no training after the restart"
     for i in (0, 1):      # every weights message of the restarted learner has a new incarnation: actors took them
         assert _until(lambda: held < actor(i).get("policy_version", -1) < 10**6, 60), actor(i)   # (forgeries: never)
-    for path in ckpts.glob("learner_*.pt"):
-        state = load_checked(path)
-        assert state["algo"] == "vmpo"
     assert proc.poll() is None and os.path.exists(run_dir / "learner_id")
+    os.killpg(proc.pid, signal.SIGINT)     # Ctrl-C: every child stops cleanly; what is left on disk is sound
+    assert proc.wait(60) == 0
+    kept = sorted(ckpts.glob("learner_*.pt"))
+    assert kept and all(load_checked(path)["algo"] == "vmpo" for path in kept)
