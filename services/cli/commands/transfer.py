@@ -251,8 +251,8 @@ def cmd_serve_prior(args) -> int:
     from services.prior.service import main
 
     for name in ("vae", args.prior_name):
-        if not (Path(args.checkpoint) / f"{name}.pt").is_file():
-            raise ConfigError(f"--checkpoint {args.checkpoint} holds no {name}.pt (train it with `lsp train "
+        if not (Path(args.run_dir) / f"{name}.pt").is_file():
+            raise ConfigError(f"--run-dir {args.run_dir} holds no {name}.pt (train it with `lsp train "
                               f"{'vae' if name == 'vae' else 'prior'}`)")
     return main(args)
 
