@@ -210,6 +210,8 @@ def env_argv(args) -> list[str]:
     argv = ["--task", args.task, "--latents", args.latents]
     if getattr(args, "data", None):
         argv += ["--data", str(args.data)]
+    if getattr(args, "vae_run_dir", None):
+        argv += ["--vae-run-dir", str(Path(args.vae_run_dir).resolve())]
     return argv
 
 

@@ -41,7 +41,9 @@ def register(cli) -> None:
     p.add_argument("--horizon", type=int, default=None,
                    help="latents per candidate (default: the preset's; paper 64, tiny 32)")
     p.add_argument("--max-steps", type=int, default=1000, help="time limit (paper: 1000 steps = 30 s)")
-    p.add_argument("--latent-offset", type=int, default=0, help="step t follows plan latent t + offset (Alg. 1: 0)")
+    p.add_argument("--latent-offset", type=int, default=None,
+                   help="step s after a re-plan follows plan latent s + offset (default: derived, 0 on the kinematic low "
+                        "level, k - 1 on the physics one, k the VAE encoder's half width: pi_lo is trained on z_(t+k))")
     p.add_argument("--seed", type=int, default=0, help="seed of the prior's candidate sampling (goals are fixed)")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
                    help="folder for plan.json and the rollout PNG (default: <vae-run-dir>/plan)")
@@ -312,7 +314,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     if models["vae"] is None:
         raise SystemExit("lsp plan needs --vae-run-dir (the VAE and prior)")
     cfg = PlanConfig(candidates=sizes["candidates"], horizon=sizes["horizon"], max_steps=args.max_steps,
-                     latent_offset=getattr(args, "latent_offset", 0))
+                     latent_offset=getattr(args, "latent_offset", None))
     low_level = getattr(args, "low_level", "kinematic")
     if low_level == "physics":
         task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
@@ -322,7 +324,7 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     planner = MPCPlanner(models["vae"], LocalPrior(models["prior"], seed), cfg, seed=seed)
     start = time.time()
     result, trace = run_planning(task, planner, [2_000_000 + i for i in range(sizes["goals"])], log=log, keep_paths=True)
-    result.update({"low_level": low_level, "latent_offset": cfg.latent_offset, "seconds": round(time.time() - start, 1),
+    result.update({"low_level": low_level, "seconds": round(time.time() - start, 1),
                    "precision": getattr(args, "precision", "fp32"), "compile": getattr(args, "compile", False), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
     write_json(out / "plan.json", result)
