@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -63,8 +64,9 @@ def add_bus_flags(parser, mode: str = "client", timeout_s: float = 60.0) -> None
     group.add_argument("--namespace", "--run", dest="namespace", default="default", metavar="NAME",
                        help="the run's Zenoh namespace; two runs on one router never see each other")
     group.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
-    group.add_argument("--zenoh-config", default=None,
-                       help="Zenoh json5 config file applied before the flags (default: none; see deploy/zenoh/)")
+    group.add_argument("--zenoh-config", default=os.environ.get("LSP_ZENOH_CONFIG") or None,
+                       help="Zenoh json5 config file applied before the flags: TLS, this service's login "
+                       "(default: $LSP_ZENOH_CONFIG, else none; see deploy/zenoh/)")
     group.add_argument("--timeout", type=float, default=timeout_s, metavar="SECONDS",
                        help=f"give up when no router answers within this long (default {timeout_s:g})")
 
@@ -103,6 +105,25 @@ def make_zenoh_config(cfg: BusConfig, namespace: bool = True):
     if namespace and cfg.mode != "router":
         zc.insert_json5("namespace", json.dumps(cfg.run))
     return zc
+
+
+def why_no_session(endpoints: list[str]) -> str:
+    """Why a Zenoh session did not open: nothing listens at the endpoints yet, or a router listens there but
+    refused this session (Zenoh reports both alike), which means a TLS handshake or login that does not match."""
+    import socket
+
+    for ep in endpoints:
+        proto, _, address = ep.partition("/")
+        host, _, port = address.split("#", 1)[0].rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            continue
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return (f"the router at {ep} is up but refused this session: a TLS handshake (CA, the certificate's "
+                        "name or IP) or a login (user/password) that does not match its config; check --zenoh-config")
+        except OSError:
+            continue
+    return f"no router at {endpoints} yet"
 
 
 class StopOnSignal:
@@ -151,11 +172,12 @@ class Bus:
         return self
 
     def _open(self):
-        """A session, retrying (logged at debug level; one info line after 10 s) until the deadline; None then."""
+        """A session, retrying (logged at debug level; one info line after 10 s, one warning at once when a router
+        listens but refuses this session: :func:`why_no_session`) until the deadline; None then."""
         import zenoh
 
         start = time.monotonic()
-        deadline, delay, told = start + self.cfg.open_timeout_s, 0.1, False
+        deadline, delay, told, refused_told = start + self.cfg.open_timeout_s, 0.1, False, False
         while not self.stop.is_set():
             try:
                 return zenoh.open(make_zenoh_config(self.cfg))
@@ -163,8 +185,12 @@ class Bus:
                 now = time.monotonic()
                 if now >= deadline:
                     return None
-                log.debug("%s %s: no router at %s yet (%s); retrying in %.1fs", self.role, self.ident,
-                          self.cfg.connect, str(exc).split(" at ")[0], delay)
+                reason = why_no_session(self.cfg.connect)
+                if "refused this session" in reason and not refused_told:
+                    refused_told = True       # a TLS or login mismatch does not fix itself: say so at once
+                    log.warning("%s %s: %s (%s)", self.role, self.ident, reason, str(exc).split(" at ")[0])
+                log.debug("%s %s: %s (%s); retrying in %.1fs", self.role, self.ident, reason,
+                          str(exc).split(" at ")[0], delay)
                 if not told and now - start >= 10.0:
                     told = True
                     log.info("%s %s: still waiting for a router at %s (up to %.0fs)", self.role, self.ident,
@@ -254,8 +280,11 @@ class ZenohWeightsSource:
     ``validate(msg)`` (e.g. :func:`services.actors.weights_check.check_weights` for the actor's network) runs on
     every decoded message before it may supersede the held weights; a ValueError refuses it. ``counts`` holds
     ``refused_wire`` (not a valid message), ``refused_arch`` (does not fit the network), ``refused_identity``
-    (another learner id) and ``held_back`` (a new incarnation waiting for the learner's liveliness to change).
+    (another learner id) and ``held_back`` (a new incarnation that arrived while no learner token changed; taken if
+    a learner token is declared within ``PENDING_S``, else dropped).
     """
+
+    PENDING_S = 2.0
 
     def __init__(self, bus: Bus, policy: str = "lowlevel", validate: Callable[[dict], None] | None = None) -> None:
         import zenoh
@@ -277,11 +306,14 @@ class ZenohWeightsSource:
         return self.counts["refused_wire"] + self.counts["refused_arch"] + self.counts["refused_identity"]
 
     def _on_learner(self, sample) -> None:
+        """A learner token came or went. A new incarnation's weights that arrived just before its token (within
+        ``PENDING_S``) are taken now; older held-back weights are dropped (a restart declares its token first)."""
         with self._lock:
             self._events += 1
             pending, self._pending = self._pending, None
-            if pending is not None and replaces(self._latest, pending, restarted=True):
-                self._adopt(pending)
+            if pending is not None and sample.kind == self._kind_put and time.monotonic() - pending[1] < self.PENDING_S \
+                    and replaces(self._latest, pending[0], restarted=True):
+                self._adopt(pending[0])
 
     def _adopt(self, msg: dict) -> None:
         if self._latest is not None and msg["version"] <= self._latest["version"]:
@@ -311,8 +343,8 @@ class ZenohWeightsSource:
             elif replaces(self._latest, msg, restarted=self._events > self._events_at_adoption):
                 self._adopt(msg)
             elif msg.get("incarnation") != self._latest.get("incarnation"):
-                self.counts["held_back"] += 1          # adopted if the learner's liveliness changes (a restart)
-                self._pending = msg
+                self.counts["held_back"] += 1          # adopted if a learner token is declared soon (a restart)
+                self._pending = (msg, time.monotonic())
 
     def fetch(self, timeout_s: float = 2.0) -> bool:
         """Query the learner for its current weights; True when a valid reply arrived."""

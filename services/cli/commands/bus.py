@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -54,10 +55,14 @@ def _store_path(args) -> str | None:
 def register(cli) -> None:
     p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services",
                 example="lsp router --listen tcp/0.0.0.0:7447 --namespace run1")
-    p.add_argument("--listen", action="append", default=None, help="endpoint, repeatable (default: tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-config", default=None, help="json5 config file (default: none; see deploy/zenoh/router.json5)")
-    p.add_argument("--max-sessions", type=int, default=1024, help="transport/unicast/max_sessions")
-    p.add_argument("--accept-pending", type=int, default=400, help="transport/unicast/accept_pending (accept backlog)")
+    p.add_argument("--listen", action="append", default=None,
+                   help="endpoint, repeatable (default: the config file's listen/endpoints, else tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", default=os.environ.get("LSP_ROUTER_CONFIG") or None,
+                   help="json5 config file (default: $LSP_ROUTER_CONFIG, else none; see deploy/zenoh/router*.json5)")
+    p.add_argument("--max-sessions", type=int, default=None,
+                   help="transport/unicast/max_sessions (default: the config file's, else 1024)")
+    p.add_argument("--accept-pending", type=int, default=None,
+                   help="transport/unicast/accept_pending, the accept backlog (default: the config file's, else 400)")
     p.add_argument("--namespace", "--run", dest="namespace", default=None, metavar="NAME",
                    help="also announce alive/router/<id> in this run's namespace (default: announce nothing)")
     p.add_argument("--id", default="0", help="router id in alive/router/<id>")
@@ -212,12 +217,14 @@ def cmd_router(args) -> int:
 
     _logging()
     try:
-        cfg = RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                           max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
-                           ident=args.id)
+        cfg = RouterConfig(listen=args.listen, config_file=args.zenoh_config, max_sessions=args.max_sessions,
+                           accept_pending=args.accept_pending, run=args.namespace, ident=args.id)
         return serve(cfg)
-    except (ValueError, zenoh.ZError) as exc:      # bad flags, or the endpoint cannot be bound (in use, bad address)
-        raise ConfigError(f"cannot serve on {args.listen or ['tcp/127.0.0.1:7447']}: {str(exc).split(' at /')[0]}") from None
+    except ValueError as exc:                      # bad flags, or a config file without listen endpoints
+        raise ConfigError(str(exc)) from None
+    except zenoh.ZError as exc:                    # the endpoint cannot be bound (in use, bad address)
+        where = args.listen or (f"the endpoints of {args.zenoh_config}" if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+        raise ConfigError(f"cannot serve on {where}: {str(exc).split(' at /')[0]}") from None
 
 
 def cmd_actor(args) -> int:
