@@ -185,8 +185,8 @@ def ratios(report: dict, baseline: str = "reference_controller", controller: str
     return out
 
 
-def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalConfig(), use_latents: bool = True,
-                 latent_offset: int | None = None, teacher_gain: float = 1.0, teacher_offset: int = 2) -> dict:
+def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalConfig(), env_kwargs: dict | None = None,
+                 teacher_gain: float = 1.0, teacher_offset: int = 2) -> dict:
     """The report of ``lsp eval lowlevel``: zero action, the reference controller, its feedback variant (the
     warm start's teacher), the untrained pi_lo (version 0) and the newest pi_lo of ``run_dir`` (plus
     ``warm_start`` when the run kept one) on the same starts."""
@@ -200,8 +200,8 @@ def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalC
                                 f"(train one with `lsp train lowlevel --run-dir {run_dir}`)")
     if found[0][0] != 0:
         raise FileNotFoundError(f"{run_dir / 'checkpoints'} has no version-0 checkpoint (the untrained baseline)")
-    kwargs = {"use_latents": use_latents, **({} if latent_offset is None else {"latent_offset": latent_offset})}
-    evaluation = TrackingEvaluation(cfg, str(store), **kwargs)
+    env_kwargs = dict(env_kwargs or {})
+    evaluation = TrackingEvaluation(cfg, str(store), **env_kwargs)
     untrained, _ = _policy(found[0][1])
     trained, version = _policy(found[-1][1])
     controllers = {"zero_action": zero_action, "reference_controller": reference_controller,
@@ -212,20 +212,18 @@ def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalC
     report = {name: evaluation.run(controller) for name, controller in controllers.items()}
     report["policy_vs_reference"] = ratios(report)
     report["eval"] = {**dataclasses.asdict(cfg), "policy_version": version, "policy_checkpoint": str(found[-1][1]),
-                      "run_dir": str(run_dir), "store": str(store), "use_latents": use_latents}
+                      "run_dir": str(run_dir), "store": str(store), **env_kwargs}
     return report
 
 
-def checkpoint_curve(run_dir: str | Path, store: str | Path, cfg: EvalConfig, use_latents: bool = True,
-                     latent_offset: int | None = None) -> list[dict]:
+def checkpoint_curve(run_dir: str | Path, store: str | Path, cfg: EvalConfig, env_kwargs: dict | None = None) -> list[dict]:
     """Every kept checkpoint of ``run_dir`` on the fixed starts: [{version, minutes, <tag>: report}], oldest first;
     ``minutes`` is the checkpoint's file time after the version-0 checkpoint's (the run's start)."""
     run_dir = Path(run_dir)
     found = _checkpoints(run_dir)
     if not found:
         return []
-    kwargs = {"use_latents": use_latents, **({} if latent_offset is None else {"latent_offset": latent_offset})}
-    evaluation = TrackingEvaluation(cfg, str(store), **kwargs)
+    evaluation = TrackingEvaluation(cfg, str(store), **(env_kwargs or {}))
     t0 = found[0][1].stat().st_mtime
     rows = []
     for version, path in found:

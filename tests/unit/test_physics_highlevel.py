@@ -146,6 +146,7 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
                      "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2
+    assert last["latent_offset"] == vae.cfg.encoder_half_width - 1  # pi_lo is trained on z_(t+k) (Sec. 2.3)
     assert (tmp_path / "plots" / "planning.png").stat().st_size > 1000
     # the command's numbers are those of MPC with this pi_lo on the same fixed goals, run here in-process
     from lsp_core.highlevel.planning import run_planning

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -18,21 +19,29 @@ def _logging(level: str = "INFO") -> None:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)      # "no OpenGL_accelerate" at every start
 
 
+VAE_RUN_HELP = ("VAE run directory (default: none): with --algo vmpo / tracking its latents (`lsp encode --run-dir DIR`) "
+                "feed the policy's z_(t+k), k from the latents' meta.json; with --algo sac / --kind highlevel the frozen "
+                "kinematic low level (needed there)")
+
+
 def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking") -> None:
     add_data_flag(p)
     p.add_argument("--task", default=task, help=f"BatchEnv task (docs/envs.md; default: {task_default})")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
-                   help="feed the clip store's latents (auto: when `lsp encode` has written them)")
+                   help="feed the latents of --vae-run-dir to the tracking policy (auto, the default: when it is given)")
+    p.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR", help=VAE_RUN_HELP)
 
 
 def _task_kwargs(args) -> dict:
+    """Tracking-task options: which VAE run's latents feed z_(t+k) (Sec. 2.3), or none."""
     if args.task != "tracking":
         return {}
-    if args.latents == "auto":
-        from services.cli.commands.data import open_store
-
-        return {"use_latents": open_store(args.data).has_latents()}
-    return {"use_latents": args.latents == "yes"}
+    vae_run = getattr(args, "vae_run_dir", None)
+    if args.latents == "no" or (args.latents == "auto" and not vae_run):
+        return {"use_latents": False}
+    if not vae_run:
+        raise SystemExit("--latents yes needs --vae-run-dir VAE_RUN (the VAE whose `lsp encode` latents feed z_(t+k))")
+    return {"use_latents": True, "vae_run": str(Path(vae_run).resolve())}
 
 
 def _store_path(args) -> str | None:
@@ -46,10 +55,14 @@ def _store_path(args) -> str | None:
 def register(cli) -> None:
     p = cli.top("router", cmd_router, help="Zenoh router (router-mode session) for a pool of services",
                 example="lsp router --listen tcp/0.0.0.0:7447 --namespace run1")
-    p.add_argument("--listen", action="append", default=None, help="endpoint, repeatable (default: tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-config", default=None, help="json5 config file (default: none; see deploy/zenoh/router.json5)")
-    p.add_argument("--max-sessions", type=int, default=1024, help="transport/unicast/max_sessions")
-    p.add_argument("--accept-pending", type=int, default=400, help="transport/unicast/accept_pending (accept backlog)")
+    p.add_argument("--listen", action="append", default=None,
+                   help="endpoint, repeatable (default: the config file's listen/endpoints, else tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", default=os.environ.get("LSP_ROUTER_CONFIG") or None,
+                   help="json5 config file (default: $LSP_ROUTER_CONFIG, else none; see deploy/zenoh/router*.json5)")
+    p.add_argument("--max-sessions", type=int, default=None,
+                   help="transport/unicast/max_sessions (default: the config file's, else 1024)")
+    p.add_argument("--accept-pending", type=int, default=None,
+                   help="transport/unicast/accept_pending, the accept backlog (default: the config file's, else 400)")
     p.add_argument("--namespace", "--run", dest="namespace", default=None, metavar="NAME",
                    help="also announce alive/router/<id> in this run's namespace (default: announce nothing)")
     p.add_argument("--id", default="0", help="router id in alive/router/<id>")
@@ -167,8 +180,6 @@ def _learner_flags(p) -> None:
 
 def _highlevel_flags(p) -> None:
     g = p.add_argument_group("high level (--kind highlevel)", "flags of `lsp highlevel actor` for the pool's actors")
-    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
-                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --kind highlevel)")
     g.add_argument("--method", default="none", choices=DISTRIBUTED_METHODS,
                    help="Section 3 integration (lsp_core/highlevel/methods.py; default: none)")
     add_preset_flag(g, "paper", "SAC and task preset (App. C.4; tiny: CI)", STAGE_PRESETS["highlevel"], "high-level SAC")
@@ -192,8 +203,6 @@ def _up_flags(p) -> None:
                    help="stop when the launcher sees no router within this long (default 60)")
     _env_flags(p, None, "tracking for --algo vmpo, gototargets for sac")
     g = p.add_argument_group("high level (--algo sac)", "what the SAC actors and learner train on (paper Sec. 3, App. C.4)")
-    g.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR",
-                   help="run dir with vae.pt: the frozen kinematic low level (default: none; needed for --algo sac)")
     g.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
                    help="run dir with prior.pt to serve (default: --vae-run-dir, when the method queries the prior); "
                    "given, `lsp serve prior` always starts")
@@ -208,12 +217,14 @@ def cmd_router(args) -> int:
 
     _logging()
     try:
-        cfg = RouterConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.zenoh_config,
-                           max_sessions=args.max_sessions, accept_pending=args.accept_pending, run=args.namespace,
-                           ident=args.id)
+        cfg = RouterConfig(listen=args.listen, config_file=args.zenoh_config, max_sessions=args.max_sessions,
+                           accept_pending=args.accept_pending, run=args.namespace, ident=args.id)
         return serve(cfg)
-    except (ValueError, zenoh.ZError) as exc:      # bad flags, or the endpoint cannot be bound (in use, bad address)
-        raise ConfigError(f"cannot serve on {args.listen or ['tcp/127.0.0.1:7447']}: {str(exc).split(' at /')[0]}") from None
+    except ValueError as exc:                      # bad flags, or a config file without listen endpoints
+        raise ConfigError(str(exc)) from None
+    except zenoh.ZError as exc:                    # the endpoint cannot be bound (in use, bad address)
+        where = args.listen or (f"the endpoints of {args.zenoh_config}" if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+        raise ConfigError(f"cannot serve on {where}: {str(exc).split(' at /')[0]}") from None
 
 
 def cmd_actor(args) -> int:
@@ -345,6 +356,7 @@ def demo_lowlevel(args, out_dir: Path) -> dict:
 
     args.data = getattr(args, "store", None) or getattr(args, "data", None)
     args.task, args.latents = "tracking", "auto"
+    args.vae_run_dir = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
     args.updates, args.seconds, args.run_dir = None, 45.0, str(out_dir / "lowlevel")
     start = time.monotonic()
