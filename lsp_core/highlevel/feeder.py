@@ -32,7 +32,7 @@ class ReplayFeeder:
 
     def __init__(self, cfg, obs_dim: int, act_dim: int, seed: int = 0, context: int = 0, regularize=None) -> None:
         self.cfg, self.obs_dim, self.act_dim, self.context = cfg, obs_dim, act_dim, context
-        fields = {"obs": (obs_dim,), "action": (act_dim,), "reward": (), "next_obs": (obs_dim,), "done": ()}
+        fields = {"obs": (obs_dim,), "actions": (act_dim,), "rewards": (), "next_obs": (obs_dim,), "terminated": ()}
         if cfg.option_length > 1:
             fields.update(step_index=(), discount=())
         if context > 0:
@@ -74,8 +74,8 @@ class ReplayFeeder:
                         reason, msg["actor_id"], sorted(k for k in msg if isinstance(msg[k], np.ndarray)),
                         (self.obs_dim, self.act_dim), self.cfg.option_length, self.context)
             return
-        rows = dict(obs=msg["obs"], action=msg["actions"], reward=msg["rewards"], next_obs=msg["next_obs"],
-                    done=msg["terminated"].astype(np.float32))
+        rows = dict(obs=msg["obs"], actions=msg["actions"], rewards=msg["rewards"], next_obs=msg["next_obs"],
+                    terminated=msg["terminated"].astype(np.float32))
         if self.cfg.option_length > 1:
             rows.update(step_index=msg["step_index"].astype(np.float32), discount=msg["discount"])
         if self.context:

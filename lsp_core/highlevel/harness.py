@@ -98,15 +98,15 @@ class OptionSteps:
         out, ret = [], 0.0
         for back, (obs, action, step_index, reward, context, context_len) in enumerate(reversed(steps), 1):
             ret = reward + gamma * ret
-            out.append({"obs": obs, "action": action, "step_index": step_index, "reward": ret, "next_obs": next_obs,
-                        "done": float(terminated), "discount": gamma ** back, "context": context,
+            out.append({"obs": obs, "actions": action, "step_index": step_index, "rewards": ret, "next_obs": next_obs,
+                        "terminated": float(terminated), "discount": gamma ** back, "context": context,
                         "context_len": context_len})
         return out
 
 
 def make_replay(cfg: HighLevelConfig, obs_dim: int, dim: int) -> ReplayBuffer:
     return ReplayBuffer(min(cfg.sac.replay_size, cfg.total_samples), {
-        "obs": (obs_dim,), "action": (dim,), "reward": (), "next_obs": (obs_dim,), "done": (), "discount": (),
+        "obs": (obs_dim,), "actions": (dim,), "rewards": (), "next_obs": (obs_dim,), "terminated": (), "discount": (),
         "step_index": (), "context": (cfg.prior_context, dim), "context_len": ()})
 
 

@@ -14,7 +14,7 @@ import torch
 
 
 class ReplayBuffer:
-    """Ring buffer: ``fields`` maps a name to an item shape, e.g. {"obs": (38,), "reward": ()}."""
+    """Ring buffer: ``fields`` maps a name to an item shape, e.g. {"obs": (38,), "rewards": ()}."""
 
     def __init__(self, capacity: int, fields: dict[str, tuple[int, ...]]) -> None:
         if capacity < 1:

@@ -9,12 +9,14 @@ Two extensions, both from Section 3, enter through the batch (compose, don't sub
 - Regularize (Sec. 3.2): with ``batch["prior_z0"]`` [B,D] and ``batch["reg_weight"]`` (delta), the
   policy loss gains delta * -log pi_hi(z0 | s) (forward KL to the prior up to its constant).
 - Step-conditioned critic (Sec. 3.3, Whitney et al. 2020): with ``option_length`` k > 1 the critics
-  take (s_t, z_{t-i}, i) (i one-hot); ``batch["discount"]`` holds gamma^(k-i) and ``batch["reward"]``
+  take (s_t, z_{t-i}, i) (i one-hot); ``batch["discount"]`` holds gamma^(k-i) and ``batch["rewards"]``
   the discounted reward sum to the option's end, so the target is R + gamma^(k-i) V(s_{t+k-i}); the
   policy is scored with Q(s, z, 0).
 
-Batch keys (float32 tensors): obs [B,O], action [B,D], reward [B], next_obs [B,O], done [B] (1 = no
-bootstrap), optional discount [B], step_index [B], prior_z0 [B,D], reg_weight [] or [B].
+Batch keys (float32 tensors), the names of the ``transitions`` wire message and the replay buffer (one
+transition record from the env step to the gradient step): obs [B,O], actions [B,D], rewards [B], next_obs [B,O],
+terminated [B] (1 = no bootstrap), optional discount [B], step_index [B], context [B,c,D], context_len [B],
+prior_z0 [B,D], reg_weight [] or [B].
 """
 from __future__ import annotations
 
@@ -207,14 +209,14 @@ class SACLearner:
         ``self.generator``), the target critics at (s', z', 0) (a new option starts, Sec. 3.3), per-row
         ``discount`` (gamma when absent) and the current temperature."""
         discount = batch.get("discount")
-        discount = torch.full_like(batch["reward"], self.cfg.gamma) if discount is None else discount
+        discount = torch.full_like(batch["rewards"], self.cfg.gamma) if discount is None else discount
         next_z, next_logp = self.policy.sample(batch["next_obs"], self.generator)
         tq1, tq2 = self.critic_target(batch["next_obs"], next_z, None)
-        return soft_q_target(batch["reward"], batch["done"], discount, tq1, tq2, next_logp, self.log_alpha.exp())
+        return soft_q_target(batch["rewards"], batch["terminated"], discount, tq1, tq2, next_logp, self.log_alpha.exp())
 
     def _critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
         target = self.td_target(batch)
-        q1, q2 = self.critic(batch["obs"], batch["action"], batch.get("step_index"))
+        q1, q2 = self.critic(batch["obs"], batch["actions"], batch.get("step_index"))
         loss = 0.5 * ((q1 - target).square().mean() + (q2 - target).square().mean())
         return loss, {"loss/critic": loss.detach(), "sac/q_mean": q1.detach().mean(), "sac/target_mean": target.mean()}
 

@@ -182,9 +182,9 @@ class HighLevelStepper:
             steps += self.task.n
         if not rows:
             return None, steps
-        out = {"obs": np.stack([r["obs"] for r in rows]), "actions": np.stack([r["action"] for r in rows]),
-               "rewards": np.array([r["reward"] for r in rows]), "next_obs": np.stack([r["next_obs"] for r in rows]),
-               "terminated": np.array([r["done"] for r in rows]) > 0.5}
+        out = {"obs": np.stack([r["obs"] for r in rows]), "actions": np.stack([r["actions"] for r in rows]),
+               "rewards": np.array([r["rewards"] for r in rows]), "next_obs": np.stack([r["next_obs"] for r in rows]),
+               "terminated": np.array([r["terminated"] for r in rows]) > 0.5}
         out = {k: v if k == "terminated" else v.astype(np.float32) for k, v in out.items()}
         if self.k > 1:
             out["step_index"] = np.array([r["step_index"] for r in rows], np.int32)

@@ -103,28 +103,28 @@ def test_replay_state_round_trip_restores_items_cursor_and_count(tmp_path):
     from lsp_core.highlevel.replay import ReplayBuffer
     from lsp_core.runio import load_torch, save_torch
 
-    fields = {"obs": (2,), "reward": ()}
+    fields = {"obs": (2,), "rewards": ()}
     replay = ReplayBuffer(4, fields)
-    replay.add(obs=np.arange(10).reshape(5, 2), reward=np.arange(5))     # wraps: items 4,1,2,3; cursor 1
+    replay.add(obs=np.arange(10).reshape(5, 2), rewards=np.arange(5))     # wraps: items 4,1,2,3; cursor 1
     save_torch(tmp_path / "replay.pt", replay.state_dict())
     same = ReplayBuffer(4, fields)
     same.load_state_dict(load_torch(tmp_path / "replay.pt"))           # weights_only load works
     assert (len(same), same.cursor, same.num_added) == (4, 1, 5)
-    np.testing.assert_array_equal(same.data["reward"], [4, 1, 2, 3])
-    same.add(obs=np.zeros((1, 2)), reward=[9.0])                        # the next item overwrites the oldest
-    np.testing.assert_array_equal(same.data["reward"], [4, 9, 2, 3])
+    np.testing.assert_array_equal(same.data["rewards"], [4, 1, 2, 3])
+    same.add(obs=np.zeros((1, 2)), rewards=[9.0])                        # the next item overwrites the oldest
+    np.testing.assert_array_equal(same.data["rewards"], [4, 9, 2, 3])
     bigger = ReplayBuffer(8, fields)                                    # a full ring unrolls oldest-first
     bigger.load_state_dict(replay.state_dict())
-    np.testing.assert_array_equal(bigger.data["reward"][:4], [1, 2, 3, 4])
+    np.testing.assert_array_equal(bigger.data["rewards"][:4], [1, 2, 3, 4])
     assert (len(bigger), bigger.cursor, bigger.num_added) == (4, 4, 5)
     partial = ReplayBuffer(4, fields)
-    partial.add(obs=np.ones((2, 2)), reward=[1.0, 2.0])
+    partial.add(obs=np.ones((2, 2)), rewards=[1.0, 2.0])
     state = partial.state_dict()
     assert state["data"]["obs"].shape == (2, 2)                        # only the filled part is saved
     with pytest.raises(ValueError, match="field 'obs' has shape"):
-        ReplayBuffer(4, {"obs": (3,), "reward": ()}).load_state_dict(state)
+        ReplayBuffer(4, {"obs": (3,), "rewards": ()}).load_state_dict(state)
     with pytest.raises(ValueError, match="missing fields \\['done'\\]"):
-        ReplayBuffer(4, {**fields, "done": ()}).load_state_dict(state)
+        ReplayBuffer(4, {**fields, "terminated": ()}).load_state_dict(state)
     with pytest.raises(ValueError, match="does not fit capacity 1"):
         ReplayBuffer(1, fields).load_state_dict(state)
     with pytest.raises(ValueError, match="missing \\['num_added'\\]"):
@@ -143,7 +143,7 @@ def test_replay_feeder_follows_the_warmup_and_update_schedule():
         while (batch := feeder.next_batch(version=len(batches))) is not None:
             batches.append(batch)
     assert len(batches) == 3 * 3                              # hand count: 3 steps each at 20 (warm-up's end), 30, 40
-    assert batches[0]["obs"].shape == (4, 3) and batches[0]["done"].dtype == torch.float32
+    assert batches[0]["obs"].shape == (4, 3) and batches[0]["terminated"].dtype == torch.float32
     assert feeder.counts["from_actor_0"] == 25 and feeder.counts["from_actor_1"] == 20
     feeder.add({**_transitions(obs_dim=4), "kind": "transitions"})
     assert feeder.counts["dropped_shape"] == 1 and feeder.replay.num_added == 45

@@ -52,9 +52,9 @@ def _unroll(steps=3, batch=8, seed=0):
 def _sac_batch(n=32, seed=0):
     rng = np.random.default_rng(seed)
     return {"obs": torch.as_tensor(rng.normal(size=(n, 3)), dtype=torch.float32),
-            "action": torch.as_tensor(rng.uniform(-1, 1, (n, 2)), dtype=torch.float32),
-            "reward": torch.as_tensor(rng.normal(size=n), dtype=torch.float32),
-            "next_obs": torch.as_tensor(rng.normal(size=(n, 3)), dtype=torch.float32), "done": torch.zeros(n)}
+            "actions": torch.as_tensor(rng.uniform(-1, 1, (n, 2)), dtype=torch.float32),
+            "rewards": torch.as_tensor(rng.normal(size=n), dtype=torch.float32),
+            "next_obs": torch.as_tensor(rng.normal(size=(n, 3)), dtype=torch.float32), "terminated": torch.zeros(n)}
 
 
 def _finite(metrics: dict) -> bool:

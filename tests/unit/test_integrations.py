@@ -58,7 +58,7 @@ def test_step_conditioned_transitions_worked_example():
     for i, r in enumerate([1.0, 0.0, 2.0]):
         pending.add(0, np.array([i], np.float32), np.array([9.0]), i, r, np.zeros((1, 1)), 0)
     rows = {int(r["step_index"]): r for r in pending.flush(0, np.array([3.0]), False, 0.5)}
-    assert [rows[i]["reward"] for i in range(3)] == [1.5, 1.0, 2.0]
+    assert [rows[i]["rewards"] for i in range(3)] == [1.5, 1.0, 2.0]
     assert [rows[i]["discount"] for i in range(3)] == [0.125, 0.25, 0.5]
     assert all(rows[i]["next_obs"][0] == 3.0 and rows[i]["obs"][0] == i for i in range(3))
 

@@ -121,11 +121,9 @@ def test_actor_step_logic_and_harness_give_identical_options_transitions(tiny_mo
     fields, taken = actor.collect(trainer.learner.policy, torch.Generator().manual_seed(seed), samples=0)
     count = len(trainer.replay)
     assert taken == steps * n and count == len(fields["obs"]) > n
-    names = {"obs": "obs", "action": "actions", "reward": "rewards", "next_obs": "next_obs", "step_index": "step_index",
-             "discount": "discount"}
-    for ours, theirs in names.items():
-        np.testing.assert_array_equal(trainer.replay.data[ours][:count], fields[theirs], err_msg=ours)
-    np.testing.assert_array_equal(trainer.replay.data["done"][:count], fields["terminated"].astype(np.float32))
+    for name in ("obs", "actions", "rewards", "next_obs", "step_index", "discount"):   # one record, the same names
+        np.testing.assert_array_equal(trainer.replay.data[name][:count], fields[name], err_msg=name)
+    np.testing.assert_array_equal(trainer.replay.data["terminated"][:count], fields["terminated"].astype(np.float32))
 
 
 def test_method_table_is_what_every_path_reads():

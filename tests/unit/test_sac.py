@@ -45,8 +45,8 @@ def _bandit_batch(rng, n, learner=None):
     obs = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
     act = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
     reward = -np.square(act - 0.8 * obs).sum(-1)
-    return {"obs": obs, "action": act, "reward": reward.astype(np.float32), "next_obs": obs,
-            "done": np.ones(n, np.float32)}
+    return {"obs": obs, "actions": act, "rewards": reward.astype(np.float32), "next_obs": obs,
+            "terminated": np.ones(n, np.float32)}
 
 
 def _bandit_return(learner, rng):
@@ -59,7 +59,7 @@ def test_sac_learns_contextual_bandit_better_than_untrained():
     """Reward -(a - 0.8 s)^2, terminal transitions: Q must learn the reward and the policy its argmax."""
     rng = np.random.default_rng(0)
     learner = SACLearner(SACConfig(hidden=64, layers=2, lr=3e-3, init_temperature=0.01), obs_dim=2, act_dim=2, seed=0)
-    replay = ReplayBuffer(5000, {"obs": (2,), "action": (2,), "reward": (), "next_obs": (2,), "done": ()})
+    replay = ReplayBuffer(5000, {"obs": (2,), "actions": (2,), "rewards": (), "next_obs": (2,), "terminated": ()})
     replay.add(**_bandit_batch(rng, 5000))
     before = _bandit_return(learner, np.random.default_rng(1))
     for _ in range(600):
@@ -72,9 +72,9 @@ def test_sac_learns_contextual_bandit_better_than_untrained():
 def test_sac_state_dict_round_trip_and_refuses_other_shapes():
     a = SACLearner(SACConfig(hidden=16, layers=2), obs_dim=3, act_dim=2, seed=0)
     rng = np.random.default_rng(0)
-    replay = ReplayBuffer(64, {"obs": (3,), "action": (2,), "reward": (), "next_obs": (3,), "done": ()})
-    replay.add(obs=rng.normal(size=(64, 3)), action=rng.uniform(-1, 1, (64, 2)), reward=rng.normal(size=64),
-               next_obs=rng.normal(size=(64, 3)), done=np.zeros(64))
+    replay = ReplayBuffer(64, {"obs": (3,), "actions": (2,), "rewards": (), "next_obs": (3,), "terminated": ()})
+    replay.add(obs=rng.normal(size=(64, 3)), actions=rng.uniform(-1, 1, (64, 2)), rewards=rng.normal(size=64),
+               next_obs=rng.normal(size=(64, 3)), terminated=np.zeros(64))
     a.step(replay.sample(32, rng))
     b = SACLearner(SACConfig(hidden=16, layers=2), obs_dim=3, act_dim=2, seed=5)
     b.load_state_dict(a.state_dict())
@@ -91,8 +91,8 @@ def test_regularize_term_pulls_policy_towards_prior_samples():
     learner = SACLearner(SACConfig(hidden=32, layers=2, lr=3e-3, init_temperature=1e-4), obs_dim=2, act_dim=2, seed=0)
     obs = torch.zeros(64, 2)
     z0 = torch.full((64, 2), 0.7)
-    batch = {"obs": obs, "action": torch.zeros(64, 2), "reward": torch.zeros(64), "next_obs": obs,
-             "done": torch.ones(64), "prior_z0": z0, "reg_weight": torch.tensor(1.0)}
+    batch = {"obs": obs, "actions": torch.zeros(64, 2), "rewards": torch.zeros(64), "next_obs": obs,
+             "terminated": torch.ones(64), "prior_z0": z0, "reg_weight": torch.tensor(1.0)}
     start = learner.policy.act(obs[:1], deterministic=True)
     for _ in range(200):
         learner.step(batch)
@@ -101,13 +101,13 @@ def test_regularize_term_pulls_policy_towards_prior_samples():
 
 
 def test_replay_rejects_wrong_shapes_and_missing_fields():
-    replay = ReplayBuffer(4, {"obs": (2,), "reward": ()})
+    replay = ReplayBuffer(4, {"obs": (2,), "rewards": ()})
     with pytest.raises(ValueError, match="'obs' has shape"):
-        replay.add(obs=np.zeros((3, 5)), reward=np.zeros(3))
-    with pytest.raises(ValueError, match="missing fields \\['reward'\\]"):
+        replay.add(obs=np.zeros((3, 5)), rewards=np.zeros(3))
+    with pytest.raises(ValueError, match="missing fields \\['rewards'\\]"):
         replay.add(obs=np.zeros((3, 2)))
-    replay.add(obs=np.arange(10).reshape(5, 2), reward=np.arange(5))  # wraps: capacity 4
-    assert len(replay) == 4 and replay.num_added == 5 and replay.data["reward"][0] == 4
+    replay.add(obs=np.arange(10).reshape(5, 2), rewards=np.arange(5))  # wraps: capacity 4
+    assert len(replay) == 4 and replay.num_added == 5 and replay.data["rewards"][0] == 4
 
 
 def test_soft_q_target_hand_worked():
@@ -145,8 +145,8 @@ def test_learner_critic_target_and_loss_hand_worked():
     with torch.no_grad():
         learner.policy.trunk.output.weight.zero_()
         learner.policy.trunk.output.bias.copy_(torch.tensor([0.3, 0.3, math.log(0.2), math.log(0.2)]))
-    batch = {"obs": torch.randn(3, 3), "action": torch.rand(3, 2), "reward": torch.tensor([1.0, -2.0, 0.5]),
-             "next_obs": torch.randn(3, 3), "done": torch.tensor([0.0, 0.0, 1.0]),
+    batch = {"obs": torch.randn(3, 3), "actions": torch.rand(3, 2), "rewards": torch.tensor([1.0, -2.0, 0.5]),
+             "next_obs": torch.randn(3, 3), "terminated": torch.tensor([0.0, 0.0, 1.0]),
              "discount": torch.tensor([0.9, 0.6, 0.3]), "step_index": torch.tensor([2.0, 1.0, 0.0])}
     replay_gen = torch.Generator().manual_seed(0)
     replay_gen.set_state(learner.generator.get_state())

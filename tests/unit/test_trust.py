@@ -73,7 +73,7 @@ def test_poisoned_transitions_leave_the_sac_policy_finite(tmp_path):
     before = {k: v.clone() for k, v in learner.policy.state_dict().items()}
     core.ingest([batch() for _ in range(2)])
     good = core.feeder.replay.sample(8, rng)
-    poisoned = {k: torch.full_like(v, 3e38) if k in ("obs", "reward", "next_obs") else v for k, v in good.items()}
+    poisoned = {k: torch.full_like(v, 3e38) if k in ("obs", "rewards", "next_obs") else v for k, v in good.items()}
     assert learner.step(poisoned)["train/skipped_nonfinite"] == 1 and learner.version == 0
     assert all(torch.equal(v, before[k]) for k, v in learner.policy.state_dict().items())
     assert "train/skipped_nonfinite" not in learner.step(good) and learner.version == 1 and _finite(learner.policy)
