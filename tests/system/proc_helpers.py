@@ -1,10 +1,12 @@
 """Shared pieces of the tests that run real lsp processes: polling, finding and stopping children."""
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
 import subprocess
+import sys
 import time
 
 import psutil
@@ -47,3 +49,25 @@ def stop_group(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
     return proc.returncode
+
+
+@contextlib.contextmanager
+def lowlevel_pool(store_path, run_dir, namespace: str, peer_name: str):
+    """A real ``lsp up`` low-level pool (router, V-MPO learner, 2 actors x 2 envs, tiny preset, checkpoints every
+    second) on a free loopback port, and a bus session of this test on its namespace. Yields
+    ``(proc, bus, monitor, endpoint)``; afterwards stops the pool and kills anything it left behind."""
+    from services.bus.session import Bus, BusConfig
+    from services.launch.supervisor import StatusMonitor, free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, "-m", "services.cli", "up", "--namespace", namespace, "--listen", endpoint, "--actors", "2",
+            "--envs-per-actor", "2", "--preset", "tiny", "--data", str(store_path), "--latents", "no",
+            "--run-dir", str(run_dir), "--learner-arg=--checkpoint-every-s", "--learner-arg=1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with Bus(BusConfig(connect=[endpoint], run=namespace, open_timeout_s=60), "status", peer_name) as bus:
+            yield proc, bus, StatusMonitor(bus), endpoint
+    finally:
+        stop_group(proc)
+        for leftover in psutil.Process().children(recursive=True):   # nothing may outlive the test
+            leftover.kill()

@@ -9,33 +9,20 @@ import subprocess
 import sys
 
 import msgpack
-import psutil
 import pytest
 import torch
 import zenoh
 
 from lsp_core import wire
-from services.bus.session import Bus, BusConfig
-from services.launch.supervisor import StatusMonitor, free_port
 
-from proc_helpers import child as _child, service as _service, stop_group, until as _until
+from proc_helpers import child as _child, lowlevel_pool, service as _service, until as _until
 
 
 @pytest.fixture
 def up(small_store, tmp_path):
-    port, run = free_port(), f"faults{os.getpid()}"
-    endpoint = f"tcp/127.0.0.1:{port}"
-    argv = [sys.executable, "-m", "services.cli", "up", "--namespace", run, "--listen", endpoint, "--actors", "2",
-            "--envs-per-actor", "2", "--preset", "tiny", "--data", str(small_store.path), "--latents", "no",
-            "--run-dir", str(tmp_path / "run"), "--learner-arg=--checkpoint-every-s", "--learner-arg=1"]
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        with Bus(BusConfig(connect=[endpoint], run=run, open_timeout_s=60), "status", "test") as bus:
-            yield proc, bus, StatusMonitor(bus), tmp_path / "run", (run, endpoint)
-    finally:
-        stop_group(proc)
-        for child in psutil.Process().children(recursive=True):   # nothing may outlive the test
-            child.kill()
+    run = f"faults{os.getpid()}"
+    with lowlevel_pool(small_store.path, tmp_path / "run", run, "test") as (proc, bus, monitor, endpoint):
+        yield proc, bus, monitor, tmp_path / "run", (run, endpoint)
 
 
 def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
