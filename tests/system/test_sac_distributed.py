@@ -123,7 +123,7 @@ def test_replay_state_round_trip_restores_items_cursor_and_count(tmp_path):
     assert state["data"]["obs"].shape == (2, 2)                        # only the filled part is saved
     with pytest.raises(ValueError, match="field 'obs' has shape"):
         ReplayBuffer(4, {"obs": (3,), "rewards": ()}).load_state_dict(state)
-    with pytest.raises(ValueError, match="missing fields \\['done'\\]"):
+    with pytest.raises(ValueError, match="missing fields \\['terminated'\\]"):
         ReplayBuffer(4, {**fields, "terminated": ()}).load_state_dict(state)
     with pytest.raises(ValueError, match="does not fit capacity 1"):
         ReplayBuffer(1, fields).load_state_dict(state)
