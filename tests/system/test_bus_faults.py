@@ -73,9 +73,15 @@ def test_lowlevel_pool_survives_actor_and_learner_kills_and_bad_messages(up):
     resumed_version = int(resumed.group(1))
     assert resumed_version > 0
     assert _until(lambda: _service(monitor.snapshot(), "learner").get("policy_version", 0) > resumed_version + 1, 60)
-    for path in (run_dir / "checkpoints").glob("learner_*.pt"):
-        state = torch.load(path, weights_only=True)
+    loaded = 0
+    for path in sorted((run_dir / "checkpoints").glob("learner_*.pt")):
+        try:
+            state = torch.load(path, weights_only=True)
+        except FileNotFoundError:          # the running learner's rotation removed it after the glob
+            continue
         assert state["algo"] == "vmpo" and int(path.stem.split("_")[1]) == state["version"]
+        loaded += 1
+    assert loaded >= 1, "no checkpoint to read back"
 
     # kill -9 the router: the launcher restarts it, every client reconnects, training goes on
     router = _child(proc, r"services.cli router")
