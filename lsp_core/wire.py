@@ -72,7 +72,7 @@ RETURN_BOUND, LOG_PROB_BOUND = 1e9, 1e6
 # |value| caps per float field (see the module docstring); a field absent from a kind is not checked there
 BOUNDS: dict[str, dict[str, float]] = {
     "unroll": {"obs_policy": OBS_BOUND, "obs_value_extra": OBS_BOUND, "actions": VMPO_ACTION_BOUND,
-               "rewards": REWARD_BOUND},
+               "rewards": REWARD_BOUND, "final_obs_policy": OBS_BOUND, "final_obs_value_extra": OBS_BOUND},
     "transitions": {"obs": OBS_BOUND, "next_obs": OBS_BOUND, "actions": LATENT_BOUND, "rewards": REWARD_BOUND,
                     "context": LATENT_BOUND},
     "prior_reply": {"latents": LATENT_BOUND, "root_xy": OBS_BOUND, "log_prob": LOG_PROB_BOUND},
@@ -481,9 +481,6 @@ def _check_unroll_shapes(msg: dict) -> None:
         raise WireError("reward_names", f"{len(msg['reward_names'])} names for {msg['rewards'].shape[2]} reward columns")
     if len(msg["episode_lengths"]) != len(msg["episode_returns"]):
         raise WireError("episode_returns", "not as many entries as episode_lengths")
-    for name in ("obs_policy", "obs_value_extra", "actions", "rewards"):
-        if not np.isfinite(msg[name]).all():
-            raise WireError(name, "holds NaN or inf")
     _check_unroll_final_obs(msg)
 
 
@@ -503,8 +500,6 @@ def _check_unroll_final_obs(msg: dict) -> None:
         if msg[name].shape != (rows, msg[source].shape[2]):
             raise WireError(name, f"shape {msg[name].shape}, expected {(rows, msg[source].shape[2])} (from final_index, "
                                   f"{source})")
-        if not np.isfinite(msg[name]).all():
-            raise WireError(name, "holds NaN or inf")
     steps, batch = msg["truncated"].shape
     if rows and ((index < 0).any() or (index[:, 0] >= steps).any() or (index[:, 1] >= batch).any()):
         raise WireError("final_index", f"holds (t, b) outside ({steps}, {batch})")
@@ -515,7 +510,7 @@ def _check_unroll_final_obs(msg: dict) -> None:
 
 
 def _check_transition_shapes(msg: dict) -> None:
-    """Cross-field checks of a transitions batch: N and O agree everywhere, values finite."""
+    """Cross-field checks of a transitions batch: N and O agree everywhere (values: :func:`check_bounds`)."""
     count, obs_dim = msg["obs"].shape
     if count < 1:
         raise WireError("obs", f"shape {msg['obs'].shape} holds no transitions")
@@ -525,9 +520,6 @@ def _check_transition_shapes(msg: dict) -> None:
             raise WireError(name, f"shape {msg[name].shape} does not start with {lead} (from obs)")
     if len(msg["episode_lengths"]) != len(msg["episode_returns"]):
         raise WireError("episode_returns", "not as many entries as episode_lengths")
-    for name in ("obs", "next_obs", "actions", "rewards"):
-        if not np.isfinite(msg[name]).all():
-            raise WireError(name, "holds NaN or inf")
     _check_transition_extensions(msg, count)
 
 
@@ -547,8 +539,6 @@ def _check_transition_extensions(msg: dict, count: int) -> None:
         act = msg["actions"].shape[1:]
         if msg["context"].shape[0] != count or msg["context"].shape[2:] != act:
             raise WireError("context", f"shape {msg['context'].shape}, expected ({count}, c, {act[0] if act else '?'})")
-        if not np.isfinite(msg["context"]).all():
-            raise WireError("context", "holds NaN or inf")
     if "context_len" in msg:
         width = msg["context"].shape[1] if "context" in msg else None
         if width is None or msg["context_len"].shape != (count,):
