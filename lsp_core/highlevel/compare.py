@@ -64,7 +64,9 @@ def paired_difference(returns, baseline, level: float = 0.95, num_resamples: int
 def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none") -> dict:
     """Per method: final returns per seed, their mean and spread, the mean over the curve (AUC) and the
     samples per run; with ``baseline`` among the methods, every other method also gets ``vs_<baseline>``,
-    the :func:`paired_difference` of its final returns (and ``auc_vs_<baseline>`` of its AUCs), seed by seed."""
+    the :func:`paired_difference` of its final returns (and ``auc_vs_<baseline>`` of its AUCs), seed by seed;
+    where the curves carry ``train/reward_per_sample`` (the harness's training reward), ``seed_train_reward`` and
+    ``train_vs_<baseline>`` do the same for the reward collected while training (exploration included)."""
     out = {}
     for method, runs in curves.items():
         finals = [run[-1]["mean_return"] for run in runs]
@@ -72,12 +74,16 @@ def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none"
         out[method] = {"mean_return": float(np.mean(finals)), "std_return": float(np.std(finals)),
                        "seed_returns": [float(f) for f in finals], "auc_return": float(np.mean(auc)),
                        "seed_auc": [float(a) for a in auc], "samples": int(runs[0][-1]["samples"])}
+        if all("train/reward_per_sample" in run[-1] for run in runs):
+            out[method]["seed_train_reward"] = [float(run[-1]["train/reward_per_sample"]) for run in runs]
     if baseline in out:
         base = out[baseline]
         for method, row in out.items():
             if method != baseline and len(row["seed_returns"]) == len(base["seed_returns"]):
                 row[f"vs_{baseline}"] = paired_difference(row["seed_returns"], base["seed_returns"])
                 row[f"auc_vs_{baseline}"] = paired_difference(row["seed_auc"], base["seed_auc"])
+                if "seed_train_reward" in row and "seed_train_reward" in base:
+                    row[f"train_vs_{baseline}"] = paired_difference(row["seed_train_reward"], base["seed_train_reward"])
     return out
 
 

@@ -7,7 +7,9 @@ random latents during warm-up) decides for envs whose option ended, the option c
 replay with the step-conditioned fields of Sec. 3.3 (step index i, reward sum to the option's end,
 discount gamma^(k-i)); every ``samples_per_update`` samples SAC takes ``grad_steps`` steps.
 Evaluation (App. C.4): every ``eval_every`` samples, ``eval_episodes`` instances with fixed
-per-instance seeds, deterministic policy, one episode each; the mean return is the curve point.
+per-instance seeds, deterministic policy, one episode each; the mean return is the curve point. Each point also
+carries ``train/reward_per_sample``, the task reward of every training step so far (prior segments of Explore and
+the warm-up's uniform latents included) over the samples: what exploration collects, not what the policy does.
 
 Tasks: the kinematic character (:mod:`~lsp_core.highlevel.kinematic_tasks`) or the physics humanoid with a frozen
 pi_lo (:mod:`~lsp_core.highlevel.physics_tasks`); method ``raw`` (App. "SAC and Action Repeat": SAC on raw
@@ -241,6 +243,7 @@ class HighLevelTrainer:
         self.stepper = TransferStepper(self.task, make_controller(cfg, n, dim, prior_source), self.explore,
                                        cfg.prior_context, cfg.sac.gamma, [seed * 100_003 + i for i in range(n)])
         self.samples, self.grad_steps_taken, self.next_eval = 0, 0, 0
+        self.train_reward = 0.0  # task reward summed over every training step of every env (exploration included)
         self.curve: list[dict] = []
         self.metrics: dict = {}
 
@@ -251,7 +254,8 @@ class HighLevelTrainer:
         return self.learner.policy.act(torch.as_tensor(obs), False, self.generator).numpy()
 
     def _env_step(self) -> None:
-        rows, _, _ = self.stepper.step(self._choose, self.samples)
+        rows, reward, _ = self.stepper.step(self._choose, self.samples)
+        self.train_reward += float(np.sum(reward))
         if rows:
             self.replay.add(**{k: np.stack([r[k] for r in rows]) for k in rows[0]})
         self.samples += self.task.n
@@ -289,6 +293,7 @@ class HighLevelTrainer:
     def _evaluate(self, start: float) -> None:
         point = {"samples": self.samples, **evaluate(self.learner.policy, self.eval_task, self.cfg, self.prior),
                  "time/elapsed_s": round(time.time() - start, 2),
+                 "train/reward_per_sample": self.train_reward / max(1, self.samples),
                  **{k: v for k, v in floats(self.metrics).items() if "/" in k}}
         if self.explore is not None:
             point.update(self.explore.counts)
@@ -300,6 +305,7 @@ class HighLevelTrainer:
         """Learner, replay, counters, curve and random states (numpy states as JSON text: weights_only loads)."""
         state = {"learner": self.learner.state_dict(), "replay": self.replay.state_dict(), "samples": self.samples,
                  "grad_steps_taken": self.grad_steps_taken, "next_eval": self.next_eval, "curve": self.curve,
+                 "train_reward": self.train_reward,
                  "rng": json.dumps(self.rng.bit_generator.state), "generator": self.generator.get_state()}
         if self.explore is not None:
             state["explore"] = {"counts": dict(self.explore.counts), "rng": json.dumps(self.explore.rng.bit_generator.state)}
@@ -312,6 +318,7 @@ class HighLevelTrainer:
         self.grad_steps_taken = int(state["grad_steps_taken"]) if "grad_steps_taken" in state else \
             grad_steps_due(int(state["last_update"]), self.cfg.sac)
         self.next_eval, self.curve = int(state["next_eval"]), list(state["curve"])
+        self.train_reward = float(state.get("train_reward", 0.0))  # older checkpoints did not count it
         if "replay" in state:  # checkpoints before the replay was saved refill it instead
             self.replay.load_state_dict(state["replay"])
         if "rng" in state:

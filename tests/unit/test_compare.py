@@ -27,6 +27,12 @@ def test_summarise_pairs_each_method_with_none_by_seed():
     summary = summarise(curves)
     assert "vs_none" not in summary["none"]
     assert summary["explore"]["vs_none"]["per_seed"] == [1.0, 2.0, 3.0] and summary["explore"]["vs_none"]["mean"] == 2.0
+    assert "train_vs_none" not in summary["explore"]  # these curves carry no training reward
+    trained = {m: [[{**p, "train/reward_per_sample": p["mean_return"] / 100} for p in run] for run in runs]
+               for m, runs in curves.items()}
+    row = summarise(trained)["explore"]
+    assert row["seed_train_reward"] == [0.02, 0.04, 0.06]
+    assert row["train_vs_none"]["per_seed"] == pytest.approx([0.01, 0.02, 0.03])
 
 
 def test_paired_difference_hand_computed():
@@ -64,6 +70,7 @@ def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "curves.json").read_text())
     assert saved["curves"]["explore"][0][-1]["explore/prior_steps"] > 0
+    assert len(last["explore"]["train_vs_none"]["per_seed"]) == 1 and last["none"]["seed_train_reward"][0] >= 0
 
 
 def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path):

@@ -207,6 +207,8 @@ def cmd_compare(args) -> int:
     for method in methods:
         if "vs_none" in summary[method]:
             print(describe_difference(method, "none", summary[method]["vs_none"]))
+        if "train_vs_none" in summary[method]:
+            print("  reward per training sample: " + describe_difference(method, "none", summary[method]["train_vs_none"]))
     if args.json:
         print_json(summary_out)
     return 0
