@@ -56,6 +56,17 @@ def resolve_data(value: str | None) -> Path:
     return path
 
 
+QUICK_DEMO_SCALE = 0.25  # `lsp demo --quick`: every training budget at a quarter (the CI smoke run)
+
+
+def demo_budget(args, full: float) -> float:
+    """A demo step's training budget: ``full``, or ``QUICK_DEMO_SCALE`` of it under ``lsp demo --quick``."""
+    if getattr(args, "quick", False):
+        scaled = full * QUICK_DEMO_SCALE
+        return max(1, int(scaled)) if isinstance(full, int) else scaled
+    return full
+
+
 def print_json(obj) -> None:
     """Print one JSON object on one line (the last line of a --json command)."""
     from lsp_core.runio import _json_default

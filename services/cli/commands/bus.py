@@ -11,7 +11,7 @@ from pathlib import Path
 
 from lsp_core.highlevel.methods import DISTRIBUTED_METHODS
 from services.bus.session import add_bus_flags
-from services.cli.common import STAGE_PRESETS, ConfigError, add_data_flag, add_preset_flag, print_json
+from services.cli.common import STAGE_PRESETS, ConfigError, add_data_flag, add_preset_flag, demo_budget, print_json
 
 
 def _logging(level: str = "INFO") -> None:
@@ -358,7 +358,7 @@ def demo_lowlevel(args, out_dir: Path) -> dict:
     args.task, args.latents = "tracking", "auto"
     args.vae_run_dir = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
-    args.updates, args.seconds, args.run_dir = None, 45.0, str(out_dir / "lowlevel")
+    args.updates, args.seconds, args.run_dir = None, demo_budget(args, 45.0), str(out_dir / "lowlevel")
     start = time.monotonic()
     result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args), evaluate_steps=60)
     result["wall_s"] = round(time.monotonic() - start, 1)

@@ -20,6 +20,8 @@ def register(cli) -> None:
     p.add_argument("--run-dir", "--out", dest="run_dir", default="runs/demo", metavar="DIR", help="output folder")
     p.add_argument("--seed", type=int, default=0, help="seed of every step (models, episodes, training, planning)")
     p.add_argument("--only", default=None, help="comma-separated step titles (substring match) to run (default: all)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: every stage, each training budget at a quarter (what CI runs; default: off)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
 
 

@@ -13,7 +13,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, print_json, resolve_data
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, demo_budget, print_json, resolve_data
 
 SECTIONS = {"vae": "VAEConfig", "vae_train": "VAETrainConfig", "prior": "TransformerPriorConfig",
             "prior_train": "PriorTrainConfig"}
@@ -329,7 +329,8 @@ DEMO_VAE_STEPS, DEMO_PRIOR_STEPS = 800, 600  # below the tiny preset so each dem
 
 def _demo_vae(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_VAE_STEPS),
+    _run(["train", "vae", "--preset", "tiny", "--data", data, "--run-dir", str(run),
+          "--steps", str(demo_budget(args, DEMO_VAE_STEPS)),
           "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     _run(["encode", "--run-dir", str(run), "--data", data, "--no-progress"])
     args.models_run = str(run)
@@ -338,8 +339,8 @@ def _demo_vae(args, out_dir: Path) -> dict:
 
 def _demo_prior(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
-    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps", str(DEMO_PRIOR_STEPS),
-          "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
+    _run(["train", "prior", "--preset", "tiny", "--data", data, "--run-dir", str(run), "--steps",
+          str(demo_budget(args, DEMO_PRIOR_STEPS)), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"prior": str(run / "prior.pt")}
 
 
@@ -347,7 +348,7 @@ def _demo_eval(args, out_dir: Path) -> dict:
     data, run = _demo_data(args), out_dir / "models"
     _run(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"])
     _run(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "20", "--steps",
-          str(DEMO_PRIOR_STEPS), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
+          str(demo_budget(args, DEMO_PRIOR_STEPS)), "--seed", str(getattr(args, "seed", 0)), "--no-progress"])
     return {"plots": ", ".join(sorted(str(p) for p in (run / "plots").glob("*.png")))}
 
 

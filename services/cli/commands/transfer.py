@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from lsp_core.highlevel.methods import METHOD_NAMES
-from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, add_sampler_flags, print_json
+from services.cli.common import STAGE_PRESETS, add_data_flag, add_preset_flag, add_sampler_flags, demo_budget, print_json
 
 
 def register(cli) -> None:
@@ -361,17 +361,18 @@ def demo_transfer(args, out_dir: Path) -> dict:
     vae, prior, source = load_or_fit(models_run, models_run, args.store, out_dir / "transfer" / "models")
     models = {"vae": vae, "prior": prior, "lstm": None, "dataset": None, "source": source}
     out = out_dir / "transfer"
-    run_args = argparse.Namespace(preset="tiny", samples=2500, task="gototargets")
+    run_args = argparse.Namespace(preset="tiny", samples=demo_budget(args, 2500), task="gototargets")
     make_cfg, make_task = _makers(run_args, models)
 
     def small_cfg(method):
         import dataclasses
 
-        return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=500)
+        return dataclasses.replace(make_cfg(method), eval_episodes=10, eval_every=demo_budget(args, 500))
 
     summary, curves = compare(["none", "explore"], [getattr(args, "seed", 0)], small_cfg, make_task, models, log=print)
     png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
-    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32, max_steps=200,
+    plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32,
+                                   max_steps=demo_budget(args, 200),
                                    seed=getattr(args, "seed", 0))
     plan = run_plan(plan_args, models, out, log=print)
     return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
