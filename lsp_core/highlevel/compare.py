@@ -87,15 +87,15 @@ def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none"
     return out
 
 
-def describe_difference(method: str, baseline: str, diff: dict) -> str:
-    """One line for the terminal: mean paired difference, its intervals and the verdict."""
+def describe_difference(method: str, baseline: str, diff: dict, fmt: str = "+.3f") -> str:
+    """One line for the terminal: mean paired difference, its intervals and the verdict (numbers in ``fmt``)."""
     if diff["t_interval"] is None:
-        return f"{method} - {baseline}: {diff['mean']:+.3f} on 1 seed (no interval)"
+        return f"{method} - {baseline}: {diff['mean']:{fmt}} on 1 seed (no interval)"
     lo, hi = diff["t_interval"]
     blo, bhi = diff["bootstrap_interval"]
     verdict = "excludes 0" if diff["significant"] else "not significant"
-    return (f"{method} - {baseline}: {diff['mean']:+.3f} over {diff['seeds']} paired seeds, {diff['level']:.0%} t-interval "
-            f"[{lo:+.3f}, {hi:+.3f}] ({verdict}), bootstrap [{blo:+.3f}, {bhi:+.3f}]")
+    return (f"{method} - {baseline}: {diff['mean']:{fmt}} over {diff['seeds']} paired seeds, {diff['level']:.0%} t-interval "
+            f"[{lo:{fmt}}, {hi:{fmt}}] ({verdict}), bootstrap [{blo:{fmt}}, {bhi:{fmt}}]")
 
 
 def plot_curves(curves: dict[str, list[list[dict]]], path: str | Path, title: str) -> Path:

@@ -208,7 +208,8 @@ def cmd_compare(args) -> int:
         if "vs_none" in summary[method]:
             print(describe_difference(method, "none", summary[method]["vs_none"]))
         if "train_vs_none" in summary[method]:
-            print("  reward per training sample: " + describe_difference(method, "none", summary[method]["train_vs_none"]))
+            train = describe_difference(method, "none", summary[method]["train_vs_none"], "+.2e")
+            print(f"  reward per training sample: {train}")
     if args.json:
         print_json(summary_out)
     return 0
