@@ -94,11 +94,13 @@ def fixed_starts(task, tag: str, count: int, seed: int) -> list[tuple[str, int]]
     return [(task.clip_ids[clips[p]], int(rng.integers(task.num_starts[clips[p]]))) for p in picks]
 
 
-def rollout(env, controller: Controller, starts: list[tuple[str, int]], max_steps: int) -> dict:
-    """Each env's first episode from its start; returns per-episode arrays ``steps``, ``reward``, ``clip_end``."""
+def rollout(env, controller: Controller, starts: list[tuple[str, int]], max_steps: int, limits=None) -> dict:
+    """Each env's first episode from its start, for at most ``max_steps`` steps (and at most ``limits[i]`` for
+    env i when given); returns per-episode arrays ``steps``, ``reward``, ``clip_end``."""
     n = env.n
     if len(starts) != n:
         raise ValueError(f"rollout: {len(starts)} starts for {n} envs")
+    limits = np.full(n, max_steps) if limits is None else np.minimum(np.asarray(limits, int), max_steps)
     for i, (clip, frame) in enumerate(starts):
         env.start_episode(i, clip, frame)
     obs = env.observe()
@@ -108,7 +110,7 @@ def rollout(env, controller: Controller, starts: list[tuple[str, int]], max_step
         obs, reward, terminated, truncated, info = env.step(np.clip(controller(env, obs), -1.0, 1.0))
         steps += running
         total += np.where(running, reward, 0.0)
-        done = running & (terminated | truncated)
+        done = running & (terminated | truncated | (steps >= limits))
         clip_end |= done & (info["clip_end"] > 0) & ~terminated & (info["physics_unstable"] == 0)
         running &= ~done
         if not running.any():

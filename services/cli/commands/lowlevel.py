@@ -28,6 +28,15 @@ def register(cli) -> None:
                    help="also score every kept checkpoint on --curve-tag (the PNG's curve over training time)")
     p.add_argument("--curve-tag", default="walk", help="tag of the curve (default walk)")
     p.add_argument("--curve-starts", type=int, default=32, help="starts per checkpoint on the curve (default 32)")
+    p.add_argument("--prior-run-dir", default=None, metavar="DIR",
+                   help="run holding the Transformer prior (prior.pt) on the VAE's latents for the Sec. 4 re-enactment of "
+                        "prior samples (default: --vae-run-dir when it holds prior.pt; 'none': held-out arms only)")
+    p.add_argument("--reenact-sequences", type=int, default=100,
+                   help="re-enacted sequences per arm, Sec. 4 (default 100; 0: skip the re-enactment measure)")
+    p.add_argument("--reenact-horizon", type=int, default=333,
+                   help="re-enactment steps per sequence, capped by the held-out clip (default 333 = the paper's 10 s)")
+    p.add_argument("--reenact-context", type=int, default=16,
+                   help="demonstration latents that condition the prior before it samples (default 16)")
     p.add_argument("--host-label", default="loaded", help="figure label for the host load (default loaded)")
     p.add_argument("--out", default=None, help="report JSON path (default: DIR/eval_lowlevel.json)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
@@ -58,6 +67,8 @@ def cmd_eval_lowlevel(args) -> int:
                                         max_steps=args.max_steps, tags=(args.curve_tag,))
         curve = evaluate.checkpoint_curve(run_dir, store.path, curve_cfg, env_kwargs)
         report["curve"] = [{"version": r["version"], "minutes": round(r["minutes"], 2), **r[args.curve_tag]} for r in curve]
+    if args.reenact_sequences > 0 and env_kwargs["use_latents"]:
+        report.update(_reenact(args, store.path))
     png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
                                tag=args.curve_tag, label=args.host_label)
     report["png"] = str(png)
@@ -67,3 +78,22 @@ def cmd_eval_lowlevel(args) -> int:
     else:
         print(json.dumps(report, indent=2))
     return 0
+
+
+def _reenact(args, store_path) -> dict:
+    """The Sec. 4 re-enactment block (held-out latents, their decoding, prior samples) of the newest pi_lo."""
+    from lsp_core.lowlevel import reenact
+
+    vae_run = Path(args.vae_run_dir).resolve()
+    prior_run = args.prior_run_dir
+    if prior_run is None:
+        prior_run = vae_run if (vae_run / "prior.pt").exists() else None
+    elif prior_run == "none":
+        prior_run = None
+    try:
+        cfg = reenact.ReenactConfig(sequences=args.reenact_sequences, horizon_steps=args.reenact_horizon,
+                                    context_frames=args.reenact_context, seed=args.seed,
+                                    split=args.split)
+        return reenact.reenact_report(args.run_dir, store_path, vae_run, prior_run, cfg)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"lsp eval lowlevel: re-enactment (Sec. 4): {exc}") from None
