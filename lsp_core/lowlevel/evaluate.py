@@ -94,6 +94,12 @@ def fixed_starts(task, tag: str, count: int, seed: int) -> list[tuple[str, int]]
     return [(task.clip_ids[clips[p]], int(rng.integers(task.num_starts[clips[p]]))) for p in picks]
 
 
+def first_frame_starts(task, tag: str) -> list[tuple[str, int]]:
+    """(clip id, 0) for every clip of ``task`` with ``tag``: one start per clip at its first frame (the ceiling
+    is then the whole clip, frames - 1 steps)."""
+    return [(c, 0) for c in task.clip_ids if task.store.info(c).get("tag") == tag]
+
+
 def rollout(env, controller: Controller, starts: list[tuple[str, int]], max_steps: int, limits=None) -> dict:
     """Each env's first episode from its start, for at most ``max_steps`` steps (and at most ``limits[i]`` for
     env i when given); returns per-episode arrays ``steps``, ``reward``, ``clip_end``."""
@@ -133,7 +139,7 @@ class TrackingEvaluation:
     an open ``ClipStore`` (or None: ``store`` is opened).
     """
 
-    def __init__(self, cfg: EvalConfig, store: str, clip_store=None, **env_kwargs) -> None:
+    def __init__(self, cfg: EvalConfig, store: str, clip_store=None, first_frames: bool = False, **env_kwargs) -> None:
         from lsp_core.envs import BatchEnv, make_config
 
         self.cfg = cfg
@@ -141,7 +147,10 @@ class TrackingEvaluation:
                                      termination_error_threshold=cfg.termination_error_threshold, **env_kwargs),
                          1, cfg.seed, clip_store=clip_store)
         task = probe.task
-        self.starts = {tag: fixed_starts(task, tag, cfg.starts_per_tag, cfg.seed) for tag in cfg.tags}
+        if first_frames:
+            self.starts = {tag: first_frame_starts(task, tag) for tag in cfg.tags}
+        else:
+            self.starts = {tag: fixed_starts(task, tag, cfg.starts_per_tag, cfg.seed) for tag in cfg.tags}
         self.starts = {tag: s for tag, s in self.starts.items() if s}
         if not self.starts:
             raise ValueError(f"clip store {store}: no {cfg.split!r} clips tagged {list(cfg.tags)}")
@@ -188,10 +197,11 @@ def ratios(report: dict, baseline: str = "reference_controller", controller: str
 
 
 def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalConfig(), env_kwargs: dict | None = None,
-                 teacher_gain: float = 1.0, teacher_offset: int = 2) -> dict:
+                 teacher_gain: float = 1.0, teacher_offset: int = 2, first_frames: bool = True) -> dict:
     """The report of ``lsp eval lowlevel``: zero action, the reference controller, its feedback variant (the
     warm start's teacher), the untrained pi_lo (version 0) and the newest pi_lo of ``run_dir`` (plus
-    ``warm_start`` when the run kept one) on the same starts."""
+    ``warm_start`` when the run kept one) on the same starts. With ``first_frames``, ``first_frame`` holds the
+    same controllers started once at the first frame of every held-out clip (:func:`first_frame_starts`)."""
     import torch
 
     torch.set_num_threads(1)
@@ -213,6 +223,10 @@ def evaluate_run(run_dir: str | Path, store: str | Path, cfg: EvalConfig = EvalC
         controllers["warm_start"] = policy_controller(_policy(run_dir / "warmstart.pt")[0])
     report = {name: evaluation.run(controller) for name, controller in controllers.items()}
     report["policy_vs_reference"] = ratios(report)
+    if first_frames:      # an extra block: one start per held-out clip at its first frame (ceiling: the whole clip)
+        first = TrackingEvaluation(cfg, str(store), first_frames=True, **env_kwargs)
+        report["first_frame"] = {name: first.run(controller) for name, controller in controllers.items()}
+        report["first_frame"]["policy_vs_reference"] = ratios(report["first_frame"])
     report["eval"] = {**dataclasses.asdict(cfg), "policy_version": version, "policy_checkpoint": str(found[-1][1]),
                       "run_dir": str(run_dir), "store": str(store), **env_kwargs}
     return report

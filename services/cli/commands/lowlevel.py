@@ -37,6 +37,10 @@ def register(cli) -> None:
                    help="re-enactment steps per sequence, capped by the held-out clip (default 333 = the paper's 10 s)")
     p.add_argument("--reenact-context", type=int, default=16,
                    help="demonstration latents that condition the prior before it samples (default 16)")
+    p.add_argument("--strip", default=None, metavar="PNG",
+                   help="also write a PNG strip of the newest pi_lo beside its reference on the longest held-out "
+                        "--curve-tag clip, from its first frame (MuJoCo offscreen; stick figures without OpenGL) "
+                        "(default: none)")
     p.add_argument("--host-label", default="loaded", help="figure label for the host load (default loaded)")
     p.add_argument("--out", default=None, help="report JSON path (default: DIR/eval_lowlevel.json)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
@@ -69,6 +73,8 @@ def cmd_eval_lowlevel(args) -> int:
         report["curve"] = [{"version": r["version"], "minutes": round(r["minutes"], 2), **r[args.curve_tag]} for r in curve]
     if args.reenact_sequences > 0 and env_kwargs["use_latents"]:
         report.update(_reenact(args, store.path))
+    if args.strip:
+        report["strip"] = _strip(args, store.path, env_kwargs)
     png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
                                tag=args.curve_tag, label=args.host_label)
     report["png"] = str(png)
@@ -97,3 +103,18 @@ def _reenact(args, store_path) -> dict:
         return reenact.reenact_report(args.run_dir, store_path, vae_run, prior_run, cfg)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"lsp eval lowlevel: re-enactment (Sec. 4): {exc}") from None
+
+
+def _strip(args, store_path, env_kwargs: dict) -> dict:
+    """The PNG of the newest pi_lo (top) beside its reference (bottom)."""
+    from lsp_core.lowlevel import evaluate
+    from lsp_core.lowlevel.strip import policy_strip
+
+    found = evaluate._checkpoints(Path(args.run_dir))
+    policy, version = evaluate._policy(found[-1][1])
+    cfg = evaluate.EvalConfig(split=args.split, seed=args.seed, max_steps=args.max_steps, tags=(args.curve_tag,))
+    try:
+        return policy_strip(store_path, evaluate.policy_controller(policy), args.strip, cfg, env_kwargs,
+                            tag=args.curve_tag, label=f"pi_lo v{version}")
+    except ValueError as exc:
+        raise SystemExit(f"lsp eval lowlevel --strip: {exc}") from None
