@@ -132,6 +132,19 @@ class MPCPlanner:
         return chosen.numpy(), paths.numpy()
 
 
+class UniformLatents:
+    """The no-planning baseline: latents uniform in [-1, 1]^D, drawn afresh for every step (the high level's
+    warm-up actions, App. C.4), through :func:`run_planning` so that goals, time limit and metrics are MPC's.
+    ``plan(task) -> (latents [n, interval + offset, D], None)``."""
+
+    def __init__(self, vae, cfg: PlanConfig = PlanConfig(), seed: int = 0) -> None:
+        self.vae, self.cfg = vae, cfg
+        self.rng = np.random.default_rng(seed)
+
+    def plan(self, task) -> tuple[np.ndarray, None]:
+        return self.rng.uniform(-1.0, 1.0, size=(task.n, self.cfg.horizon, task.latent_dim)).astype(np.float32), None
+
+
 def run_planning(task, planner: MPCPlanner, seeds, log=None, keep_paths: bool = False) -> dict:
     """One episode per env (fixed seeds): success within 500 and within ``max_steps`` steps, mean steps to success,
     mean closest distance to the goal reached (m; GoToSphere tasks report ``distance_m``)."""

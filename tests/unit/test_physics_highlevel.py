@@ -143,7 +143,7 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
     assert np.linalg.norm(paths[:, :, 0] - xy[:, None], axis=-1).max() < 0.3
     code = cli.main(["plan", "--vae-run-dir", str(run), "--low-level", "physics", "--lowlevel-run-dir", str(lowlevel_run),
                      "--goals", "2", "--candidates", "8", "--horizon", "8", "--max-steps", "12", "--run-dir", str(tmp_path),
-                     "--json"])
+                     "--random-baseline", "--json"])
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0 and last["low_level"] == "physics" and last["goals"] == 2
     assert last["latent_offset"] == vae.cfg.encoder_half_width - 1  # pi_lo is trained on z_(t+k) (Sec. 2.3)
@@ -163,3 +163,30 @@ def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_ru
     assert start == pytest.approx(np.full(2, 4.0), abs=0.1)
     assert last["mean_closest_distance_m"] <= start.mean() + 1e-6
     assert np.nanmax(np.linalg.norm(xy - xy[:1], axis=-1)) > 1e-3
+    # the uniformly random latents of --random-baseline: the same goals and metrics, latents drawn with seed 0
+    from lsp_core.highlevel.planning import UniformLatents
+
+    random_task = make_physics_task("gotosphere", 2, pi_lo, max_steps=12)
+    random_expected = run_planning(random_task, UniformLatents(vae, again.cfg, 0), [2_000_000, 2_000_001])
+    for key in ("success_500", "success_12", "mean_closest_distance_m"):
+        assert last["random_latents"][key] == pytest.approx(random_expected[key], abs=1e-9), key
+    assert last["closest_distance_vs_random"] == pytest.approx(
+        last["mean_closest_distance_m"] / last["random_latents"]["mean_closest_distance_m"])
+
+
+def test_uniform_latents_baseline_goes_through_the_planning_metrics(tiny_models):
+    """Known answers of the scripted walk (it ignores its latents; see test_planning): the baseline reports
+    exactly the scripted outcome, and the latents it executed are fresh uniform draws in [-1, 1]."""
+    from lsp_core.highlevel.planning import PlanConfig, UniformLatents, run_planning
+    from test_planning import ScriptedWalk
+
+    _, vae, _ = tiny_models
+    task = ScriptedWalk([[10.02, 0.0], [30.02, 0.0], [-3.0, 0.0], [5.0, 1.0]], [0.05] * 4, 4, vae.latent_dim)
+    task.latent_dim = vae.latent_dim
+    result = run_planning(task, UniformLatents(vae, PlanConfig(candidates=4, horizon=4, interval=4, max_steps=700)),
+                          [1, 2, 3, 4])
+    assert result["success_500"] == 0.25 and result["success_700"] == 0.5
+    assert result["mean_closest_distance_m"] == pytest.approx(1.235, abs=1e-6)
+    z = np.array(task.latents)                                      # [700, 4, D]
+    assert np.abs(z).max() <= 1.0 and abs(z.mean()) < 0.01 and abs(z.std() - 1 / np.sqrt(3)) < 0.01
+    assert not np.allclose(z[0], z[1])                              # a fresh draw every step

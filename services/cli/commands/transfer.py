@@ -45,6 +45,9 @@ def register(cli) -> None:
                    help="step s after a re-plan follows plan latent s + offset (default: derived, 0 on the kinematic low "
                         "level, k - 1 on the physics one, k the VAE encoder's half width: pi_lo is trained on z_(t+k))")
     p.add_argument("--seed", type=int, default=0, help="seed of the prior's candidate sampling (goals are fixed)")
+    p.add_argument("--random-baseline", action="store_true",
+                   help="also run uniformly random latents (a fresh draw every step, no planning) on the same goals and "
+                        "report them as random_latents (default off)")
     p.add_argument("--run-dir", "--out", dest="run_dir", default=None, metavar="DIR",
                    help="folder for plan.json and the rollout PNG (default: <vae-run-dir>/plan)")
     add_sampler_flags(p)
@@ -327,8 +330,27 @@ def run_plan(args, models, out: Path, log=print) -> dict:
     result.update({"low_level": low_level, "seconds": round(time.time() - start, 1),
                    "precision": getattr(args, "precision", "fp32"), "compile": getattr(args, "compile", False), **sizes})
     result["plot"] = str(plot_planning(trace, out / "plots" / "planning.png"))
+    if getattr(args, "random_baseline", False):
+        result["random_latents"] = _random_baseline(args, models, cfg, sizes, seed)
+        result["closest_distance_vs_random"] = (result["mean_closest_distance_m"]
+                                                / max(result["random_latents"]["mean_closest_distance_m"], 1e-9))
     write_json(out / "plan.json", result)
     return result
+
+
+def _random_baseline(args, models, cfg, sizes: dict, seed: int) -> dict:
+    """Uniformly random latents on MPC's goals, time limit and metrics (``lsp plan --random-baseline``)."""
+    from lsp_core.highlevel.kinematic_tasks import make_kinematic_task
+    from lsp_core.highlevel.physics_tasks import make_physics_task
+    from lsp_core.highlevel.planning import UniformLatents, run_planning
+
+    if getattr(args, "low_level", "kinematic") == "physics":
+        task = make_physics_task("gotosphere", sizes["goals"], models["lowlevel"][0], max_steps=args.max_steps)
+    else:
+        task = make_kinematic_task("gotosphere", models["vae"], sizes["goals"], max_steps=args.max_steps)
+    start = time.time()
+    result = run_planning(task, UniformLatents(models["vae"], cfg, seed), [2_000_000 + i for i in range(sizes["goals"])])
+    return {**result, "seconds": round(time.time() - start, 1)}
 
 
 def cmd_plan(args) -> int:
@@ -341,6 +363,11 @@ def cmd_plan(args) -> int:
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
           f"{args.max_steps} over {result['goals']} goals ({result['low_level']} low level)")
+    if "random_latents" in result:
+        rnd = result["random_latents"]
+        print(f"random latents: {rnd['success_500']:.0%} within 500 steps, {rnd[f'success_{args.max_steps}']:.0%} within "
+              f"{args.max_steps}; mean closest distance {result['mean_closest_distance_m']:.2f} m (MPC) vs "
+              f"{rnd['mean_closest_distance_m']:.2f} m (random)")
     if args.json:
         print_json(result)
     return 0
