@@ -86,10 +86,10 @@ def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path)
 def test_explore_beats_no_prior_over_three_seeds(tiny_models, tmp_path, capsys):
     """The paper's central claim at a CPU budget: z-prior Explore's mean return exceeds no prior's.
 
-    Not a CI gate, and not expected to pass at this budget: on a fresh tiny VAE + prior (the documented tiny
-    commands, shared clips) 3 seeds x 30k samples gave Explore 0.57 +- 0.14 against no prior 0.67 +- 0.23 (kinematic
-    GoToTargets, tiny preset); the seed spread is larger than the effect, and no short setting was found where the
-    effect exceeds the spread (docs/results.md, "Claims and their evidence"). `lsp compare` prints the paired
+    Not a CI gate, and expected to fail at this budget: on tiny VAE + prior models trained by the documented tiny
+    commands, 30k samples per run (kinematic GoToTargets, tiny preset), Explore came out below no prior in the
+    means and on the paired seeds, and no short setting was found where Explore's effect exceeds the seed spread
+    (docs/results.md, "Explore and Options vs no prior, re-measured"). `lsp compare` prints the paired
     difference with its interval; this check asks only for the direction of the means."""
     code = cli.main(["compare", "--vae-run-dir", str(tiny_models[0]), "--methods", "none,explore", "--seeds", "3",
                      "--samples", "30000", "--run-dir", str(tmp_path), "--json"])
