@@ -109,18 +109,32 @@ def test_trainer_resumed_mid_run_keeps_replay_and_annealing(tiny_models, tmp_pat
     base = harness.preset("tiny", method="explore", total_samples=3000, num_envs=4, eval_episodes=2, eval_every=3000)
     sac = harness.SACConfig(**{**base.sac.__dict__, "warmup_samples": 200, "hidden": 16, "grad_steps": 2, "batch_size": 32})
 
+    seen = {}  # reward summed outside the trainer, per task object (the training task is built first)
+
     def make_task(n):
-        return make_kinematic_task("gototargets", vae, n, area_m=4.0, max_steps=50)
+        task = make_kinematic_task("gototargets", vae, n, area_m=4.0, max_steps=50)
+        step, key = task.step, len(seen)
+        seen[key] = 0.0
+
+        def counted(z):
+            out = step(z)
+            seen[key] += float(out[1].sum())
+            return out
+        task.step = counted
+        return task
 
     for method in ("explore", "regularize"):
         cfg = harness.HighLevelConfig(**{**base.__dict__, "method": method, "sac": sac})
+        start = len(seen)
         first = harness.HighLevelTrainer(cfg, make_task, 0, LocalPrior(prior), log=lambda m: None)
         first.run(800)
+        assert first.train_reward == pytest.approx(seen[start])  # the training task's reward, counted outside
         save_torch(tmp_path / f"{method}.pt", first.state_dict())
         second = harness.HighLevelTrainer(cfg, make_task, 0, LocalPrior(prior), log=lambda m: None)
         assert len(second.replay) == 0
         second.load_state_dict(load_torch(tmp_path / f"{method}.pt"))
         assert second.samples == first.samples == 800 and len(second.replay) == len(first.replay) > 0
+        assert second.train_reward == first.train_reward
         assert np.array_equal(second.replay.data["obs"][:len(first.replay)], first.replay.data["obs"][:len(first.replay)])
         if method == "explore":
             assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 800 / 3000))
