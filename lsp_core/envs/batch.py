@@ -88,9 +88,12 @@ class BatchEnv:
         self._obs = {k: np.zeros((n,) + shape, np.float32) for k, shape in self.obs_layout.items()}
         self.episode_step = np.zeros(n, int)
         self._all = np.arange(n)
-        self._kin = self.task.kinematics
         self._unstable = np.zeros(n, bool)
-        self._warnings = [d.warning for d in self.datas]
+        self._kin = self.task.kinematics
+        self.buf.bind(self.datas, self._kin)
+        # mjData arrays are views that stay valid for the data's life: look them up once, not per step
+        self._ctrl = [d.ctrl for d in self.datas]
+        self._warnings = [d.warning.number for d in self.datas]
         self.physics_s = 0.0  # cumulative wall time inside the MuJoCo calls of step() (for benchmarks)
 
     # -- state -------------------------------------------------------------------------------
@@ -124,7 +127,7 @@ class BatchEnv:
         if act is not None:
             d.act[:] = act
         mujoco.mj_forward(self.models[i], d)
-        self.buf.gather(i, d, self._kin)
+        self.buf.gather_bound(i)
         return self.observe()
 
     # -- episodes -----------------------------------------------------------------------------
@@ -136,7 +139,7 @@ class BatchEnv:
         d.qacc_warmstart[:] = 0.0
         self.task.reset(i, self.rngs[i], m, d)
         mujoco.mj_forward(m, d)
-        self.buf.gather(i, d, self._kin)
+        self.buf.gather_bound(i)
         self.episode_step[i] = 0
 
     def seed_env(self, i: int, seed: int) -> None:
@@ -154,7 +157,7 @@ class BatchEnv:
         d.qacc_warmstart[:] = 0.0
         self.task.start_at(i, d, *where)
         mujoco.mj_forward(m, d)
-        self.buf.gather(i, d, self._kin)
+        self.buf.gather_bound(i)
         self.episode_step[i] = 0
 
     def reset(self) -> dict:
@@ -185,32 +188,32 @@ class BatchEnv:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.n, NUM_ACTIONS):
             raise ValueError(f"{self.name}: actions must have shape ({self.n}, {NUM_ACTIONS}), got {a.shape}")
-        bad = ~np.isfinite(a)
-        if bad.any():
-            i, j = np.argwhere(bad)[0]
+        if np.count_nonzero(np.isfinite(a)) != a.size:  # count_nonzero: no Python-level wrapper, unlike .all()
+            i, j = np.argwhere(~np.isfinite(a))[0]
             raise ValueError(f"{self.name}: env {i} action {j} ({self.actuator_names[j]}) is {a[i, j]}; "
                              f"actions must be finite")
         return a
 
     def _physics(self, actions: np.ndarray) -> np.ndarray:
         """Step every env; returns a bool [n] of envs whose simulation blew up (MuJoCo reset them)."""
-        kin, gather, clock = self._kin, self.buf.gather, time.perf_counter
+        gather, clock, substeps = self.buf.gather_bound, time.perf_counter, config.SUBSTEPS - 1
+        step1, step2, step = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_step
         spent, unstable = 0.0, self._unstable
-        for i, (m, d, warnings) in enumerate(zip(self.models, self.datas, self._warnings)):
-            d.ctrl[:] = actions[i]
+        for i, (m, d, ctrl, count) in enumerate(zip(self.models, self.datas, self._ctrl, self._warnings)):
+            ctrl[:] = actions[i]
             t0 = clock()
-            mujoco.mj_step2(m, d)
-            mujoco.mj_step(m, d, config.SUBSTEPS - 1)
-            mujoco.mj_step1(m, d)
+            step2(m, d)
+            step(m, d, substeps)
+            step1(m, d)
             spent += clock() - t0
             # On NaN/inf/huge qpos, qvel or qacc MuJoCo calls mj_resetData and counts a warning;
             # the counts are cleared whenever seen, so any count means "this step".
-            count = warnings.number
-            unstable[i] = bool(count[_BADQPOS] or count[_BADQVEL] or count[_BADQACC])
-            if unstable[i]:
-                for k in (_BADQPOS, _BADQVEL, _BADQACC):
-                    warnings[k].number = 0
-            gather(i, d, kin)
+            if count[_BADQPOS] or count[_BADQVEL] or count[_BADQACC]:
+                unstable[i] = True
+                count[[_BADQPOS, _BADQVEL, _BADQACC]] = 0
+            else:
+                unstable[i] = False
+            gather(i)
         self.physics_s += spent
         return unstable
 
@@ -220,7 +223,7 @@ class BatchEnv:
         unstable = self._physics(actions)
         reward, terminated, truncated, info = self.task.evaluate(self.buf, self.datas)
         self.episode_step += 1
-        if unstable.any():  # the state is MuJoCo's reset pose, not a task outcome: no reward, cut the episode
+        if np.count_nonzero(unstable):  # the state is MuJoCo's reset pose, not a task outcome: no reward, cut the episode
             reward = np.where(unstable, 0.0, reward)
             terminated = terminated & ~unstable
             truncated = truncated | unstable
@@ -228,9 +231,10 @@ class BatchEnv:
         info = dict(info, episode_step=self.episode_step.astype(np.float64), physics_unstable=unstable.astype(np.float64))
         robot.proprioception(self.buf, self.idx, self._obs["proprio"])
         self.task.observe(self.buf, self._all, self._obs)
-        done = np.flatnonzero(terminated | truncated)
-        if done.size:
+        ended = terminated | truncated
+        if np.count_nonzero(ended):
             info["final_obs"] = {k: v.copy() for k, v in self._obs.items()}
+            done = np.flatnonzero(ended)
             for i in done:
                 self._reset_env(i)
             self.observe(done)

@@ -149,11 +149,15 @@ def bench_composer(seconds: float = 5.0, seed: int = 0) -> dict:
     return {"composer_steps_per_s": round(rate, 1), "composer_reset_ms": round(1e3 * (time.perf_counter() - t0) / 10, 2)}
 
 
-def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, **task_kwargs) -> dict:
+def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, block_s: float = 0.25, **task_kwargs) -> dict:
     """The single Gymnasium env against raw MuJoCo on one core: ``{"gym_steps_per_s", "raw_control_steps_per_s",
-    "ratio", "made_steps_per_s", "made_ratio", ...}``. ``gym``: ``HumanoidTaskEnv.step`` (reset when an episode
-    ends); ``made``: the same through ``gym.make``'s wrappers (time limit, order enforcing, passive checker);
-    raw: ``mj_step`` x 6 on the env's model. Interleaved in 0.5 s blocks like :func:`bench_env`."""
+    "ratio", "made_steps_per_s", "made_ratio", "ratio_median", "made_ratio_median", "rounds", ...}``.
+
+    ``gym``: ``HumanoidTaskEnv.step`` (reset when an episode ends); ``made``: the same through ``gym.make``'s
+    wrappers (time limit, order enforcing, passive checker); raw: ``mj_step`` x 6 on the env's model. One round
+    times a block of ``block_s`` of each, in alternating order (raw, gym, made / made, gym, raw) so a neighbour's
+    load hits all three alike. ``ratio`` / ``made_ratio``: total steps/s over all rounds against raw's;
+    ``*_ratio_median``: the median over rounds of the per-round ratio (robust on a loaded host)."""
     import gymnasium as gym
 
     from lsp_core.envs.gym_env import GYM_IDS, HumanoidTaskEnv
@@ -169,31 +173,40 @@ def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, **task_kwar
         raw_actions = actions[:, None].astype(np.float64)
         totals = {"raw": [0, 0.0], "gym": [0, 0.0], "made": [0, 0.0]}
 
-        def run(name, block_s):
+        def run(name, block):
             steps, t0 = 0, time.perf_counter()
             if name == "raw":
-                steps, _ = _raw_block([model], [data], raw_actions, totals[name][0], block_s)
+                steps, _ = _raw_block([model], [data], raw_actions, totals[name][0], block)
             else:
                 e = env if name == "gym" else made
-                while time.perf_counter() - t0 < block_s:
+                while time.perf_counter() - t0 < block:
                     _, _, term, trunc, _ = e.step(actions[(totals[name][0] + steps) % 512])
                     if term or trunc:
                         e.reset()
                     steps += 1
+            dt = time.perf_counter() - t0
             totals[name][0] += steps
-            totals[name][1] += time.perf_counter() - t0
+            totals[name][1] += dt
+            return steps / dt
 
         for name in totals:
             run(name, 0.1)                                   # warm-up
         totals = {k: [0, 0.0] for k in totals}
+        env.batch_env.physics_s = 0.0
+        per_round: list[dict] = []
         while sum(t for _, t in totals.values()) < seconds:
-            for name in totals:
-                run(name, min(BLOCK_S, seconds / 6))
+            order = list(totals) if len(per_round) % 2 == 0 else list(totals)[::-1]
+            per_round.append({name: run(name, min(block_s, seconds / 6)) for name in order})
         rate = {k: n / t for k, (n, t) in totals.items()}
     finally:
         if allowed is not None:
             os.sched_setaffinity(0, allowed)
+    median = {k: float(np.median([r[k] / r["raw"] for r in per_round])) for k in ("gym", "made")}
     return {"task": env.batch_env.name, "gym_steps_per_s": round(rate["gym"], 1), "made_steps_per_s": round(rate["made"], 1),
             "raw_control_steps_per_s": round(rate["raw"], 1), "ratio": round(rate["gym"] / rate["raw"], 3),
-            "made_ratio": round(rate["made"] / rate["raw"], 3), "seconds": round(sum(t for _, t in totals.values()), 2),
-            "overhead_us_per_step": round(1e6 / rate["gym"] - 1e6 / rate["raw"], 1), "core": core}
+            "made_ratio": round(rate["made"] / rate["raw"], 3), "ratio_median": round(median["gym"], 3),
+            "made_ratio_median": round(median["made"], 3), "rounds": len(per_round),
+            "seconds": round(sum(t for _, t in totals.values()), 2),
+            "overhead_us_per_step": round(1e6 / rate["gym"] - 1e6 / rate["raw"], 1),
+            "physics_us_per_step_in_gym": round(1e6 * env.batch_env.physics_s / max(1, totals["gym"][0]), 1),
+            "core": core}

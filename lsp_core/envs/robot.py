@@ -117,19 +117,31 @@ class RobotIndex:
 
 
 class StateBuffers:
-    """Per-batch copies of the mjData arrays the observations need. Shapes [n, ...] float64."""
+    """Per-batch copies of the mjData arrays the observations need. Shapes [n, ...] float64.
+
+    All float64 arrays are views into one [n, F] buffer ``flat`` (qpos, qvel, act, sensordata, xpos,
+    xmat, xquat, subtree_com per row), so :func:`proprioception` picks most of its entries with
+    one precomputed column index (``proprio_columns``) instead of one fancy index per block.
+    """
 
     def __init__(self, model: mujoco.MjModel, n: int, extra_geoms: np.ndarray | None = None) -> None:
-        self.qpos = np.zeros((n, model.nq))
-        self.qvel = np.zeros((n, model.nv))
-        self.act = np.zeros((n, model.na))
-        self.sensordata = np.zeros((n, model.nsensordata))
-        self.xpos = np.zeros((n, model.nbody, 3))
-        self.xmat = np.zeros((n, model.nbody, 9))
-        self.xquat = np.zeros((n, model.nbody, 4))
-        self.subtree_com = np.zeros((n, model.nbody, 3))
+        nb = model.nbody
+        shapes = {"qpos": (model.nq,), "qvel": (model.nv,), "act": (model.na,), "sensordata": (model.nsensordata,),
+                  "xpos": (nb, 3), "xmat": (nb, 9), "xquat": (nb, 4), "subtree_com": (nb, 3)}
+        sizes = {k: int(np.prod(shape)) for k, shape in shapes.items()}
+        self.flat = np.zeros((n, sum(sizes.values())))
+        self.offsets: dict[str, int] = {}
+        start = 0
+        for key, shape in shapes.items():
+            self.offsets[key] = start
+            view = self.flat[:, start:start + sizes[key]].reshape((n,) + shape)
+            assert np.shares_memory(view, self.flat)
+            setattr(self, key, view)
+            start += sizes[key]
         self.extra_geoms = np.zeros(0, int) if extra_geoms is None else np.asarray(extra_geoms, int)
         self.geom_xpos = np.zeros((n, self.extra_geoms.size, 3))
+        self._pairs: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        self._proprio_cols: tuple | None = None  # (RobotIndex, *proprio_columns), filled by proprioception
 
     def gather(self, i: int, data: mujoco.MjData, kinematics: bool) -> None:
         """Copy env i's arrays; ``kinematics`` adds xquat and subtree_com (tracking reward)."""
@@ -145,6 +157,24 @@ class StateBuffers:
         if self.extra_geoms.size:
             self.geom_xpos[i] = data.geom_xpos[self.extra_geoms]
 
+    def bind(self, datas: list, kinematics: bool) -> None:
+        """Remember each env's mjData arrays (views that stay valid for the data's life) so that
+        :meth:`gather_bound` copies them without looking the attributes up again."""
+        keys = ("qpos", "qvel", "act", "sensordata", "xpos", "xmat") + (("xquat", "subtree_com") if kinematics else ())
+        self._pairs = [[(getattr(self, k)[i], getattr(d, k)) for k in keys] for i, d in enumerate(datas)]
+        self._geom_src = [d.geom_xpos for d in datas]
+
+    def gather_bound(self, i: int) -> None:
+        """:meth:`gather` for env i of the datas given to :meth:`bind` (the same copies)."""
+        for dst, src in self._pairs[i]:
+            dst[...] = src
+        if self.extra_geoms.size:
+            self.geom_xpos[i] = self._geom_src[i][self.extra_geoms]
+
+    def columns(self, key: str, index) -> np.ndarray:
+        """Columns of ``flat`` holding ``getattr(self, key)[:, index]`` (index into the flattened per-row array)."""
+        return self.offsets[key] + np.arange(int(np.prod(getattr(self, key).shape[1:])))[index]
+
 
 def root_frame(buf: StateBuffers, idx: RobotIndex, rows=slice(None)) -> tuple[np.ndarray, np.ndarray]:
     """Root position [n,3] and rotation matrix [n,3,3] (columns: body axes in world)."""
@@ -156,13 +186,24 @@ def heading(xmat_root: np.ndarray) -> np.ndarray:
     return np.arctan2(xmat_root[:, 1, FORWARD_AXIS], xmat_root[:, 0, FORWARD_AXIS])
 
 
+def root_heading(buf: StateBuffers, idx: RobotIndex, rows=slice(None)) -> np.ndarray:
+    """``heading`` of the root body of envs ``rows`` from the buffers, without reshaping xmat. [n]."""
+    xmat = buf.xmat[rows, idx.root]
+    return np.arctan2(xmat[:, 3 + FORWARD_AXIS], xmat[:, FORWARD_AXIS])
+
+
 def to_heading_frame(vec_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Rotate world X/Y vectors into the heading frame (x forward, y left). [n,...,2], [n] -> same."""
     c, s = np.cos(yaw), np.sin(yaw)
-    shape = (-1,) + (1,) * (vec_xy.ndim - 2)
-    c, s = c.reshape(shape), s.reshape(shape)
+    if vec_xy.ndim != 2:  # [n, 2] needs no broadcasting axes
+        shape = (-1,) + (1,) * (vec_xy.ndim - 2)
+        c, s = c.reshape(shape), s.reshape(shape)
     x, y = vec_xy[..., 0], vec_xy[..., 1]
-    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+    forward, left = c * x + s * y, -s * x + c * y
+    out = np.empty(forward.shape + (2,), forward.dtype)
+    out[..., 0] = forward
+    out[..., 1] = left
+    return out
 
 
 def appendages_egocentric(xpos: np.ndarray, xmat_root: np.ndarray, idx: RobotIndex) -> np.ndarray:
@@ -171,20 +212,28 @@ def appendages_egocentric(xpos: np.ndarray, xmat_root: np.ndarray, idx: RobotInd
     return np.einsum("nkj,nji->nki", rel, xmat_root)
 
 
+def proprio_columns(buf: StateBuffers, idx: RobotIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Columns of ``buf.flat`` that fill ``PROPRIO_LAYOUT`` entries 0:181 (joints_pos .. end_effectors_pos),
+    196:208 (world_zaxis .. sensors_accelerometer) and 208:218 (touch, before thresholding)."""
+    sd = lambda sl: buf.columns("sensordata", sl)  # noqa: E731
+    head = np.concatenate([buf.columns("qpos", idx.act_qpos), buf.columns("qvel", idx.act_dof),
+                           buf.columns("act", slice(None)), buf.columns("xpos", [3 * idx.root + 2]), sd(idx.end_effectors)])
+    tail = np.concatenate([buf.columns("xmat", slice(9 * idx.root + 6, 9 * idx.root + 9)), sd(idx.velocimeter), sd(idx.gyro),
+                           sd(idx.accelerometer)])
+    assert head.size == 181 and tail.size == 12
+    return head, tail, sd(idx.touch)
+
+
 def proprioception(buf: StateBuffers, idx: RobotIndex, out: np.ndarray, rows=slice(None)) -> np.ndarray:
     """Fill ``out`` [n, PROPRIO_SIZE] (float32) in ``PROPRIO_LAYOUT`` order from the buffers."""
-    qpos, qvel, sd = buf.qpos[rows], buf.qvel[rows], buf.sensordata[rows]
-    xpos = buf.xpos[rows]
+    cols = getattr(buf, "_proprio_cols", None)
+    if cols is None or cols[0] is not idx:
+        cols = buf._proprio_cols = (idx, *proprio_columns(buf, idx))
+    _, head, tail, touch = cols
+    flat = buf.flat[rows]
     xmat_root = buf.xmat[rows, idx.root].reshape(-1, 3, 3)
-    out[:, 0:56] = qpos[:, idx.act_qpos]
-    out[:, 56:112] = qvel[:, idx.act_dof]
-    out[:, 112:168] = buf.act[rows]
-    out[:, 168] = xpos[:, idx.root, 2]
-    out[:, 169:181] = sd[:, idx.end_effectors]
-    out[:, 181:196] = appendages_egocentric(xpos, xmat_root, idx).reshape(-1, 15)
-    out[:, 196:199] = xmat_root.reshape(-1, 9)[:, 6:9]
-    out[:, 199:202] = sd[:, idx.velocimeter]
-    out[:, 202:205] = sd[:, idx.gyro]
-    out[:, 205:208] = sd[:, idx.accelerometer]
-    out[:, 208:218] = sd[:, idx.touch] > TOUCH_THRESHOLD
+    out[:, 0:181] = flat[:, head]
+    out[:, 181:196] = appendages_egocentric(buf.xpos[rows], xmat_root, idx).reshape(-1, 15)
+    out[:, 196:208] = flat[:, tail]
+    out[:, 208:218] = flat[:, touch] > TOUCH_THRESHOLD
     return out

@@ -15,6 +15,11 @@ import numpy as np
 from lsp_core.envs import arenas, config, robot
 
 
+def _norm_xy(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=1)`` of [n, 2] float64 (the same operations, without its argument handling)."""
+    return np.sqrt(np.add.reduce(d * d, axis=1))
+
+
 class Task(abc.ABC):
     """Base: the robot starts upright at the origin facing +X, zero velocity, activations at the pose."""
 
@@ -46,8 +51,8 @@ class Task(abc.ABC):
         """-> reward [n], terminated [n] bool, truncated [n] bool (task-level), info {key: [n]}."""
 
     def _root(self, buf, rows=slice(None)):
-        pos, mat = robot.root_frame(buf, self.idx, rows)
-        return pos, robot.heading(mat)
+        """Root position [n,3] and heading [n] (``robot.heading``, read from the two xmat entries it uses)."""
+        return buf.xpos[rows, self.idx.root], robot.root_heading(buf, self.idx, rows)
 
 
 class GoToTargets(Task):
@@ -84,11 +89,11 @@ class GoToTargets(Task):
         out["targets"][rows] = robot.to_heading_frame(rel, yaw).reshape(-1, 4)
 
     def evaluate(self, buf, datas):
-        pos, _ = self._root(buf)
-        reached = np.linalg.norm(pos[:, :2] - self.goals[:, 0], axis=1) < self.cfg.reach_m
-        for i in np.flatnonzero(reached):
-            self.goals[i] = [self.goals[i, 1], self._sample(self.rngs[i])]
-            self._show(i)
+        reached = _norm_xy(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0]) < self.cfg.reach_m
+        if np.count_nonzero(reached):
+            for i in np.flatnonzero(reached):
+                self.goals[i] = [self.goals[i, 1], self._sample(self.rngs[i])]
+                self._show(i)
         no = np.zeros(self.n, bool)
         return reached.astype(np.float64), no, no, {"target_reached": reached.astype(np.float64)}
 
@@ -115,8 +120,7 @@ class GoToSphere(GoToTargets):
         out["goal"][rows] = robot.to_heading_frame(self.goals[rows, 0] - pos[:, :2], yaw)
 
     def evaluate(self, buf, datas):
-        pos, _ = self._root(buf)
-        dist = np.linalg.norm(pos[:, :2] - self.goals[:, 0], axis=1)
+        dist = _norm_xy(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0])
         success = dist < self.cfg.reach_m
         return -dist, success, np.zeros(self.n, bool), {"success": success.astype(np.float64), "distance_m": dist}
 
