@@ -15,6 +15,7 @@ import numpy as np
 from lsp_core.envs import arenas, config, robot, tasks, tracking
 
 NUM_ACTIONS = 56
+_ALL_ROWS = slice(None)
 _BADQPOS, _BADQVEL, _BADQACC = (int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                                                  mujoco.mjtWarning.mjWARN_BADQACC))
 
@@ -230,7 +231,7 @@ class BatchEnv:
         truncated = (truncated | (self.episode_step >= self.cfg.max_steps)) & ~terminated
         info = dict(info, episode_step=self.episode_step.astype(np.float64), physics_unstable=unstable.astype(np.float64))
         robot.proprioception(self.buf, self.idx, self._obs["proprio"])
-        self.task.observe(self.buf, self._all, self._obs)
+        self.task.observe(self.buf, _ALL_ROWS, self._obs)  # a slice: views, not fancy-index copies
         ended = terminated | truncated
         if np.count_nonzero(ended):
             info["final_obs"] = {k: v.copy() for k, v in self._obs.items()}

@@ -85,13 +85,13 @@ class HumanoidTaskEnv(gym.Env):
             raise ValueError(f"{self._env.name}: action must have shape ({NUM_ACTIONS},), got {action.shape}")
         self._action[0] = action                      # one copy into a reused [1, 56] float64 buffer
         obs, reward, terminated, truncated, info = self._env.step(self._action)
-        done = bool(terminated[0]) or bool(truncated[0])
-        if done:
+        term, trunc = bool(terminated[0]), bool(truncated[0])
+        if term or trunc:
             obs = info["final_obs"]
         if self._info_keys is None:
             self._info_keys = [k for k in info if k != "final_obs"]
-        out_info = {k: float(info[k][0]) for k in self._info_keys}
-        return {k: v[0] for k, v in obs.items()}, float(reward[0]), bool(terminated[0]), bool(truncated[0]), out_info
+        out_info = {k: info[k].item() for k in self._info_keys}      # [1] float64 -> Python float
+        return {k: v[0] for k, v in obs.items()}, reward.item(), term, trunc, out_info
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -192,17 +192,17 @@ def root_heading(buf: StateBuffers, idx: RobotIndex, rows=slice(None)) -> np.nda
     return np.arctan2(xmat[:, 3 + FORWARD_AXIS], xmat[:, FORWARD_AXIS])
 
 
+_SIGN_LEFT = np.array([1.0, -1.0])
+
+
 def to_heading_frame(vec_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Rotate world X/Y vectors into the heading frame (x forward, y left). [n,...,2], [n] -> same."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    if vec_xy.ndim != 2:  # [n, 2] needs no broadcasting axes
-        shape = (-1,) + (1,) * (vec_xy.ndim - 2)
-        c, s = c.reshape(shape), s.reshape(shape)
-    x, y = vec_xy[..., 0], vec_xy[..., 1]
-    forward, left = c * x + s * y, -s * x + c * y
-    out = np.empty(forward.shape + (2,), forward.dtype)
-    out[..., 0] = forward
-    out[..., 1] = left
+    """Rotate world X/Y vectors into the heading frame (x forward, y left). [n,...,2], [n] -> same.
+
+    forward = cos * x + sin * y, left = cos * y - sin * x (as two products and one sum per entry)."""
+    shape = (-1,) + (1,) * (vec_xy.ndim - 1)
+    c, s = np.cos(yaw).reshape(shape), np.sin(yaw).reshape(shape)
+    out = vec_xy * c                                  # (c x, c y)
+    out += vec_xy[..., ::-1] * s * _SIGN_LEFT         # + (s y, -(s x))
     return out
 
 
@@ -212,28 +212,33 @@ def appendages_egocentric(xpos: np.ndarray, xmat_root: np.ndarray, idx: RobotInd
     return np.einsum("nkj,nji->nki", rel, xmat_root)
 
 
-def proprio_columns(buf: StateBuffers, idx: RobotIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Columns of ``buf.flat`` that fill ``PROPRIO_LAYOUT`` entries 0:181 (joints_pos .. end_effectors_pos),
-    196:208 (world_zaxis .. sensors_accelerometer) and 208:218 (touch, before thresholding)."""
+def proprio_columns(buf: StateBuffers, idx: RobotIndex) -> np.ndarray:
+    """Columns of ``buf.flat`` that :func:`proprioception` gathers at once, in this order: ``PROPRIO_LAYOUT``
+    entries 0:181 (joints_pos .. end_effectors_pos), 196:208 (world_zaxis .. sensors_accelerometer), 208:218
+    (touch, before thresholding), then the appendages' positions [15], the root position repeated for each
+    appendage [15] and the root's rotation matrix [9] (for appendages_pos, entries 181:196)."""
     sd = lambda sl: buf.columns("sensordata", sl)  # noqa: E731
+    xpos = lambda bodies: buf.columns("xpos", (3 * np.asarray(bodies)[:, None] + np.arange(3)).ravel())  # noqa: E731
     head = np.concatenate([buf.columns("qpos", idx.act_qpos), buf.columns("qvel", idx.act_dof),
                            buf.columns("act", slice(None)), buf.columns("xpos", [3 * idx.root + 2]), sd(idx.end_effectors)])
     tail = np.concatenate([buf.columns("xmat", slice(9 * idx.root + 6, 9 * idx.root + 9)), sd(idx.velocimeter), sd(idx.gyro),
                            sd(idx.accelerometer)])
-    assert head.size == 181 and tail.size == 12
-    return head, tail, sd(idx.touch)
+    assert head.size == 181 and tail.size == 12 and idx.touch.size == 10 and idx.appendages.size == 5
+    return np.concatenate([head, tail, sd(idx.touch), xpos(idx.appendages), xpos([idx.root] * 5),
+                           buf.columns("xmat", slice(9 * idx.root, 9 * idx.root + 9))])
 
 
 def proprioception(buf: StateBuffers, idx: RobotIndex, out: np.ndarray, rows=slice(None)) -> np.ndarray:
-    """Fill ``out`` [n, PROPRIO_SIZE] (float32) in ``PROPRIO_LAYOUT`` order from the buffers."""
-    cols = getattr(buf, "_proprio_cols", None)
-    if cols is None or cols[0] is not idx:
-        cols = buf._proprio_cols = (idx, *proprio_columns(buf, idx))
-    _, head, tail, touch = cols
-    flat = buf.flat[rows]
-    xmat_root = buf.xmat[rows, idx.root].reshape(-1, 3, 3)
-    out[:, 0:181] = flat[:, head]
-    out[:, 181:196] = appendages_egocentric(buf.xpos[rows], xmat_root, idx).reshape(-1, 15)
-    out[:, 196:208] = flat[:, tail]
-    out[:, 208:218] = flat[:, touch] > TOUCH_THRESHOLD
+    """Fill ``out`` [n, PROPRIO_SIZE] (float32) in ``PROPRIO_LAYOUT`` order from the buffers.
+
+    One fancy index picks every entry (:func:`proprio_columns`); appendages_pos is
+    :func:`appendages_egocentric`'s product on the picked positions."""
+    if buf._proprio_cols is None or buf._proprio_cols[0] is not idx:
+        buf._proprio_cols = (idx, proprio_columns(buf, idx))
+    picked = buf.flat[rows][:, buf._proprio_cols[1]]
+    out[:, 0:181] = picked[:, 0:181]
+    rel = (picked[:, 203:218] - picked[:, 218:233]).reshape(-1, 5, 3)
+    out[:, 181:196] = np.einsum("nkj,nji->nki", rel, picked[:, 233:242].reshape(-1, 3, 3)).reshape(-1, 15)
+    out[:, 196:208] = picked[:, 181:193]
+    out[:, 208:218] = picked[:, 193:203] > TOUCH_THRESHOLD
     return out

@@ -43,7 +43,8 @@ class Task(abc.ABC):
         data.act[:] = self.idx.pose_to_activation(self.start_qpos)
         data.ctrl[:] = data.act
 
-    def observe(self, buf: robot.StateBuffers, rows: np.ndarray, out: dict) -> None:
+    def observe(self, buf: robot.StateBuffers, rows: np.ndarray | slice, out: dict) -> None:
+        """Fill the task's keys of ``out`` for envs ``rows`` (an index array, or ``slice(None)`` for all)."""
         out["ref_offset_xy"][rows] = 0.0  # zero on transfer tasks (App. C)
 
     @abc.abstractmethod

@@ -183,7 +183,7 @@ class Tracking(Task):
         return reward, terminated, clip_end & ~terminated, info
 
     def observe(self, buf, rows, out):
-        rows = np.asarray(rows)
+        rows = np.arange(self.n)[rows]  # an index array or a slice
         root, f = buf.xpos[rows, self.idx.root], self._flat
         if self.cfg.use_latents:
             out["latent"][rows] = f["mu"][self._frame_rows(rows, self.latent_offset)]
