@@ -30,8 +30,11 @@ def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 def termination_error(body_pos: np.ndarray, ref_body_pos: np.ndarray, joints: np.ndarray,
                       ref_joints: np.ndarray) -> np.ndarray:
     """e = 0.5 mean|d body positions| + 0.5 mean|d joints|. [n,B,3], [n,B,3], [n,J], [n,J] -> [n]."""
-    error_bodies = np.abs(ref_body_pos - body_pos).reshape(len(body_pos), -1).mean(axis=1)
-    error_joints = np.abs(ref_joints - joints).mean(axis=1)
+    # np.add.reduce(x, axis=1) / count is what ndarray.mean does, without its Python-level wrapper
+    d_bodies = np.abs(ref_body_pos - body_pos).reshape(len(body_pos), -1)
+    d_joints = np.abs(ref_joints - joints)
+    error_bodies = np.add.reduce(d_bodies, axis=1) / d_bodies.shape[1]
+    error_joints = np.add.reduce(d_joints, axis=1) / d_joints.shape[1]
     return 0.5 * error_bodies + 0.5 * error_joints
 
 
