@@ -20,6 +20,11 @@ def _norm_xy(d: np.ndarray) -> np.ndarray:
     return np.sqrt(np.add.reduce(d * d, axis=1))
 
 
+def _count_true(mask: np.ndarray) -> np.ndarray:
+    """``np.sum(mask, axis=1)`` of a bool [n, k] (the same reduction and int dtype, without np.sum's wrapper)."""
+    return np.add.reduce(mask, axis=1, dtype=np.int_)
+
+
 class Task(abc.ABC):
     """Base: the robot starts upright at the origin facing +X, zero velocity, activations at the pose."""
 
@@ -171,10 +176,10 @@ class Gaps(Task):
 
     def evaluate(self, buf, datas):
         x = buf.xpos[:, self.idx.root, 0]
-        count = np.sum(self.platform_starts < x[:, None], axis=1)
+        count = _count_true(self.platform_starts < x[:, None])
         reward = np.maximum(count - self.reached, 0).astype(np.float64)
         self.reached = np.maximum(self.reached, count)
-        touched = np.array([bool(np.any(d.contact.geom[: d.ncon] == self.floor)) for d in datas])
+        touched = np.array([np.count_nonzero(d.contact.geom[: d.ncon] == self.floor) > 0 for d in datas])
         reward[touched] = -1.0
         no = np.zeros(self.n, bool)
         return reward, touched, no, {"platforms_reached": self.reached.astype(np.float64),
@@ -185,8 +190,8 @@ def _next_two(x, first, second, reached) -> np.ndarray:
     """[distance to next ``first`` edge, distance to next ``second`` edge, next not yet reached]. [n,3]."""
     n = len(x)
     out = np.zeros((n, 3))
-    nf = np.sum(first < x[:, None], axis=1)
-    ns = np.sum(second < x[:, None], axis=1)
+    nf = _count_true(first < x[:, None])
+    ns = _count_true(second < x[:, None])
     rows = np.arange(n)
     out[:, 0] = np.where(nf < first.shape[1], first[rows, np.minimum(nf, first.shape[1] - 1)] - x, 1.0)
     out[:, 1] = np.where(ns < second.shape[1], second[rows, np.minimum(ns, second.shape[1] - 1)] - x, 1.0)
@@ -239,7 +244,7 @@ class Stairs(Task):
         super().observe(buf, rows, out)
         x = buf.xpos[rows, self.idx.root, 0]
         S, n = self.cfg.num_stairs, len(x)
-        ns = np.sum(self.centers[rows] < x[:, None], axis=1)
+        ns = _count_true(self.centers[rows] < x[:, None])
         r = np.arange(n)
         d1 = np.where(ns < S, self.centers[rows][r, np.minimum(ns, S - 1)] - x, 10.0)
         d2 = np.where(ns + 1 < S, self.centers[rows][r, np.minimum(ns + 1, S - 1)] - x, 20.0)
@@ -253,7 +258,7 @@ class Stairs(Task):
 
     def evaluate(self, buf, datas):
         x = buf.xpos[:, self.idx.root, 0]
-        count = np.sum(self.centers < x[:, None], axis=1)
+        count = _count_true(self.centers < x[:, None])
         reward = np.maximum(count - self.reached, 0).astype(np.float64)
         self.reached = np.maximum(self.reached, count)
         no = np.zeros(self.n, bool)
