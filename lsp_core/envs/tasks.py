@@ -15,9 +15,9 @@ import numpy as np
 from lsp_core.envs import arenas, config, robot
 
 
-def _norm_xy(d: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(d, axis=1)`` of [n, 2] float64 (the same operations, without its argument handling)."""
-    return np.sqrt(np.add.reduce(d * d, axis=1))
+def _norm(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=-1)`` of a float64 array (the same operations, without its argument handling)."""
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
 
 
 def _count_true(mask: np.ndarray) -> np.ndarray:
@@ -95,7 +95,7 @@ class GoToTargets(Task):
         out["targets"][rows] = robot.to_heading_frame(rel, yaw).reshape(-1, 4)
 
     def evaluate(self, buf, datas):
-        reached = _norm_xy(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0]) < self.cfg.reach_m
+        reached = _norm(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0]) < self.cfg.reach_m
         if np.count_nonzero(reached):
             for i in np.flatnonzero(reached):
                 self.goals[i] = [self.goals[i, 1], self._sample(self.rngs[i])]
@@ -126,7 +126,7 @@ class GoToSphere(GoToTargets):
         out["goal"][rows] = robot.to_heading_frame(self.goals[rows, 0] - pos[:, :2], yaw)
 
     def evaluate(self, buf, datas):
-        dist = _norm_xy(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0])
+        dist = _norm(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0])
         success = dist < self.cfg.reach_m
         return -dist, success, np.zeros(self.n, bool), {"success": success.astype(np.float64), "distance_m": dist}
 
@@ -286,6 +286,7 @@ class Butterflies(Task):
         self.obs_layout = {"ref_offset_xy": (2,), "butterflies": (self.lat_cells * self.lon_cells,)}
         self.sites = arenas.site_ids(model, "butterfly", cfg.num_spheres)
         self.touch_dist = arenas.NET_RADIUS_M + arenas.BUTTERFLY_RADIUS_M
+        self.cell_rad = np.deg2rad(cfg.cell_deg)
 
     def bind(self, n, rngs, models):
         super().bind(n, rngs, models)
@@ -306,11 +307,11 @@ class Butterflies(Task):
         """[n,3], [n], [n,K,3], [n,K] -> [n, lat_cells * lon_cells]."""
         n = len(head)
         rel = spheres - head[:, None]
-        dist = np.linalg.norm(rel, axis=-1)
+        dist = _norm(rel)
         xy = robot.to_heading_frame(rel[..., :2], yaw)
         lon = np.arctan2(xy[..., 1], xy[..., 0])
         lat = np.arcsin(np.clip(rel[..., 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
-        step = np.deg2rad(self.cfg.cell_deg)
+        step = self.cell_rad
         col = np.clip(((lon + np.pi) // step).astype(int), 0, self.lon_cells - 1)
         row = np.clip(((lat + np.pi / 2) // step).astype(int), 0, self.lat_cells - 1)
         cells = np.arange(n)[:, None] * (self.lat_cells * self.lon_cells) + row * self.lon_cells + col
@@ -330,12 +331,14 @@ class Butterflies(Task):
         # swing through a sphere between two control steps still counts.
         start, end = self.prev_net[:, None], buf.geom_xpos[:, 0][:, None]
         path = end - start
-        along = np.clip(np.sum((self.spheres - start) * path, axis=-1) / np.maximum(np.sum(path * path, axis=-1), 1e-12), 0, 1)
+        # np.add.reduce / logical_or.reduce: what np.sum / .any / .sum do, without their Python-level wrappers
+        along = np.clip(np.add.reduce((self.spheres - start) * path, axis=-1)
+                        / np.maximum(np.add.reduce(path * path, axis=-1), 1e-12), 0, 1)
         closest = start + along[..., None] * path
-        touched = self.alive & (np.linalg.norm(self.spheres - closest, axis=-1) < self.touch_dist)
+        touched = self.alive & (_norm(self.spheres - closest) < self.touch_dist)
         self.alive &= ~touched
-        for i in np.flatnonzero(touched.any(axis=1)):
+        for i in np.flatnonzero(np.logical_or.reduce(touched, axis=1)):
             self.models[i].site_rgba[self.sites[touched[i]], 3] = 0.0
-        reward = touched.sum(axis=1).astype(np.float64)
+        reward = np.add.reduce(touched, axis=1, dtype=np.int_).astype(np.float64)
         no = np.zeros(self.n, bool)
-        return reward, no, no, {"caught": (~self.alive).sum(axis=1).astype(np.float64)}
+        return reward, no, no, {"caught": np.add.reduce(~self.alive, axis=1, dtype=np.int_).astype(np.float64)}
