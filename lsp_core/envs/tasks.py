@@ -14,6 +14,11 @@ import numpy as np
 
 from lsp_core.envs import arenas, config, robot
 
+try:  # the ufunc that np.clip ends in; np.clip itself first runs Python-level integer-bound checks (microseconds)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    _clip = np.clip
+
 
 def _norm(d: np.ndarray) -> np.ndarray:
     """``np.linalg.norm(d, axis=-1)`` of a float64 array (the same operations, without its argument handling)."""
@@ -310,10 +315,10 @@ class Butterflies(Task):
         dist = _norm(rel)
         xy = robot.to_heading_frame(rel[..., :2], yaw)
         lon = np.arctan2(xy[..., 1], xy[..., 0])
-        lat = np.arcsin(np.clip(rel[..., 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
+        lat = np.arcsin(_clip(rel[..., 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
         step = self.cell_rad
-        col = np.clip(((lon + np.pi) // step).astype(int), 0, self.lon_cells - 1)
-        row = np.clip(((lat + np.pi / 2) // step).astype(int), 0, self.lat_cells - 1)
+        col = _clip(((lon + np.pi) // step).astype(int), 0, self.lon_cells - 1)
+        row = _clip(((lat + np.pi / 2) // step).astype(int), 0, self.lat_cells - 1)
         cells = np.arange(n)[:, None] * (self.lat_cells * self.lon_cells) + row * self.lon_cells + col
         out = np.zeros(n * self.lat_cells * self.lon_cells)
         np.maximum.at(out, cells[alive], np.exp(-dist[alive]))
@@ -332,7 +337,7 @@ class Butterflies(Task):
         start, end = self.prev_net[:, None], buf.geom_xpos[:, 0][:, None]
         path = end - start
         # np.add.reduce / logical_or.reduce: what np.sum / .any / .sum do, without their Python-level wrappers
-        along = np.clip(np.add.reduce((self.spheres - start) * path, axis=-1)
+        along = _clip(np.add.reduce((self.spheres - start) * path, axis=-1)
                         / np.maximum(np.add.reduce(path * path, axis=-1), 1e-12), 0, 1)
         closest = start + along[..., None] * path
         touched = self.alive & (_norm(self.spheres - closest) < self.touch_dist)
