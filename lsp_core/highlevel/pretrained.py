@@ -1,10 +1,12 @@
 """Loading (or quickly fitting) the frozen VAE and prior that transfer learning builds on (Section 2.2).
 
 ``load_models(run_dir)`` reads the run directory written by ``lsp train vae`` / ``lsp train prior``
-(``vae.pt``, ``prior.pt``). ``fit_small_models`` trains a small VAE with the models engineer's
-:func:`~lsp_core.training.vae_trainer.train_vae` and a small Transformer prior on its encoded clips
-(maximum likelihood, App. C.2 without the entropy term) for tests, demos and CPU smoke runs; the
-models are the real architectures at reduced widths, trained on real mocap, just briefly.
+(``vae.pt``, ``prior.pt``). ``fit_small_models`` trains a small VAE with
+:func:`~lsp_core.training.vae_trainer.train_vae`, encodes the clips into the run (``lsp encode``'s
+:func:`~lsp_core.training.encode.encode_store`) and trains a small Transformer prior with the real prior trainer
+(:func:`~lsp_core.training.prior_trainer.train_prior`: inputs sampled from q, targets tanh(mu), the entropy term;
+Sec. 2.2 L_Prior, App. C.2) with the tiny preset's weights, for tests, demos and CPU smoke runs; the models are the
+real architectures at reduced widths, trained on real mocap, just briefly.
 """
 from __future__ import annotations
 
@@ -14,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lsp_core.models.prior import TransformerPrior, TransformerPriorConfig, load_prior, prior_checkpoint
+from lsp_core.models.prior import TransformerPriorConfig, load_prior
 from lsp_core.models.vae import VAE, VAEConfig, load_vae
-from lsp_core.runio import save_torch
+from lsp_core.training.prior_trainer import PriorTrainConfig
 
 
 @dataclass(frozen=True)
@@ -66,36 +68,20 @@ def encode_clips(vae: VAE, store, split: str = "train") -> list[np.ndarray]:
     return out
 
 
-def _windows(clips: list[np.ndarray], window: int, batch: int, rng: np.random.Generator) -> torch.Tensor:
-    usable = [c for c in clips if len(c) >= window] or clips
-    picks = rng.integers(0, len(usable), size=batch)
-    rows = []
-    for i in picks:
-        clip = usable[i]
-        start = int(rng.integers(0, max(1, len(clip) - window + 1)))
-        rows.append(clip[start:start + window])
-    length = min(len(r) for r in rows)
-    return torch.as_tensor(np.stack([r[:length] for r in rows]), dtype=torch.float32)
+def small_prior_configs(cfg: SmallFitConfig, latent_dim: int) -> tuple[TransformerPriorConfig, PriorTrainConfig]:
+    """The small Transformer and its training config: the tiny preset's loss weights (entropy weight) with the fit's
+    window, batch, steps, learning rate and seed, and a 10-update warm-up (as the small VAE fit: a few hundred updates)."""
+    import dataclasses
 
+    from lsp_core.training.presets import get_preset
 
-def fit_prior(clips: list[np.ndarray], cfg: SmallFitConfig, log=print) -> TransformerPrior:
-    """Maximum-likelihood fit of a small Transformer prior on latent clips [T_i, D]."""
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    prior = TransformerPrior(TransformerPriorConfig(latent_dim=clips[0].shape[-1], embed_dim=cfg.prior_embed,
-                                                    num_blocks=cfg.prior_blocks, mlp_hidden=cfg.prior_embed,
-                                                    max_len=max(cfg.prior_window, 2)))
-    opt = torch.optim.Adam(prior.parameters(), lr=cfg.prior_lr)
-    for step in range(cfg.prior_steps):
-        z = _windows(clips, cfg.prior_window, cfg.prior_batch, rng).clamp(-0.999, 0.999)
-        loss = -prior.log_prob(z).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(prior.parameters(), 10.0)
-        opt.step()
-        if step % 100 == 0 or step == cfg.prior_steps - 1:
-            log(f"prior step {step}: nll {loss.item():.2f}")
-    return prior.eval()
+    model = TransformerPriorConfig(latent_dim=latent_dim, embed_dim=cfg.prior_embed, num_blocks=cfg.prior_blocks,
+                                   mlp_hidden=cfg.prior_embed, max_len=max(cfg.prior_window, 2))
+    train = dataclasses.replace(get_preset("tiny").prior_train, window=cfg.prior_window, batch_size=cfg.prior_batch,
+                                steps=cfg.prior_steps, lr=cfg.prior_lr, seed=cfg.seed, warmup_steps=10,
+                                checkpoint_every=cfg.prior_steps,
+                                log_every=max(1, cfg.prior_steps // 4))
+    return model, train
 
 
 def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitConfig(), log=print):
@@ -103,6 +89,8 @@ def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitC
 
     Reuses both checkpoints when they already exist, so callers can share one fit.
     """
+    from lsp_core.training.encode import encode_store
+    from lsp_core.training.prior_trainer import train_prior
     from lsp_core.training.vae_trainer import VAETrainConfig, train_vae
 
     run_dir = Path(run_dir)
@@ -114,8 +102,9 @@ def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitC
                              warmup_steps=10, lr=1e-3, checkpoint_every=cfg.vae_steps,
                              kl_reduction=cfg.vae_kl_reduction), progress=False, log=log)
     vae = load_vae(run_dir)
-    prior = fit_prior(encode_clips(vae, store), cfg, log)
-    save_torch(run_dir / "prior.pt", prior_checkpoint(prior, "transformer"))
+    encode_store(vae, store, run_dir, progress=False)
+    model_cfg, train_cfg = small_prior_configs(cfg, vae.latent_dim)
+    train_prior(run_dir, store.with_latents(run_dir), "transformer", model_cfg, train_cfg, progress=False, log=log)
     return load_models(run_dir)
 
 
