@@ -100,15 +100,31 @@ def entropy_estimate(mix: Mixture, generator: torch.Generator | None = None, squ
     H = -sum_k pi_k E_eps[log p(f(mu_k + sigma_k eps))]: the component expectation is exact (weights
     pi_k carry the gradient to the logits) and each component is sampled by reparameterisation, so
     the gradient is that of the true entropy (App. C.2's entropy term; a detached sample would give
-    zero expected gradient).
+    zero expected gradient). The mixture's density at the K samples is :func:`_log_prob_at_samples`.
     """
     eps = torch.randn(mix.means.shape, generator=generator, device=mix.means.device, dtype=mix.means.dtype)
     u_k = mix.means + torch.exp(mix.log_stds) * eps  # [..., K, D], one sample per component
-    expanded = Mixture(mix.logits.unsqueeze(-2), mix.means.unsqueeze(-3), mix.log_stds.unsqueeze(-3))
-    log_p = gmm_log_prob(expanded, u_k)  # [..., K]: log density of the whole mixture at each sample
+    log_p = _log_prob_at_samples(mix, u_k)  # [..., K]: log density of the whole mixture at each sample
     if squash:
         log_p = log_p - tanh_log_det(u_k)
     return -(torch.softmax(mix.logits, dim=-1) * log_p).sum(-1)
+
+
+def _log_prob_at_samples(mix: Mixture, u: torch.Tensor) -> torch.Tensor:
+    """log p(u_j) of the unsquashed mixture at K points per row, u [..., K, D] -> [..., K].
+
+    The same value as ``gmm_log_prob`` on the mixture broadcast against each point, without its [..., K, K, D]
+    intermediates (the entropy term's cost in prior training): the K x K Mahalanobis terms
+    sum_d w_kd (u_jd - m_kd)^2 = u^2 w^T - 2 u (m w)^T + sum_d m^2 w, with w = sigma^-2, are two matrix products.
+    They are computed in float64, where the expansion's cancellation (terms of order w |u|^2, w up to
+    exp(-2 min_log_std) ~ 1e6) stays below 1e-7; the result is returned in the mixture's dtype.
+    """
+    u64, m64, log_s64 = u.double(), mix.means.double(), mix.log_stds.double()
+    w = torch.exp(-2.0 * log_s64)  # [..., K, D]
+    quad = (torch.einsum("...jd,...kd->...jk", u64.square(), w) - 2.0 * torch.einsum("...jd,...kd->...jk", u64, m64 * w)
+            + (m64.square() * w).sum(-1).unsqueeze(-2))  # [..., K(points j), K(components k)]
+    comp = (-0.5 * quad - log_s64.sum(-1).unsqueeze(-2)).to(u.dtype) - 0.5 * u.shape[-1] * _LOG_2PI
+    return torch.logsumexp(F.log_softmax(mix.logits, dim=-1).unsqueeze(-2) + comp, dim=-1)
 
 
 def sample_unsquashed(mix: Mixture, temperature: float = 1.0, mixture_temperature: float = 1.0,

@@ -76,6 +76,28 @@ def test_squashed_density_integrates_to_one():
     assert torch.trapezoid(density, z[:, 0]).item() == pytest.approx(1.0, abs=2e-3)
 
 
+@pytest.mark.parametrize("spread, log_std", [(1.0, -1.0), (3.0, -6.9)])  # the second: near the head's log-std floor
+def test_mixture_density_at_its_own_samples_matches_torch(spread, log_std):
+    """The entropy term's K x K density (matrix-product form) equals torch's mixture log-density at each point, and its
+    gradient equals that of the broadcast float64 computation, also for components at the log-std floor."""
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(5, 8, generator=gen, dtype=torch.float64)
+    means = spread * torch.randn(5, 8, 32, generator=gen, dtype=torch.float64)
+    log_stds = log_std + 0.1 * torch.randn(5, 8, 32, generator=gen, dtype=torch.float64)
+    u = means + log_stds.exp() * torch.randn(5, 8, 32, generator=gen, dtype=torch.float64)  # one point per component
+    expected = _reference(gmm.Mixture(logits, means, log_stds)).log_prob(u.movedim(-2, 0)).movedim(0, -1)
+    params = [t.float().requires_grad_() for t in (logits, means, log_stds, u)]
+    got = gmm._log_prob_at_samples(gmm.Mixture(*params[:3]), params[3])
+    assert got.dtype == torch.float32
+    assert torch.allclose(got.double(), expected, rtol=1e-5, atol=1e-3)
+    got.sum().backward()
+    ref = [p.detach().double().requires_grad_() for p in params]  # the same float32 values, broadcast in float64
+    mix = gmm.Mixture(ref[0].unsqueeze(-2), ref[1].unsqueeze(-3), ref[2].unsqueeze(-3))
+    gmm.gmm_log_prob(mix, ref[3]).sum().backward()
+    for p, r in zip(params, ref):
+        assert torch.allclose(p.grad.double(), r.grad, rtol=1e-4, atol=1e-4 * r.grad.abs().max().item())
+
+
 def test_entropy_estimate_matches_monte_carlo():
     gen = torch.Generator().manual_seed(0)
     logits, means = torch.tensor([0.3, -0.2]), torch.tensor([[0.2, -0.3], [0.8, 0.1]])
