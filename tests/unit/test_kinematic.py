@@ -57,20 +57,52 @@ def test_replaying_a_clips_latents_moves_like_the_clip(tiny_models, small_store)
         assert abs(kin_dist - clip_dist) < 0.35 * clip_dist + 0.3, (clip_id, clip_dist, kin_dist)
 
 
+def _integrate(motion, xy, yaw) -> np.ndarray:
+    """The documented step rule, written out: per frame (heading-frame velocity [n,2], yaw change [n]), move by
+    R(yaw) v dt, then turn; -> positions [n, h, 2]."""
+    xy, yaw, out = np.array(xy, dtype=float), np.array(yaw, dtype=float), []
+    for local, dyaw in motion:
+        local, dyaw = local.double().numpy(), dyaw.double().numpy()
+        c, s = np.cos(yaw), np.sin(yaw)
+        xy = xy + feats.DT_S * np.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]], axis=-1)
+        yaw = yaw + dyaw
+        out.append(xy)
+    return np.stack(out, axis=1)
+
+
 def test_rollout_paths_agree_with_stepping(tiny_models):
+    """Both integrate the decoded motion by the same rule; they differ only in what frame t is decoded from: the
+    one-shot decode of [history, z] sees the latents after t (the decoder's look-ahead), step() a sliding window
+    ending at z_t, which decodes exactly like the whole past up to t. Each is checked against the rule written out
+    (``_integrate``) on its own decoded frames, so the check does not depend on how far the prior's samples make
+    the two decodes diverge."""
     _, vae, prior = tiny_models
     z = prior.sample(torch.zeros(4, 1, 32), 20, generator=torch.Generator().manual_seed(0))
     low = KinematicLowLevel(vae, 4)
     start_xy, start_yaw = np.array([[1.0, 2.0]] * 4), np.array([0.3, -1.0, 2.0, 0.0])
     low.reset(np.arange(4), start_xy, start_yaw)
-    paths = rollout_root_paths(vae, low.history.clone(), z, low.xy.copy(), low.yaw.copy()).numpy()
-    travelled = np.zeros(4)
-    for t in range(20):
-        before = low.xy.copy()
-        low.step(z[:, t].numpy())
-        travelled += np.linalg.norm(low.xy - before, axis=1)
-        err = np.linalg.norm(paths[:, t] - low.xy, axis=1)
-        assert (err < 0.05 + 0.3 * travelled).all(), (t, err, travelled)  # only the decoder's look-ahead differs
+    history = low.history.clone()
+    w = history.shape[1]
+    paths = rollout_root_paths(vae, history, z, low.xy.copy(), low.yaw.copy()).numpy()
+    seq = torch.cat([history, z], dim=1)
+    with torch.no_grad():
+        whole = vae.decode(seq)
+        seen_by_rollout = [heading_relative_motion(whole[:, w + t - 1:w + t + 1]) for t in range(20)]
+        seen_by_step, stepped = [], []
+        for t in range(20):
+            window = vae.decode(seq[:, t + 1:w + t + 1])          # the window step() decodes after z_t
+            past = vae.decode(seq[:, :w + t + 1])                  # everything up to z_t, nothing after it
+            assert torch.allclose(window[:, -2:], past[:, -2:], atol=1e-5), t
+            seen_by_step.append(heading_relative_motion(window))
+            low.step(z[:, t].numpy())
+            stepped.append(low.xy.copy())
+    stepped = np.stack(stepped, axis=1)
+    assert np.allclose(paths, _integrate(seen_by_rollout, start_xy, start_yaw), atol=1e-4)
+    assert np.allclose(stepped, _integrate(seen_by_step, start_xy, start_yaw), atol=1e-6)
+    # the two decodes agree where the one-shot decode has no future latents, and only there
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(seen_by_rollout[-1], seen_by_step[-1]))
+    assert not torch.allclose(seen_by_rollout[0][0], seen_by_step[0][0], atol=1e-3)
+    travelled = np.linalg.norm(np.diff(np.concatenate([start_xy[:, None], stepped], axis=1), axis=1), axis=-1).sum(1)
     assert travelled.min() > 0.3  # the comparison is not between characters standing still
 
 
