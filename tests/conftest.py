@@ -49,7 +49,10 @@ def tiny_models(small_store, tmp_path_factory):
     from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models
 
     run = tmp_path_factory.getbasetemp() / "transfer_models"
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=200), log=lambda m: None)
+    # 150 prior-trainer updates (q-sampled inputs and the entropy term cost about 1.3 x a plain maximum-likelihood
+    # update): the fit costs what the former 200 ML updates did, and its held-out / train NLL over 3 seeds is within
+    # 2-3 nats of 200 updates (docs/results.md, "One prior training path")
+    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=150), log=lambda m: None)
     return run, vae, prior
 
 

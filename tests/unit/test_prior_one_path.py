@@ -1,65 +1,73 @@
-"""One training path for the prior (Sec. 2.2 L_Prior, App. C.2): the small models that demos and tests fit go through
-the real prior trainer, and its loss, instrumented on a real batch of encoded mocap latents, feeds the Transformer
-posterior samples tanh(mu + std eps), scores the targets tanh(mu), and its entropy term moves the weights."""
+"""One training path for the prior (Sec. 2.2 L_Prior, App. C.2): the small models that demos and tests fit are trained
+by the prior trainer, whose loss is ``prior_batch_loss`` (posterior-sampled inputs, tanh(mu) targets, the entropy
+term; tests/unit/test_prior_loss_batch.py checks that loss on a real batch). Here the fit's own first update is
+replayed from its seed: the loss it logged is that loss and not plain maximum likelihood, and its weights are one
+prior-learner update on it."""
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import asdict
 
 import torch
 
-from lsp_core.models import gmm
+from lsp_core.highlevel.pretrained import SmallFitConfig, fit_small_models, small_prior_configs
 from lsp_core.mocap import ClipStore
-from lsp_core.highlevel.pretrained import SmallFitConfig, small_prior_configs
-from lsp_core.models.prior import TransformerPrior, TransformerPriorConfig
-from lsp_core.training.data import WindowSampler, masked_mean
-from lsp_core.training.prior_trainer import latent_clips, prior_batch_loss
+from lsp_core.models.prior import load_prior, prior_from_config
+from lsp_core.runio import load_torch
+from lsp_core.training.data import WindowSampler
 from lsp_core.training.presets import get_preset
+from lsp_core.training.prior_trainer import PriorLearner, latent_clips, prior_batch_loss
 
 torch.set_num_threads(1)
 
 
-def test_small_fit_trains_the_prior_with_the_prior_trainer(tiny_models, small_store):
+def _rows(run) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_the_session_fit_trained_its_prior_with_the_prior_trainer(tiny_models):
     run, vae, _ = tiny_models
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    entropy_rows = [r for r in rows if "prior/entropy" in r]          # written by train_prior, not a plain MLE loop
-    assert entropy_rows and entropy_rows[-1]["step"] == 200
-    meta = json.loads((run / "latents" / "meta.json").read_text())   # the fit encodes into its own run (lsp encode)
-    assert meta["encoder_half_width"] == vae.cfg.encoder_half_width == 4
-    tiny = get_preset("tiny").prior_train                             # the tiny preset's weights (entropy 0.02)
-    _, train_cfg = small_prior_configs(SmallFitConfig(prior_steps=200), 32)
-    assert train_cfg.entropy_weight == tiny.entropy_weight
+    steps = load_torch(run / "prior.pt")["num_steps"]
+    logged = [r for r in _rows(run) if "prior/entropy" in r]           # rows written by the prior trainer
+    assert logged and logged[-1]["step"] == steps and "prior_valid/nll" in logged[-1]
+    meta = json.loads((run / "latents" / "meta.json").read_text())     # it trains on the latents `lsp encode` wrote
+    assert meta["encoder_half_width"] == vae.cfg.encoder_half_width
+    _, train_cfg = small_prior_configs(SmallFitConfig(), vae.latent_dim)
+    assert train_cfg.entropy_weight == get_preset("tiny").prior_train.entropy_weight > 0
 
 
-def test_prior_loss_inputs_targets_and_entropy_gradient_on_a_real_batch(tiny_models, small_store):
-    run, vae, _ = tiny_models
-    store = ClipStore(small_store.path).with_latents(run)
-    batch = WindowSampler(latent_clips(store, "train", vae.latent_dim), 16, 4, seed=0).sample()
-    mu, std = batch.data["mu"], batch.data["std"]
-    torch.manual_seed(0)
-    prior = TransformerPrior(TransformerPriorConfig(latent_dim=32, embed_dim=32, num_blocks=1, mlp_hidden=32, max_len=16))
-    seen = []
-    prior.embed.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach().clone()))
+def test_fit_small_models_first_update_is_the_prior_loss(tiny_models, small_store, tmp_path):
+    session_run, vae, _ = tiny_models
+    shutil.copy(session_run / "vae.pt", tmp_path / "vae.pt")           # the VAE is resumed as finished; only the prior trains
+    cfg = SmallFitConfig(vae_steps=load_torch(tmp_path / "vae.pt")["num_steps"], prior_steps=1)
+    fit_small_models(small_store, tmp_path, cfg, log=lambda m: None)
+    first = next(r for r in _rows(tmp_path) if r.get("step") == 1 and "prior/loss" in r)
 
-    loss, metrics = prior_batch_loss(prior, batch, 0.02, torch.Generator().manual_seed(7))
-    # inputs: posterior samples tanh(mu + std eps), eps the generator's first draw (the last step is never an input)
-    eps = torch.randn(mu.shape, generator=torch.Generator().manual_seed(7))
-    sampled = torch.tanh(mu + std * eps)
-    assert torch.allclose(seen[0], sampled[:, :-1], atol=1e-6)
-    assert not torch.allclose(seen[0], torch.tanh(mu)[:, :-1], atol=1e-4)    # not the means
-    # targets: the means tanh(mu), scored under the mixture predicted from those inputs
+    # replay: the same initial weights, first window batch and learner generator, the loss computed by prior_batch_loss
+    model_cfg, train_cfg = small_prior_configs(cfg, vae.latent_dim)
+    store = ClipStore(small_store.path).with_latents(tmp_path)
+    batch = WindowSampler(latent_clips(store, "train", vae.latent_dim), train_cfg.window, train_cfg.batch_size,
+                          train_cfg.seed).sample()
+    torch.manual_seed(train_cfg.seed)
+    learner = PriorLearner(prior_from_config("transformer", asdict(model_cfg)), "transformer", train_cfg)
+    loss, metrics = prior_batch_loss(learner.model, batch, train_cfg.entropy_weight,
+                                     torch.Generator().manual_seed(train_cfg.seed + 2))
+    for key in ("prior/loss", "prior/nll", "prior/entropy"):
+        assert abs(first[key] - float(metrics[key])) < 1e-5, (key, first[key], metrics[key])  # bit-identical here
+    # what a fall-back would log instead (plain maximum likelihood of tanh(mu), mean inputs, no entropy term) differs by
+    # far more than that (measured 1.1e-2, 2.6e-3 and 0.26 at these initial weights)
     with torch.no_grad():
-        mix = prior.next_step_mixture(sampled)
-        nll_means = masked_mean(-gmm.squashed_log_prob(mix, torch.tanh(mu)), batch.mask).item()
-        nll_samples = masked_mean(-gmm.squashed_log_prob(mix, sampled), batch.mask).item()
-    assert abs(metrics["prior/nll"] - nll_means) < 1e-4 * max(1.0, abs(nll_means))
-    assert abs(nll_samples - nll_means) > 1e-3
-    # the entropy term: same draws, weight 0.02 vs 0; the gradients differ, so -0.02 H has a non-zero gradient
-    grads = []
-    for weight in (0.02, 0.0):
-        prior.zero_grad()
-        loss, _ = prior_batch_loss(prior, batch, weight, torch.Generator().manual_seed(7))
-        loss.backward()
-        grads.append(torch.cat([p.grad.flatten() for p in prior.parameters() if p.grad is not None]))
-    entropy_grad = (grads[0] - grads[1]).norm().item()
-    assert entropy_grad > 1e-6 * grads[1].norm().item() and entropy_grad > 0
-    assert abs(metrics["prior/loss"] - (metrics["prior/nll"] - 0.02 * metrics["prior/entropy"])) < 1e-4
+        plain_ml = -learner.model.log_prob(torch.tanh(batch.data["mu"]).clamp(-0.999, 0.999)).mean().item()
+        mean_inputs, _ = prior_batch_loss(learner.model, batch, train_cfg.entropy_weight, sample_inputs=False)
+    assert abs(first["prior/nll"] - plain_ml) > 1e-3 and abs(first["prior/loss"] - float(mean_inputs)) > 5e-4
+    assert abs(first["prior/loss"] - first["prior/nll"]) > 1e-2          # -0.02 H is part of the logged loss
+
+    # and the fit's weights are one update of the prior learner on that loss
+    torch.manual_seed(train_cfg.seed)
+    replay = PriorLearner(prior_from_config("transformer", asdict(model_cfg)), "transformer", train_cfg)
+    initial = {k: v.clone() for k, v in replay.model.state_dict().items()}
+    replay.step(batch)
+    fitted = load_prior(tmp_path).state_dict()
+    assert all(torch.allclose(fitted[k], v, atol=1e-6) for k, v in replay.model.state_dict().items())
+    assert any(not torch.allclose(fitted[k], v) for k, v in initial.items())
