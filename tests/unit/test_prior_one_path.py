@@ -42,7 +42,9 @@ def test_fit_small_models_first_update_is_the_prior_loss(tiny_models, small_stor
     shutil.copy(session_run / "vae.pt", tmp_path / "vae.pt")           # the VAE is resumed as finished; only the prior trains
     cfg = SmallFitConfig(vae_steps=load_torch(tmp_path / "vae.pt")["num_steps"], prior_steps=1)
     fit_small_models(small_store, tmp_path, cfg, log=lambda m: None)
-    first = next(r for r in _rows(tmp_path) if r.get("step") == 1 and "prior/loss" in r)
+    logged = [r for r in _rows(tmp_path) if r.get("step") == 1 and "prior/loss" in r]
+    assert len(logged) == 1, "fit_small_models logged no prior-trainer update (a fit outside train_prior?)"
+    first = logged[0]
 
     # replay: the same initial weights, first window batch and learner generator, the loss computed by prior_batch_loss
     model_cfg, train_cfg = small_prior_configs(cfg, vae.latent_dim)
