@@ -214,7 +214,9 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         raise ValueError(f"method {cfg.method!r} needs a prior source")
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(cfg.seed)
-    stepper, policy, version, sent, applied, start = None, None, -1, 0, 0, time.monotonic()
+    from services.actors.lowlevel import RATE_WINDOW_S, WindowedRate
+
+    stepper, policy, version, sent, applied, steps_rate = None, None, -1, 0, 0, WindowedRate(RATE_WINDOW_S)
     base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
     held, refused = None, 0
     while not stop.is_set() and (cfg.max_batches is None or sent < cfg.max_batches):
@@ -251,8 +253,11 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         if fields is not None:
             sink.put({**fields, "actor_id": cfg.actor_id, "policy_version": version, "seq": sent})
             sent += 1
+        now = time.monotonic()
+        steps_rate.add(now, steps)
         if report is not None:
-            stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps / max(time.monotonic() - start, 1e-9),
+            stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps_rate.rate(now),
+                     "env_steps_per_s_lifetime": steps_rate.lifetime(now),
                      "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
                      "weights_refused": refused + getattr(weights, "refused", 0),
                      **stepper.counts(base_samples + own_steps)}

@@ -63,12 +63,12 @@ def acl_router(tmp_path_factory):
         stop_group(proc)
 
 
-def _session(folder: Path, endpoint: str, role: str):
+def _session(folder: Path, endpoint: str, role: str, namespace: bool = True):
     cfg = BusConfig(connect=[endpoint], run="acl", config_file=str(folder / f"{role}.json5"))
     deadline = time.monotonic() + 30
     while True:
         try:
-            return zenoh.open(make_zenoh_config(cfg))
+            return zenoh.open(make_zenoh_config(cfg, namespace))
         except zenoh.ZError:
             if time.monotonic() > deadline:
                 raise
@@ -118,3 +118,20 @@ def test_a_refused_login_or_handshake_is_reported_as_such(acl_router, caplog):
             pass
     assert not any("refused" in r.getMessage() for r in caplog.records), caplog.text
     assert why_no_session([nowhere]).startswith("no router at")
+
+
+def test_only_a_monitor_identity_may_read_the_router_admin_space(acl_router):
+    """The admin space ``@/**`` lists every session and route of the router: services get nothing from it, a
+    monitor login does (``lsp status``'s client counts come from the router's own metrics either way)."""
+    folder, endpoint = acl_router
+    actor, learner, monitor = (_session(folder, endpoint, role, namespace=False)      # "@/**", not "acl/@/**"
+                               for role in ("lsp-actor", "lsp-learner", "lsp-monitor"))
+    try:
+        keys = {name: [str(r.ok.key_expr) for r in s.get("@/**", timeout=3.0)         # (each session's own admin
+                       if r.ok is not None and not str(r.ok.key_expr).startswith(f"@/{s.zid()}/")]   # space is local)
+                for name, s in (("monitor", monitor), ("actor", actor), ("learner", learner))}
+        assert any(key.endswith("/router") for key in keys["monitor"]), keys      # the rule works, the space is on
+        assert keys["actor"] == [] and keys["learner"] == [], keys
+    finally:
+        for s in (actor, learner, monitor):
+            s.close()

@@ -95,9 +95,12 @@ def register(cli) -> None:
                 example="lsp status --namespace run1 --json")
     add_bus_flags(p, timeout_s=5.0)
     p.add_argument("--wait-s", type=float, default=2.5, help="listen this long before answering (default 2.5)")
-    p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    p.add_argument("--json", action="store_true", help="one JSON object instead of a table (with --watch: one a line)")
     p.add_argument("--watch", type=float, nargs="?", const=2.0, default=None, metavar="SECONDS",
                    help="redraw the table every SECONDS (default 2) until Ctrl-C")
+    p.add_argument("--stale-after-s", type=float, default=4.0, metavar="SECONDS",
+                   help="a service whose liveliness token is up but whose metrics stopped for this long (or 2.5 of "
+                   "its reporting periods) shows as stale (default 4)")
 
     p = cli.command("bench", "bus", cmd_bench_bus, help="unroll msgs/s and MB/s through the router; weight broadcast latency",
                     example="lsp bench bus --seconds 4 --json")
@@ -313,11 +316,13 @@ def cmd_status(args) -> int:
     from services.launch import status
 
     bus_cfg = bus_config_from_args(args)
+    if not args.stale_after_s > 0:
+        raise ConfigError(f"--stale-after-s must be > 0, got {args.stale_after_s}")
     if args.watch is not None:
         with StopOnSignal() as stop:
-            status.watch_status(bus_cfg, args.watch, stop)
+            status.watch_status(bus_cfg, args.watch, stop, as_json=args.json, stale_after_s=args.stale_after_s)
         return 0
-    snap = status.read_status(bus_cfg, args.wait_s)
+    snap = status.read_status(bus_cfg, args.wait_s, args.stale_after_s)
     print_json(snap) if args.json else print(status.status_table(snap))
     return 0
 
