@@ -417,7 +417,9 @@ class TrajectoryInbox:
     """Learner side of ``traj/*``: validates every message in the Zenoh callback and queues good ones.
 
     Malformed, oversized or wrong-schema messages are dropped, counted and logged (rate-limited);
-    when the queue is full the oldest unroll is dropped and counted.
+    when the queue is full the oldest unroll is dropped and counted. :meth:`take_receive_gap` is the longest
+    silence between two arriving messages since the last call (timed in the Zenoh callback, so a long training
+    step of the learner's loop does not count as one): the learner's ``learner/receive_gap_max_s``.
     """
 
     def __init__(self, bus: Bus, capacity: int = 1024, kind: str = "unroll") -> None:
@@ -426,11 +428,22 @@ class TrajectoryInbox:
         self.cond = threading.Condition()
         self.counts = collections.Counter()
         self._log = _RateLimitedLog()
+        self._last_arrival = time.monotonic()
+        self._gap_max = 0.0
         bus.declare(bus.session.declare_subscriber("traj/*", self._on_sample))
+
+    def take_receive_gap(self) -> float:
+        """The longest time without an arriving message since the previous call (the silence up to now included)."""
+        with self.cond:
+            gap, self._gap_max = max(self._gap_max, time.monotonic() - self._last_arrival), 0.0
+        return gap
 
     def _on_sample(self, sample) -> None:
         data = sample.payload.to_bytes()
         key = str(sample.key_expr)
+        with self.cond:
+            now = time.monotonic()
+            self._gap_max, self._last_arrival = max(self._gap_max, now - self._last_arrival), now
         try:
             msg = wire.decode(data, expect=self.kind)
         except wire.WireError as exc:

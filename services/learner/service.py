@@ -317,7 +317,8 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
                     core.rollback()
             now = time.monotonic()
             if now - last_metrics >= cfg.metrics_every_s:
-                summary = {**core.summary(), **{f"learner/{k}": v for k, v in inbox.counts.items()}}
+                summary = {**core.summary(), **{f"learner/{k}": v for k, v in inbox.counts.items()},
+                           "learner/receive_gap_max_s": inbox.take_receive_gap()}
                 summary.update(rates(core.counts))
                 bus.publish_metrics(summary)
                 writer.write(summary)

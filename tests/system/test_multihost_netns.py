@@ -306,6 +306,7 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
 
     rows = _metrics_rows(run_dir)
     received = [(r["time"], r.get("learner/received", 0)) for r in rows]
+    gap_rows = [(r["time"], r["learner/receive_gap_max_s"]) for r in rows if "learner/receive_gap_max_s" in r]
     timeline = {"startup_s": round(t_ready - t_start, 1), "wall_s": round(wall, 1), "netem": hosts.netem,
                 "lease_ms": LEASE_MS, "cuts": []}
     for cut in cuts:
@@ -315,6 +316,7 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
             "alive_after_restore_s": cut["back_at"] and round(cut["back_at"] - until_t, 2),
             "restored_s": round(until_t - at, 2), "polls": cut["polls"],
             "received": [(round(t - at, 2), n) for t, n in received if at - 5 < t < until_t + 8],
+            "learner_gap_max_s": [(round(t - at, 2), round(g, 2)) for t, g in gap_rows if at - 5 < t < until_t + 8],
             "observed": [(round(m["t"] - at, 2), m["key"].rsplit("/", 1)[-1]) for _, m in seen
                          if m["event"] == "traj" and at - 3 < m["t"] < until_t + 8],
             "actor1_states": _transitions([(t, s) for t, s in snaps if at - 3 < t < until_t + 10], at)})
@@ -324,11 +326,14 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
         assert cut["stale_at"], f"status never marked the cut actor stale: {record}"
         assert cut["back_at"], f"the cut actor never came back: {record}"
         # the learner kept receiving from actor 0 during the cut: the observer on the fifth host saw no gap > 2.5 s,
-        # and every metrics row the learner wrote during the cut counts more unrolls received than the one before
+        # the learner's own inbox neither (timed in its Zenoh callback), and every metrics row it wrote during the
+        # cut counts more unrolls received than the one before
         during = sorted(m["t"] for _, m in seen if m["event"] == "traj" and m["key"].endswith("traj/0")
                         and cut["cut_at"] <= m["t"] <= cut["restored_at"])
         gaps = [b - a for a, b in zip([cut["cut_at"], *during], [*during, cut["restored_at"]])]
         assert during and max(gaps) < 2.5, f"traj/0 gaps during the cut up to {max(gaps):.1f}s: {record}"
+        learner_gaps = [g for t, g in gap_rows if cut["cut_at"] + 1 <= t <= cut["restored_at"] + 1]
+        assert learner_gaps and max(learner_gaps) < 2.5, f"the learner's inbox went silent: {record}"
         inside = [n for t, n in received if cut["cut_at"] + 1 <= t <= cut["restored_at"]]
         assert len(inside) >= 3 and all(b > a for a, b in zip(inside, inside[1:])), f"learner stalled: {record}"
     # the prior answered the fifth host

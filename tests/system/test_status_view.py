@@ -89,3 +89,29 @@ def test_status_watch_redraws_until_ctrl_c(router):
     frames = out.count("role  ")
     assert frames >= 3, out
     assert "learner" in out and "Traceback" not in err
+
+
+def test_status_marks_a_silent_service_stale_then_alive_then_gone(router):
+    """A service whose token is up but whose metrics stopped (a cut link, until the Zenoh lease runs out) is
+    ``stale`` after ``stale_after_s`` (or 2.5 of its reporting periods), left out of the totals, and ``alive``
+    again with its next metrics; ``gone`` once its token is."""
+    with _bus(router, "status", "s") as mon_bus, _bus(router, "actor", "1") as a1:
+        monitor = StatusMonitor(mon_bus, stale_after_s=1.0)
+        state = lambda: service(monitor.snapshot(), "actor", "1").get("state")  # noqa: E731
+        for i in range(3):
+            time.sleep(0.2 if i else 0.0)
+            a1.publish_metrics({"env_steps_per_s": 100.0, "unrolls": 1})
+        silent_from = time.monotonic()
+        assert until(lambda: state() == "alive", 0.8) and monitor.snapshot()["env_steps_per_s"] == 100.0
+        assert until(lambda: state() == "stale", 5), monitor.snapshot()
+        assert 0.9 <= time.monotonic() - silent_from < 2.0           # max(1.0 s, 2.5 x 0.2 s) after the last metrics
+        snap = monitor.snapshot()
+        assert snap["num_actors_alive"] == 0 and snap["num_actors_stale"] == 1 and snap["env_steps_per_s"] == 0.0
+        assert "stale" in status_table(snap)
+        a1.publish_metrics({"env_steps_per_s": 50.0, "unrolls": 2})
+        assert until(lambda: state() == "alive", 5)
+    with _bus(router, "status", "s2") as mon_bus:
+        monitor = StatusMonitor(mon_bus)
+        assert until(lambda: service(monitor.snapshot(), "actor", "1") == {}, 10)   # token gone, nothing heard: unlisted
+    with pytest.raises(ValueError, match="stale_after_s"):
+        StatusMonitor(None, stale_after_s=0)

@@ -216,3 +216,23 @@ def test_lowlevel_vmpo_improves_tracking_over_the_untrained_policy(small_store, 
     assert after["episode_length"] >= 1.3 * before["episode_length"], result
     assert after["reward_per_step_paired"] >= before["reward_per_step_paired"] + 0.03, result
     assert result["improved"]
+
+
+def test_windowed_rate_is_the_last_window_and_lifetime_is_kept():
+    """Hand-computed: 100 steps/s for 20 s, then nothing for 5 s (an outage), then 50 steps/s."""
+    from services.actors.lowlevel import WindowedRate
+
+    rate = WindowedRate(10.0, start=0.0)
+    for t in range(1, 21):
+        rate.add(float(t), 100 * t)
+        if t == 4:
+            assert rate.rate(4.0) == 400 / 4         # younger than the window: over the time since the start
+    assert rate.rate(20.0) == 1000 / 10               # (2000 - 1000) over the last 10 s
+    assert rate.rate(25.0) == 500 / 10                # 5 silent seconds: halved at once...
+    assert rate.lifetime(25.0) == 2000 / 25           # ...while the lifetime average hardly moves
+    for t in range(26, 31):
+        rate.add(float(t), 2000 + 50 * (t - 25))
+    assert rate.rate(30.0) == 250 / 10                # 2250 - 2000 (t=20) over 10 s
+    assert len(rate._points) <= 12                    # memory stays bounded by the window
+    with pytest.raises(ValueError, match="window_s"):
+        WindowedRate(0.0)
