@@ -46,7 +46,9 @@ ROLES = {"learner": "lsp-learner", "actor0": "lsp-actor", "actor1": "lsp-actor",
 ROUTER_IP, PORT = "10.231.0.1", 7447
 ENDPOINT = f"tls/{ROUTER_IP}:{PORT}"
 CUT_S = float(os.environ.get("LSP_NETNS_CUT_S", 10.0))
-CUTS = int(os.environ.get("LSP_NETNS_CUTS", 1))      # more cuts: for measuring (docs/results.md), not for CI
+# for measuring (docs/results.md), not for CI: more and longer cuts, Zenoh's default lease, bigger actors and learner
+CUTS = int(os.environ.get("LSP_NETNS_CUTS", 1))
+ENVS, PRESET = os.environ.get("LSP_NETNS_ENVS", "1"), os.environ.get("LSP_NETNS_PRESET", "tiny")
 LEASE_MS = int(os.environ.get("LSP_NETNS_LEASE_MS", 6000))   # this test's configs: a 6 s Zenoh lease (default 10 s)
 
 
@@ -266,13 +268,13 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
     hosts.spawn("router", [*lsp, "router", "--zenoh-config", str(cfg["router"]), "--namespace", run],
                 tmp_path / "router.log")
     hosts.spawn("learner", [*lsp, "learner", *bus, "--zenoh-config", str(cfg["lsp-learner"]), "--run-dir", str(run_dir),
-                            *env, "--algo", "vmpo", "--preset", "tiny", "--checkpoint-every-s", "2"],
+                            *env, "--algo", "vmpo", "--preset", PRESET, "--checkpoint-every-s", "2"],
                 tmp_path / "learner.log")
     hosts.spawn("learner", [*lsp, "serve", "prior", *bus, "--zenoh-config", str(cfg["lsp-prior"]), "--run-dir",
                             str(tmp_path / "models"), "--workers", "1", "--metrics-every-s", "1"], tmp_path / "prior.log")
     for i in (0, 1):
         hosts.spawn(f"actor{i}", [*lsp, "actor", "--id", str(i), *bus, "--zenoh-config", str(cfg["lsp-actor"]),
-                                  "--envs-per-actor", os.environ.get("LSP_NETNS_ENVS", "1"), *env], tmp_path / f"actor{i}.log")
+                                  "--envs-per-actor", ENVS, *env], tmp_path / f"actor{i}.log")
     snaps, seen = [], []
     status = hosts.spawn("monitor", [*lsp, "status", *bus, "--zenoh-config", str(cfg["lsp-monitor"]), "--watch", "0.5",
                                      "--json", "--timeout", "60"], tmp_path / "status.log", stdout=subprocess.PIPE)
