@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -100,8 +101,6 @@ class Hosts:
         _ip("-n", self.ns["router"], "link", "set", f"p-{host}", "up" if up else "down")
 
     def close(self) -> None:
-        import signal
-
         for proc in self.procs:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)
@@ -211,6 +210,8 @@ def _cut(hosts: Hosts, last, seen: list, poll) -> dict:
     """Cut actor 1's link for CUT_S seconds (an operator polls ``lsp status`` meanwhile) and restore it; when
     ``lsp status --watch`` said stale, and when it said alive again with a new unroll of actor 1 seen."""
     time.sleep(3.0)
+    version = next((e.get("policy_version") for e in last()["services"] if e["role"] == "learner"), None)
+    before = next((e.get("env_steps_per_s") for e in last()["services"] if e["role"] == "actor" and e["id"] == "1"), None)
     cut_at = time.time()
     hosts.link("actor1", up=False)
     stale = until(lambda: _state(last(), "actor", "1") == "stale" and time.time(), CUT_S)
@@ -222,8 +223,19 @@ def _cut(hosts: Hosts, last, seen: list, poll) -> dict:
     restored_at = time.time()
     back = until(lambda: _state(last(), "actor", "1") == "alive" and any(
         m["event"] == "traj" and m["key"].endswith("traj/1") and m["t"] > restored_at for _, m in seen) and time.time(), 30)
+    actor = next((e for e in last()["services"] if e["role"] == "actor" and e["id"] == "1"), {})
     return {"cut_at": cut_at, "restored_at": restored_at, "stale_at": stale or None, "back_at": back or None,
-            "polls": polls}
+            "polls": polls, "version_at_cut": version,
+            "rates_back": {"before_cut": before, **{k: actor.get(k) for k in ("env_steps_per_s", "env_steps_per_s_lifetime")}}}
+
+
+def _seq_jump(seen: list, cut_at: float, restored_at: float) -> int | None:
+    """Actor 1's first unroll number seen after the restore minus its last one before the cut: 1 when it lost
+    nothing (it waited while cut off), more when it kept unrolling into a dead session."""
+    seqs = [(m["t"], m["seq"]) for _, m in seen if m["event"] == "traj" and m["key"].endswith("traj/1")]
+    before = [q for t, q in seqs if t <= cut_at]
+    after = [q for t, q in seqs if t > restored_at]
+    return after[0] - before[-1] if before and after else None
 
 
 def _transitions(snaps: list, since: float) -> list:
@@ -267,9 +279,9 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
                       "20 ms delay and 1% loss", stacklevel=1)
     hosts.spawn("router", [*lsp, "router", "--zenoh-config", str(cfg["router"]), "--namespace", run],
                 tmp_path / "router.log")
-    hosts.spawn("learner", [*lsp, "learner", *bus, "--zenoh-config", str(cfg["lsp-learner"]), "--run-dir", str(run_dir),
-                            *env, "--algo", "vmpo", "--preset", PRESET, "--checkpoint-every-s", "2"],
-                tmp_path / "learner.log")
+    learner = hosts.spawn("learner", [*lsp, "learner", *bus, "--zenoh-config", str(cfg["lsp-learner"]), "--run-dir",
+                                      str(run_dir), *env, "--algo", "vmpo", "--preset", PRESET, "--checkpoint-every-s", "2"],
+                          tmp_path / "learner.log")
     hosts.spawn("learner", [*lsp, "serve", "prior", *bus, "--zenoh-config", str(cfg["lsp-prior"]), "--run-dir",
                             str(tmp_path / "models"), "--workers", "1", "--metrics-every-s", "1"], tmp_path / "prior.log")
     for i in (0, 1):
@@ -300,6 +312,8 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
                                env={**os.environ, "PYTHONPATH": str(ROOT)})
         time.sleep(2.0)
         final = last()
+        os.killpg(learner.pid, signal.SIGTERM)       # a clean stop writes the final checkpoint
+        learner_rc = learner.wait(60)
     finally:
         for proc in (status, observer):
             if proc.poll() is None:
@@ -316,8 +330,9 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
         timeline["cuts"].append({
             "stale_after_s": cut["stale_at"] and round(cut["stale_at"] - at, 2),
             "alive_after_restore_s": cut["back_at"] and round(cut["back_at"] - until_t, 2),
-            "restored_s": round(until_t - at, 2), "polls": cut["polls"],
+            "restored_s": round(until_t - at, 2), "polls": cut["polls"], "rates_back": cut["rates_back"],
             "received": [(round(t - at, 2), n) for t, n in received if at - 5 < t < until_t + 8],
+            "actor1_seq_jump": _seq_jump(seen, at, until_t),
             "learner_gap_max_s": [(round(t - at, 2), round(g, 2)) for t, g in gap_rows if at - 5 < t < until_t + 8],
             "observed": [(round(m["t"] - at, 2), m["key"].rsplit("/", 1)[-1]) for _, m in seen
                          if m["event"] == "traj" and at - 3 < m["t"] < until_t + 8],
@@ -327,6 +342,10 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
     for cut, record in zip(cuts, timeline["cuts"]):
         assert cut["stale_at"], f"status never marked the cut actor stale: {record}"
         assert cut["back_at"], f"the cut actor never came back: {record}"
+        # current rates: right after the outage the cut actor's last-10-s rate is well below its rate before the cut
+        # (the lifetime average, kept beside it, hardly moves)
+        rates = cut["rates_back"]
+        assert rates["env_steps_per_s"] < 0.7 * rates["before_cut"] and rates["env_steps_per_s_lifetime"] > 0, record
         # the learner kept receiving from actor 0 during the cut: the observer on the fifth host saw no gap > 2.5 s,
         # the learner's own inbox neither (timed in its Zenoh callback), and every metrics row it wrote during the
         # cut counts more unrolls received than the one before
@@ -348,6 +367,9 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
         actor = next(s for s in final["services"] if s["role"] == "actor" and s["id"] == i)
         assert actor.get("policy_version", -1) < 10**9 and actor.get("weights_refused") == 0, actor
         assert "env_steps_per_s_lifetime" in actor, actor
-    # current rates: actor 1's windowed rate right after the cut is below its lifetime rate... (see results)
+    # nothing in the checkpoints is lost: every kept one verifies, and the learner checkpointed past the cut
+    assert learner_rc == 0, log("learner")[-1500:]
     ckpts = sorted((run_dir / "checkpoints").glob("learner_*.pt"))
-    assert ckpts and all(load_checked(p)["algo"] == "vmpo" for p in ckpts)
+    states = [load_checked(p) for p in ckpts]
+    assert states and all(state["algo"] == "vmpo" for state in states)
+    assert max(state["version"] for state in states) > cuts[-1]["version_at_cut"], [s["version"] for s in states]
