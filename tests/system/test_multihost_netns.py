@@ -342,10 +342,6 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
     for cut, record in zip(cuts, timeline["cuts"]):
         assert cut["stale_at"], f"status never marked the cut actor stale: {record}"
         assert cut["back_at"], f"the cut actor never came back: {record}"
-        # current rates: right after the outage the cut actor's last-10-s rate is well below its rate before the cut
-        # (the lifetime average, kept beside it, hardly moves)
-        rates = cut["rates_back"]
-        assert rates["env_steps_per_s"] < 0.7 * rates["before_cut"] and rates["env_steps_per_s_lifetime"] > 0, record
         # the learner kept receiving from actor 0 during the cut: the observer on the fifth host saw no gap > 2.5 s,
         # the learner's own inbox neither (timed in its Zenoh callback), and every metrics row it wrote during the
         # cut counts more unrolls received than the one before
@@ -357,6 +353,10 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
         assert learner_gaps and max(learner_gaps) < 2.5, f"the learner's inbox went silent: {record}"
         inside = [n for t, n in received if cut["cut_at"] + 1 <= t <= cut["restored_at"]]
         assert len(inside) >= 3 and all(b > a for a, b in zip(inside, inside[1:])), f"learner stalled: {record}"
+    # current rates: right after the outage the cut actor's last-10-s rate is well below its rate before the cut
+    # (the lifetime average is kept beside it); a later cut starts while the window still holds the one before
+    rates = cuts[0]["rates_back"]
+    assert rates["env_steps_per_s"] < 0.7 * rates["before_cut"] and rates["env_steps_per_s_lifetime"] > 0, timeline
     # the prior answered the fifth host
     assert any(m["event"] == "prior" and m["finite"] for _, m in seen), seen[:5]
     # forged weights: the router refused them, no actor loads them; the actor reads nothing of the admin space
