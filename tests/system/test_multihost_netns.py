@@ -305,12 +305,12 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
         assert "TLS on" in log("router") and "access_control on" in log("router")
         t_ready = time.monotonic()
 
+        # meanwhile on actor 0's host, untouched by the cut: an actor login forges weights and reads @/**
+        forger = hosts.spawn("actor0", [py, str(PROBE), "forge", *bus, "--zenoh-config", str(cfg["lsp-actor"])],
+                             tmp_path / "forge.log", stdout=subprocess.PIPE)
         cuts = [_cut(hosts, last, seen, lambda: _poll_status(hosts, lsp, bus, cfg)) for _ in range(CUTS)]
-        # actor 0, untouched: the forged weights are refused by the router, the admin space stays closed
-        forge = subprocess.run(["ip", "netns", "exec", hosts.ns["actor0"], py, str(PROBE), "forge", *bus,
-                                "--zenoh-config", str(cfg["lsp-actor"])], capture_output=True, text=True, timeout=60,
-                               env={**os.environ, "PYTHONPATH": str(ROOT)})
-        time.sleep(2.0)
+        forged = forger.communicate(timeout=60)[0]
+        time.sleep(1.0)
         final = last()
         os.killpg(learner.pid, signal.SIGTERM)       # a clean stop writes the final checkpoint
         learner_rc = learner.wait(60)
@@ -360,8 +360,8 @@ def test_five_hosts_over_tls_survive_a_cut_actor_link(hosts, small_store, tmp_pa
     # the prior answered the fifth host
     assert any(m["event"] == "prior" and m["finite"] for _, m in seen), seen[:5]
     # forged weights: the router refused them, no actor loads them; the actor reads nothing of the admin space
-    events = [json.loads(line) for line in forge.stdout.splitlines() if line.startswith("{")]
-    assert any(e["event"] == "forged" for e in events), (forge.stdout, forge.stderr[-1500:])
+    events = [json.loads(line) for line in forged.splitlines() if line.startswith("{")]
+    assert any(e["event"] == "forged" for e in events), (forged, log("forge")[-1500:])
     assert next(e for e in events if e["event"] == "admin")["keys"] == [], events
     for i in "01":
         actor = next(s for s in final["services"] if s["role"] == "actor" and s["id"] == i)
