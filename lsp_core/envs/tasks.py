@@ -14,6 +14,21 @@ import numpy as np
 
 from lsp_core.envs import arenas, config, robot
 
+try:  # the ufunc that np.clip ends in; np.clip itself first runs Python-level integer-bound checks (microseconds)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    _clip = np.clip
+
+
+def _norm(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=-1)`` of a float64 array (the same operations, without its argument handling)."""
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
+
+
+def _count_true(mask: np.ndarray) -> np.ndarray:
+    """``np.sum(mask, axis=1)`` of a bool [n, k] (the same reduction and int dtype, without np.sum's wrapper)."""
+    return np.add.reduce(mask, axis=1, dtype=np.int_)
+
 
 class Task(abc.ABC):
     """Base: the robot starts upright at the origin facing +X, zero velocity, activations at the pose."""
@@ -38,7 +53,8 @@ class Task(abc.ABC):
         data.act[:] = self.idx.pose_to_activation(self.start_qpos)
         data.ctrl[:] = data.act
 
-    def observe(self, buf: robot.StateBuffers, rows: np.ndarray, out: dict) -> None:
+    def observe(self, buf: robot.StateBuffers, rows: np.ndarray | slice, out: dict) -> None:
+        """Fill the task's keys of ``out`` for envs ``rows`` (an index array, or ``slice(None)`` for all)."""
         out["ref_offset_xy"][rows] = 0.0  # zero on transfer tasks (App. C)
 
     @abc.abstractmethod
@@ -46,8 +62,8 @@ class Task(abc.ABC):
         """-> reward [n], terminated [n] bool, truncated [n] bool (task-level), info {key: [n]}."""
 
     def _root(self, buf, rows=slice(None)):
-        pos, mat = robot.root_frame(buf, self.idx, rows)
-        return pos, robot.heading(mat)
+        """Root position [n,3] and heading [n] (``robot.heading``, read from the two xmat entries it uses)."""
+        return buf.xpos[rows, self.idx.root], robot.root_heading(buf, self.idx, rows)
 
 
 class GoToTargets(Task):
@@ -84,11 +100,11 @@ class GoToTargets(Task):
         out["targets"][rows] = robot.to_heading_frame(rel, yaw).reshape(-1, 4)
 
     def evaluate(self, buf, datas):
-        pos, _ = self._root(buf)
-        reached = np.linalg.norm(pos[:, :2] - self.goals[:, 0], axis=1) < self.cfg.reach_m
-        for i in np.flatnonzero(reached):
-            self.goals[i] = [self.goals[i, 1], self._sample(self.rngs[i])]
-            self._show(i)
+        reached = _norm(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0]) < self.cfg.reach_m
+        if np.count_nonzero(reached):
+            for i in np.flatnonzero(reached):
+                self.goals[i] = [self.goals[i, 1], self._sample(self.rngs[i])]
+                self._show(i)
         no = np.zeros(self.n, bool)
         return reached.astype(np.float64), no, no, {"target_reached": reached.astype(np.float64)}
 
@@ -115,8 +131,7 @@ class GoToSphere(GoToTargets):
         out["goal"][rows] = robot.to_heading_frame(self.goals[rows, 0] - pos[:, :2], yaw)
 
     def evaluate(self, buf, datas):
-        pos, _ = self._root(buf)
-        dist = np.linalg.norm(pos[:, :2] - self.goals[:, 0], axis=1)
+        dist = _norm(buf.xpos[:, self.idx.root, :2] - self.goals[:, 0])
         success = dist < self.cfg.reach_m
         return -dist, success, np.zeros(self.n, bool), {"success": success.astype(np.float64), "distance_m": dist}
 
@@ -166,10 +181,10 @@ class Gaps(Task):
 
     def evaluate(self, buf, datas):
         x = buf.xpos[:, self.idx.root, 0]
-        count = np.sum(self.platform_starts < x[:, None], axis=1)
+        count = _count_true(self.platform_starts < x[:, None])
         reward = np.maximum(count - self.reached, 0).astype(np.float64)
         self.reached = np.maximum(self.reached, count)
-        touched = np.array([bool(np.any(d.contact.geom[: d.ncon] == self.floor)) for d in datas])
+        touched = np.array([np.count_nonzero(d.contact.geom[: d.ncon] == self.floor) > 0 for d in datas])
         reward[touched] = -1.0
         no = np.zeros(self.n, bool)
         return reward, touched, no, {"platforms_reached": self.reached.astype(np.float64),
@@ -180,8 +195,8 @@ def _next_two(x, first, second, reached) -> np.ndarray:
     """[distance to next ``first`` edge, distance to next ``second`` edge, next not yet reached]. [n,3]."""
     n = len(x)
     out = np.zeros((n, 3))
-    nf = np.sum(first < x[:, None], axis=1)
-    ns = np.sum(second < x[:, None], axis=1)
+    nf = _count_true(first < x[:, None])
+    ns = _count_true(second < x[:, None])
     rows = np.arange(n)
     out[:, 0] = np.where(nf < first.shape[1], first[rows, np.minimum(nf, first.shape[1] - 1)] - x, 1.0)
     out[:, 1] = np.where(ns < second.shape[1], second[rows, np.minimum(ns, second.shape[1] - 1)] - x, 1.0)
@@ -234,7 +249,7 @@ class Stairs(Task):
         super().observe(buf, rows, out)
         x = buf.xpos[rows, self.idx.root, 0]
         S, n = self.cfg.num_stairs, len(x)
-        ns = np.sum(self.centers[rows] < x[:, None], axis=1)
+        ns = _count_true(self.centers[rows] < x[:, None])
         r = np.arange(n)
         d1 = np.where(ns < S, self.centers[rows][r, np.minimum(ns, S - 1)] - x, 10.0)
         d2 = np.where(ns + 1 < S, self.centers[rows][r, np.minimum(ns + 1, S - 1)] - x, 20.0)
@@ -248,7 +263,7 @@ class Stairs(Task):
 
     def evaluate(self, buf, datas):
         x = buf.xpos[:, self.idx.root, 0]
-        count = np.sum(self.centers < x[:, None], axis=1)
+        count = _count_true(self.centers < x[:, None])
         reward = np.maximum(count - self.reached, 0).astype(np.float64)
         self.reached = np.maximum(self.reached, count)
         no = np.zeros(self.n, bool)
@@ -276,6 +291,7 @@ class Butterflies(Task):
         self.obs_layout = {"ref_offset_xy": (2,), "butterflies": (self.lat_cells * self.lon_cells,)}
         self.sites = arenas.site_ids(model, "butterfly", cfg.num_spheres)
         self.touch_dist = arenas.NET_RADIUS_M + arenas.BUTTERFLY_RADIUS_M
+        self.cell_rad = np.deg2rad(cfg.cell_deg)
 
     def bind(self, n, rngs, models):
         super().bind(n, rngs, models)
@@ -296,13 +312,13 @@ class Butterflies(Task):
         """[n,3], [n], [n,K,3], [n,K] -> [n, lat_cells * lon_cells]."""
         n = len(head)
         rel = spheres - head[:, None]
-        dist = np.linalg.norm(rel, axis=-1)
+        dist = _norm(rel)
         xy = robot.to_heading_frame(rel[..., :2], yaw)
         lon = np.arctan2(xy[..., 1], xy[..., 0])
-        lat = np.arcsin(np.clip(rel[..., 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
-        step = np.deg2rad(self.cfg.cell_deg)
-        col = np.clip(((lon + np.pi) // step).astype(int), 0, self.lon_cells - 1)
-        row = np.clip(((lat + np.pi / 2) // step).astype(int), 0, self.lat_cells - 1)
+        lat = np.arcsin(_clip(rel[..., 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
+        step = self.cell_rad
+        col = _clip(((lon + np.pi) // step).astype(int), 0, self.lon_cells - 1)
+        row = _clip(((lat + np.pi / 2) // step).astype(int), 0, self.lat_cells - 1)
         cells = np.arange(n)[:, None] * (self.lat_cells * self.lon_cells) + row * self.lon_cells + col
         out = np.zeros(n * self.lat_cells * self.lon_cells)
         np.maximum.at(out, cells[alive], np.exp(-dist[alive]))
@@ -320,12 +336,14 @@ class Butterflies(Task):
         # swing through a sphere between two control steps still counts.
         start, end = self.prev_net[:, None], buf.geom_xpos[:, 0][:, None]
         path = end - start
-        along = np.clip(np.sum((self.spheres - start) * path, axis=-1) / np.maximum(np.sum(path * path, axis=-1), 1e-12), 0, 1)
+        # np.add.reduce / logical_or.reduce: what np.sum / .any / .sum do, without their Python-level wrappers
+        along = _clip(np.add.reduce((self.spheres - start) * path, axis=-1)
+                        / np.maximum(np.add.reduce(path * path, axis=-1), 1e-12), 0, 1)
         closest = start + along[..., None] * path
-        touched = self.alive & (np.linalg.norm(self.spheres - closest, axis=-1) < self.touch_dist)
+        touched = self.alive & (_norm(self.spheres - closest) < self.touch_dist)
         self.alive &= ~touched
-        for i in np.flatnonzero(touched.any(axis=1)):
+        for i in np.flatnonzero(np.logical_or.reduce(touched, axis=1)):
             self.models[i].site_rgba[self.sites[touched[i]], 3] = 0.0
-        reward = touched.sum(axis=1).astype(np.float64)
+        reward = np.add.reduce(touched, axis=1, dtype=np.int_).astype(np.float64)
         no = np.zeros(self.n, bool)
-        return reward, no, no, {"caught": (~self.alive).sum(axis=1).astype(np.float64)}
+        return reward, no, no, {"caught": np.add.reduce(~self.alive, axis=1, dtype=np.int_).astype(np.float64)}
