@@ -25,6 +25,7 @@ Shapes: B batch, L = max_len, E embedding, D latent dims.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import torch
@@ -61,7 +62,12 @@ class SamplerConfig:
 
 
 class _Weights:
-    """One block's parameters, cast once to the matmul dtype (layer norms stay fp32)."""
+    """One block's parameters, cast once to the matmul dtype (layer norms stay fp32).
+
+    ``fused``: the same parameters as one tuple for the fp32 single-token step (:func:`_block_fused`), the
+    query rows of the QKV projection pre-multiplied by the attention scale 1/sqrt(E) when that scale is a power
+    of two (E = 4^k, e.g. 256): then s * (W x + b) = (s W) x + s b holds bit for bit, so the scores need no
+    separate multiply; otherwise the scale is kept and applied to the scores as in the reference."""
 
     def __init__(self, block, dtype: torch.dtype, device: torch.device) -> None:
         def cast(t):
@@ -76,6 +82,16 @@ class _Weights:
         self.fc2_w, self.fc2_b = cast(block.mlp[2].weight), cast(block.mlp[2].bias)
         self.norm1 = (keep(block.norm1.weight), keep(block.norm1.bias), block.norm1.eps)
         self.norm2 = (keep(block.norm2.weight), keep(block.norm2.bias), block.norm2.eps)
+        dim = self.proj_w.shape[0]
+        scale = dim ** -0.5
+        qkv_w, qkv_b, score_scale = self.qkv_w, self.qkv_b, scale
+        if math.frexp(scale)[0] == 0.5:  # a power of two: folding it into the query rows is exact
+            qkv_w, qkv_b = qkv_w.clone(), qkv_b.clone()
+            qkv_w[:dim] *= scale
+            qkv_b[:dim] *= scale
+            score_scale = None
+        self.fused = (qkv_w, qkv_b, self.proj_w, self.proj_b, self.fc1_w, self.fc1_b, self.fc2_w, self.fc2_b,
+                      *self.norm1, *self.norm2, score_scale)
 
 
 def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -93,43 +109,61 @@ def _block_tail(x: torch.Tensor, attn: torch.Tensor, p: _Weights) -> torch.Tenso
     return F.layer_norm(x + h, (dim,), *p.norm2)
 
 
-def _block_full(x: torch.Tensor, p: _Weights) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Causal pass over tokens x [B,T,E] -> (output [B,T,E], keys, values [B,T,E] in the matmul dtype)."""
+def _block_full(x: torch.Tensor, p: _Weights) -> tuple[torch.Tensor, torch.Tensor]:
+    """Causal pass over tokens x [B,T,E] -> (output [B,T,E], keys and values [B,T,2E] in the matmul dtype)."""
     dim = x.shape[-1]
     qkv = F.linear(x.to(p.qkv_w.dtype), p.qkv_w, p.qkv_b)
     q, k, v = qkv[..., :dim], qkv[..., dim:2 * dim], qkv[..., 2 * dim:]
     attn = F.scaled_dot_product_attention(q, k, v, is_causal=True).float()
-    return _block_tail(x, attn, p), k, v
+    return _block_tail(x, attn, p), qkv[..., dim:]
 
 
-def _block_cached(x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, index: int, p: _Weights) -> torch.Tensor:
-    """One token x [B,1,E] at ``index``: writes its key/value into the caches [B,L,E], attends to 0..index."""
+def _block_cached(x: torch.Tensor, kv: torch.Tensor, index: int, p: _Weights) -> torch.Tensor:
+    """One token x [B,1,E] at ``index``: writes its key and value into the cache kv [B,L,2E] (keys then
+    values), attends to 0..index."""
     dim = x.shape[-1]
-    qkv = _linear(x, p.qkv_w, p.qkv_b) if keys.dtype == torch.float32 else F.linear(x.to(keys.dtype), p.qkv_w, p.qkv_b)
-    keys[:, index] = qkv[:, 0, dim:2 * dim]
-    values[:, index] = qkv[:, 0, 2 * dim:]
-    scores = torch.bmm(qkv[..., :dim], keys[:, :index + 1].transpose(1, 2)).float()  # [B,1,index+1]
+    qkv = _linear(x, p.qkv_w, p.qkv_b) if kv.dtype == torch.float32 else F.linear(x.to(kv.dtype), p.qkv_w, p.qkv_b)
+    kv[:, index] = qkv[:, 0, dim:]
+    scores = torch.bmm(qkv[..., :dim], kv[:, :index + 1, :dim].transpose(1, 2)).float()  # [B,1,index+1]
     weights = torch.softmax(scores * dim ** -0.5, dim=-1)
-    attn = torch.bmm(weights.to(values.dtype), values[:, :index + 1]).float()
+    attn = torch.bmm(weights.to(kv.dtype), kv[:, :index + 1, dim:]).float()
     return _block_tail(x, attn, p)
 
 
-def _block_masked(x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, index: torch.Tensor, p: _Weights):
-    """As :func:`_block_cached` with fixed shapes (for torch.compile): ``index`` a 0-d long tensor, the whole
-    cache [B,L,E] is read and the positions after ``index`` get weight exactly 0."""
+def _block_fused(x: torch.Tensor, kv: torch.Tensor, index: int, w: tuple) -> torch.Tensor:
+    """fp32 single-token step of one block, x [B,E] at ``index`` with the cache kv [B,L,2E]: the reference's
+    arithmetic (bit for bit, tests/unit/test_prior_sampler.py) in 12 kernels (QKV matmul, one cache write, two
+    attention bmms, softmax, projection, two residual adds, two layer norms, the MLP), on 2-d rows with no
+    reshapes, casts or per-module calls; ``w`` is :attr:`_Weights.fused`."""
+    qkv_w, qkv_b, proj_w, proj_b, fc1_w, fc1_b, fc2_w, fc2_b, n1_w, n1_b, n1_eps, n2_w, n2_b, n2_eps, scale = w
     dim = x.shape[-1]
-    qkv = F.linear(x.to(keys.dtype), p.qkv_w, p.qkv_b)
-    keys.index_copy_(1, index.reshape(1), qkv[:, :, dim:2 * dim])
-    values.index_copy_(1, index.reshape(1), qkv[:, :, 2 * dim:])
-    scores = torch.bmm(qkv[..., :dim], keys.transpose(1, 2)).float()  # [B,1,L]
-    later = torch.arange(keys.shape[1], device=keys.device) > index
+    qkv = F.linear(x, qkv_w, qkv_b)  # [B,3E]
+    kv[:, index] = qkv[:, dim:]
+    scores = torch.bmm(qkv[:, None, :dim], kv[:, :index + 1, :dim].transpose(1, 2))  # [B,1,index+1]
+    if scale is not None:
+        scores = scores * scale
+    attn = torch.bmm(torch.softmax(scores, dim=-1), kv[:, :index + 1, dim:])[:, 0]
+    x = F.layer_norm(x + F.linear(attn, proj_w, proj_b), (dim,), n1_w, n1_b, n1_eps)
+    h = F.linear(F.gelu(F.linear(x, fc1_w, fc1_b)), fc2_w, fc2_b)
+    return F.layer_norm(x + h, (dim,), n2_w, n2_b, n2_eps)
+
+
+def _block_masked(x: torch.Tensor, kv: torch.Tensor, index: torch.Tensor, p: _Weights):
+    """As :func:`_block_cached` with fixed shapes (for torch.compile): ``index`` a 0-d long tensor, the whole
+    cache [B,L,2E] is read and the positions after ``index`` get weight exactly 0."""
+    dim = x.shape[-1]
+    qkv = F.linear(x.to(kv.dtype), p.qkv_w, p.qkv_b)
+    kv.index_copy_(1, index.reshape(1), qkv[:, :, dim:])
+    scores = torch.bmm(qkv[..., :dim], kv[..., :dim].transpose(1, 2)).float()  # [B,1,L]
+    later = torch.arange(kv.shape[1], device=kv.device) > index
     weights = torch.softmax((scores * dim ** -0.5).masked_fill(later, float("-inf")), dim=-1)
-    attn = torch.bmm(weights.to(values.dtype), values).float()
+    attn = torch.bmm(weights.to(kv.dtype), kv[..., dim:]).float()
     return _block_tail(x, attn, p)
 
 
 class _Net:
-    """The prior's network with its matmul weights in one dtype; the per-token step eager or compiled."""
+    """The prior's network with its matmul weights in one dtype; the per-token step eager or compiled
+    (fp32 eager: the fused step :func:`_block_fused`)."""
 
     def __init__(self, prior, dtype: torch.dtype, device: torch.device, compile_backend: str | None) -> None:
         self.dtype, self.device = dtype, device
@@ -141,14 +175,17 @@ class _Net:
         self.out_b = prior.out.bias.detach().to(device, torch.float32)
         self.start_token = prior.start_token.detach().to(device, torch.float32)
         self.positions = prior.positions.detach().to(device, torch.float32)
-        self.step = self._step_eager
-        if compile_backend is not None:
+        self.compiled = compile_backend is not None
+        self.step = self._step_fused if dtype == torch.float32 else self._step_eager
+        if self.compiled:
             self._compiled = torch.compile(self._step_masked, backend=compile_backend)
             self.step = self._step_compiled
 
     def tokens(self, z: torch.Tensor) -> torch.Tensor:
         start = self.start_token.expand(z.shape[0], 1, -1)
-        tokens = torch.cat([start, _linear(z[:, :-1], self.embed_w, self.embed_b)], dim=1)
+        # contiguous: F.linear picks its kernel by layout (and by whether the weights require grad); a strided
+        # [B,T,D] input with the detached weights would not give the reference's nn.Linear bits
+        tokens = torch.cat([start, _linear(z[:, :-1].contiguous(), self.embed_w, self.embed_b)], dim=1)
         return tokens + self.positions[: tokens.shape[1]]
 
     def head(self, h: torch.Tensor) -> gmm.Mixture:
@@ -157,20 +194,26 @@ class _Net:
     def full(self, x: torch.Tensor) -> tuple[torch.Tensor, list]:
         kvs = []
         for p in self.blocks:
-            x, k, v = _block_full(x, p)
-            kvs.append((k, v))
+            x, kv = _block_full(x, p)
+            kvs.append(kv)
         return x, kvs
+
+    def _step_fused(self, z_new: torch.Tensor, caches, position: int) -> torch.Tensor:
+        x = F.linear(z_new, self.embed_w, self.embed_b) + self.positions[position]
+        for p, kv in zip(self.blocks, caches):
+            x = _block_fused(x, kv, position, p.fused)
+        return F.linear(x, self.out_w, self.out_b)
 
     def _step_eager(self, z_new: torch.Tensor, caches, position: int) -> torch.Tensor:
         x = _linear(z_new[:, None], self.embed_w, self.embed_b) + self.positions[position]
-        for p, (keys, values) in zip(self.blocks, caches):
-            x = _block_cached(x, keys, values, position, p)
+        for p, kv in zip(self.blocks, caches):
+            x = _block_cached(x, kv, position, p)
         return _linear(x[:, -1], self.out_w, self.out_b)
 
     def _step_masked(self, z_new: torch.Tensor, caches, position: torch.Tensor) -> torch.Tensor:
         x = _linear(z_new[:, None], self.embed_w, self.embed_b) + self.positions.index_select(0, position.reshape(1))
-        for p, (keys, values) in zip(self.blocks, caches):
-            x = _block_masked(x, keys, values, position, p)
+        for p, kv in zip(self.blocks, caches):
+            x = _block_masked(x, kv, position, p)
         return _linear(x[:, -1], self.out_w, self.out_b)
 
     def _step_compiled(self, z_new: torch.Tensor, caches, position: int) -> torch.Tensor:
@@ -178,8 +221,8 @@ class _Net:
             return self._compiled(z_new, caches, torch.tensor(position, device=self.device))
         except Exception as exc:  # inductor/compiler failure: same maths, eagerly, from now on
             log.warning("torch.compile of the prior step failed (%s: %s); sampling eagerly", type(exc).__name__, exc)
-            self.step = self._step_eager
-            return self._step_eager(z_new, caches, position)
+            self.step = self._step_fused if self.dtype == torch.float32 else self._step_eager
+            return self.step(z_new, caches, position)
 
 
 class FastSampler:
@@ -212,18 +255,18 @@ class FastSampler:
         return net.head(h)
 
     def _start(self, net: _Net, context: torch.Tensor):
-        """Encode [start, context]; caches [B,L,E] (zero beyond the context: masked reads stay finite)."""
+        """Encode [start, context]; per block one cache [B,L,2E] of keys then values (zero beyond the context
+        for the compiled step, whose masked reads must stay finite; left unset otherwise)."""
         length = self.max_len
         context = context[:, -(length - 1):] if context.shape[1] >= length else context
         b, c, d = context.shape
         h, kvs = net.full(net.tokens(torch.cat([context, context.new_zeros(b, 1, d)], dim=1)))
         caches = []
-        for k, v in kvs:
-            keys = k.new_zeros(b, length, k.shape[-1])
-            values = v.new_zeros(b, length, v.shape[-1])
-            keys[:, :c + 1], values[:, :c + 1] = k, v
-            caches.append((keys, values))
-        history = context.new_zeros(b, length, d)
+        for kv in kvs:
+            cache = kv.new_zeros(b, length, kv.shape[-1]) if net.compiled else kv.new_empty(b, length, kv.shape[-1])
+            cache[:, :c + 1] = kv
+            caches.append(cache)
+        history = context.new_empty(b, length, d)
         history[:, :c] = context
         return net.head(h[:, -1]), (caches, history, c)
 

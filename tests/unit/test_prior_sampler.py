@@ -51,6 +51,7 @@ def test_masked_fixed_shape_step_matches_reference(temps):
     prior = _prior()
     prior.configure_sampling(SamplerConfig())
     net = prior.sampler.nets[torch.float32]
+    net.compiled = True  # zeroed caches: the masked step reads the whole cache
     net.step = lambda z, caches, position: net._step_masked(z, caches, torch.tensor(position))
     context = torch.tanh(torch.randn(4, 2, 32, generator=torch.Generator().manual_seed(2)))
     masked = prior.sample(context, 19, *temps, torch.Generator().manual_seed(3))
@@ -130,3 +131,21 @@ def test_configure_prior_defaults_keep_the_reference_path_and_refuse_other_prior
     assert configure_prior(lstm) is lstm
     with pytest.raises(ValueError, match="Transformer prior"):
         configure_prior(lstm, "bf16")
+
+
+@pytest.mark.parametrize("embed_dim", [64, 48])  # 1/sqrt(E) a power of two (folded into the queries) or not
+def test_fused_single_token_step_is_bit_identical_for_explore_sized_queries(embed_dim):
+    """The fp32 decode step (:func:`_block_fused`: one cache of keys and values per block, 2-d rows) against the
+    reference modules, for explore-sized queries (one context latent, batches of 1 and 6) across two re-anchorings."""
+    prior = _prior(TransformerPriorConfig(embed_dim=embed_dim, mlp_hidden=64, num_blocks=2, max_len=8), seed=3)
+    sampler = FastSampler(prior, SamplerConfig())
+    assert sampler.nets[torch.float32].step == sampler.nets[torch.float32]._step_fused
+    assert (sampler.nets[torch.float32].blocks[0].fused[-1] is None) == (embed_dim == 64)
+    for batch in (1, 6):
+        context = torch.tanh(torch.randn(batch, 1, 32, generator=torch.Generator().manual_seed(batch)))
+        for temps in SETTINGS:
+            reference = _draw(prior, None, context, 14, temps, seed=batch)
+            prior.sampler = sampler
+            fast = prior.sample(context, 14, *temps, torch.Generator().manual_seed(batch))
+            prior.sampler = None
+            assert torch.equal(fast, reference)
