@@ -6,6 +6,8 @@
 - :func:`plan_query`: one plan query of N candidates x h latents (App. "Planning": 1024 x 64): KV-cached
   sampling from the prior plus one batched VAE decode of the root paths; FLOPs counted by torch's
   FlopCounterMode (matmuls, convolutions and attention), time by the wall clock.
+- :func:`explore_sampling`: explore-sized samples in-process, the reference path and the fast sampler
+  timed alternately;
 - :func:`latency_stats`: p50 / p99 of a list of latencies.
 """
 from __future__ import annotations
@@ -100,3 +102,40 @@ def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: i
 def latency_stats(latencies_s: list[float]) -> dict:
     arr = np.asarray(latencies_s) * 1000
     return {"p50_ms": float(np.percentile(arr, 50)), "p99_ms": float(np.percentile(arr, 99)), "count": int(arr.size)}
+
+
+@torch.no_grad()
+def explore_sampling(prior, sampler, batches: tuple[int, ...] = (1, 16), horizon: int = 5, context: int = 1,
+                     repeats: int = 30, seed: int = 0) -> dict:
+    """Explore-sized samples in-process (``horizon`` latents from a ``context``-latent context, Sec. 3.1): the
+    prior's reference path and ``sampler`` (a :class:`~lsp_core.models.prior_sampler.FastSampler`) timed
+    alternately, ``repeats`` times each, per batch size; medians, their ratio, and the largest difference of the
+    two paths' latents for the same seed (0 when the fast path is bit-identical). Wall-clock and this thread's CPU
+    time (``*_cpu_ms``: the work done, less disturbed when other processes share the cores)."""
+    def reference_sample(*args):
+        configured, prior.sampler = getattr(prior, "sampler", None), None
+        try:
+            return prior.sample(*args)
+        finally:
+            prior.sampler = configured
+
+    out = {}
+    for batch in batches:
+        ctx = torch.tanh(torch.randn(batch, context, prior.latent_dim, generator=torch.Generator().manual_seed(seed)))
+        reference = reference_sample(ctx, horizon, 1.0, 1.0, torch.Generator().manual_seed(seed))
+        fast = sampler.sample(ctx, horizon, 1.0, 1.0, torch.Generator().manual_seed(seed))
+        g = torch.Generator().manual_seed(seed)
+        wall: dict[str, list[float]] = {"reference": [], "fast": []}
+        cpu: dict[str, list[float]] = {"reference": [], "fast": []}
+        for _ in range(repeats):
+            for name, fn in (("reference", reference_sample), ("fast", sampler.sample)):
+                start, start_cpu = time.perf_counter(), time.thread_time()
+                fn(ctx, horizon, 1.0, 1.0, g)
+                wall[name].append(time.perf_counter() - start)
+                cpu[name].append(time.thread_time() - start_cpu)
+        ref_ms, fast_ms = (float(np.median(wall[k])) * 1000 for k in ("reference", "fast"))
+        ref_cpu, fast_cpu = (float(np.median(cpu[k])) * 1000 for k in ("reference", "fast"))
+        out[f"batch_{batch}"] = {"reference_ms": ref_ms, "fast_ms": fast_ms, "speedup": ref_ms / fast_ms,
+                                 "reference_cpu_ms": ref_cpu, "fast_cpu_ms": fast_cpu, "cpu_speedup": ref_cpu / fast_cpu,
+                                 "max_abs_diff": float((fast - reference).abs().max())}
+    return {"horizon": horizon, "context": context, "repeats": repeats, **out}

@@ -193,7 +193,9 @@ class TransformerPrior(SequencePrior):
     def _tokens(self, z: torch.Tensor) -> torch.Tensor:
         """[start, z_1..z_{T-1}] embedded with positions: z [B,T,D] -> [B,T,E] (T <= max_len)."""
         start = self.start_token.expand(z.shape[0], 1, -1)
-        tokens = torch.cat([start, self.embed(z[:, :-1])], dim=1)
+        # contiguous: for a strided input F.linear's kernel (and its last bits) depends on whether the weights
+        # require grad; a copy makes a frozen prior and a trained one, and the fast sampler, agree bit for bit
+        tokens = torch.cat([start, self.embed(z[:, :-1].contiguous())], dim=1)
         return tokens + self.positions[: tokens.shape[1]]
 
     def _forward_tokens(self, x: torch.Tensor):

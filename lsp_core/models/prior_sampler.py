@@ -183,8 +183,7 @@ class _Net:
 
     def tokens(self, z: torch.Tensor) -> torch.Tensor:
         start = self.start_token.expand(z.shape[0], 1, -1)
-        # contiguous: F.linear picks its kernel by layout (and by whether the weights require grad); a strided
-        # [B,T,D] input with the detached weights would not give the reference's nn.Linear bits
+        # contiguous, as the reference's _tokens: F.linear's kernel for a strided input depends on requires_grad
         tokens = torch.cat([start, _linear(z[:, :-1].contiguous(), self.embed_w, self.embed_b)], dim=1)
         return tokens + self.positions[: tokens.shape[1]]
 
@@ -305,11 +304,21 @@ class FastSampler:
         seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         return torch.Generator(device=self.device).manual_seed(seed)
 
-def configure_prior(prior, precision: str = "fp32", compile: bool = False, device: str = "cpu"):
-    """Give ``prior`` the sampler these flags ask for (``--precision``, ``--compile``, ``--device``); the defaults
-    keep the reference path. Only the Transformer prior has a fast sampler: others are refused by name."""
+
+SAMPLERS = ("fast", "reference")
+
+
+def configure_prior(prior, precision: str = "fp32", compile: bool = False, device: str = "cpu", sampler: str = "reference"):
+    """Give ``prior`` the sampler these flags ask for (``--precision``, ``--compile``, ``--device``, ``--sampler``).
+
+    ``sampler="fast"`` samples a Transformer prior through :class:`FastSampler` even at the default settings
+    (fp32 eager: bit-identical to the reference, with the fused single-token step); ``"reference"`` with the
+    defaults keeps the model's own path. Only the Transformer prior has a fast sampler: an LSTM prior keeps its
+    path at the defaults and refuses other precision / compile / device settings by name."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
     cfg = SamplerConfig(precision=precision, compile=compile, device=device)
-    if cfg == SamplerConfig():
+    if cfg == SamplerConfig() and (sampler == "reference" or not hasattr(prior, "configure_sampling")):
         if hasattr(prior, "configure_sampling"):
             prior.configure_sampling(None)
         return prior
@@ -317,4 +326,3 @@ def configure_prior(prior, precision: str = "fp32", compile: bool = False, devic
         raise ValueError(f"--precision {precision} / --compile / --device {device} need the Transformer prior; "
                          f"{type(prior).__name__} samples on the reference path only")
     return prior.configure_sampling(cfg)
-

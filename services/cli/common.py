@@ -64,7 +64,7 @@ def print_json(obj) -> None:
 
 
 def add_sampler_flags(parser) -> None:
-    """``--precision``, ``--compile``, ``--device`` for commands that sample from the prior
+    """``--precision``, ``--compile``, ``--device``, ``--sampler`` for commands that sample from the prior
     (lsp_core.models.prior_sampler.SamplerConfig; docs/CONTRACTS.md "Prior sampling precision")."""
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                         help="prior sampling arithmetic: fp32 (reference) or bf16 matmuls (default fp32)")
@@ -72,3 +72,6 @@ def add_sampler_flags(parser) -> None:
                         help="torch.compile the prior's per-token step, eager if compiling fails (default off)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
                         help="device of the prior's sampler (default cpu)")
+    parser.add_argument("--sampler", default="fast", choices=("fast", "reference"),
+                        help="prior sampling code: fast (fused single-token step; fp32 bit-identical to the "
+                             "reference) or reference (the model's own modules) (default fast)")

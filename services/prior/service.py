@@ -1,7 +1,11 @@
 """``lsp serve prior``: the latent space prior as a Zenoh queryable (docs/DESIGN.md "Prior service").
 
 Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a bounded
-channel; ``workers`` threads drain it. A worker takes everything waiting (up to ``max_batch_queries``), groups
+channel; ``workers`` threads drain it, and one worker at a time runs the model (``model_lock``; off with
+``--concurrent-inference``): the queries that arrive while it does are taken, with the one the next worker
+already holds, as the next batch. On a loaded or small host this gives larger batches and no two threads
+contending for the GIL between small torch ops (docs/results.md, prior service); the price is that a long
+plan query delays explore queries until it is answered. A worker takes everything waiting (up to ``max_batch_queries``), groups
 unseeded explore queries with the same (context length, horizon, temperatures) into one batched call
 and answers the rest one by one; a query with a ``seed`` is answered on its own, in one piece, with a generator
 seeded by it, so its latents are exactly those of the in-process prior for that query and seed (both go through
@@ -21,6 +25,7 @@ worker thread (a failure outside any query is logged and counted as ``prior/work
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -193,7 +198,7 @@ class PriorService:
               "prior/reply_failures", "prior/batches", "prior/latency_ms_sum", "prior/queued")
 
     def __init__(self, engine: PriorEngine, workers: int = 2, max_batch_queries: int = 64,
-                 limits: ServiceLimits | None = None) -> None:
+                 limits: ServiceLimits | None = None, concurrent_inference: bool = False) -> None:
         self.engine, self.max_batch = engine, max_batch_queries
         self.limits = limits or ServiceLimits()
         self.channel: queue.Queue = queue.Queue()
@@ -202,6 +207,7 @@ class PriorService:
         self.counts["prior/latency_ms_sum"] = 0.0
         self.count_lock = threading.Lock()
         self._queued_bytes = 0
+        self.model_lock = contextlib.nullcontext() if concurrent_inference else threading.Lock()
         self.threads = [threading.Thread(target=self._work, name=f"prior-worker-{i}", daemon=True) for i in range(workers)]
         self.entities: list = []
 
@@ -257,6 +263,10 @@ class PriorService:
             items = [self.channel.get(timeout=0.2)]
         except queue.Empty:
             return []
+        return self._take_waiting(items)
+
+    def _take_waiting(self, items: list) -> list:
+        """``items`` plus the queries waiting on the channel, up to ``max_batch_queries`` in all."""
         while len(items) < self.max_batch:
             try:
                 items.append(self.channel.get_nowait())
@@ -277,7 +287,8 @@ class PriorService:
             if not items:
                 continue
             try:
-                self._serve(items)
+                with self.model_lock:  # one worker at a time runs the model; what arrived meanwhile joins its batch
+                    self._serve(self._take_waiting(items))
             except Exception:  # noqa: BLE001 -- a worker never dies: log, count, take the next queries
                 log.exception("prior worker: failure outside any query")
                 self._count(worker_errors=1)
@@ -344,9 +355,10 @@ def main(args) -> int:
     return_large_buffers_to_the_os()
     torch.set_num_threads(max(1, args.threads))
     vae, prior = load_models(args.run_dir, args.prior_name)
-    configure_prior(prior, args.precision, args.compile, args.device)  # --precision / --compile / --device
+    configure_prior(prior, args.precision, args.compile, args.device, args.sampler)  # --precision ... --sampler
     limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)
-    service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits)
+    service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits,
+                           concurrent_inference=args.concurrent_inference)
     with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
         service.attach(bus.declare, bus.session)
         print(f"prior service ready: namespace {args.namespace!r}, run dir {args.run_dir}, {args.workers} workers", flush=True)

@@ -141,7 +141,9 @@ def test_fused_single_token_step_is_bit_identical_for_explore_sized_queries(embe
     sampler = FastSampler(prior, SamplerConfig())
     assert sampler.nets[torch.float32].step == sampler.nets[torch.float32]._step_fused
     assert (sampler.nets[torch.float32].blocks[0].fused[-1] is None) == (embed_dim == 64)
-    for batch in (1, 6):
+    for batch, frozen in ((1, False), (6, False), (6, True)):  # a frozen prior (lsp serve prior's) as well
+        prior.requires_grad_(not frozen)
+        sampler = FastSampler(prior, SamplerConfig())
         context = torch.tanh(torch.randn(batch, 1, 32, generator=torch.Generator().manual_seed(batch)))
         for temps in SETTINGS:
             reference = _draw(prior, None, context, 14, temps, seed=batch)

@@ -57,7 +57,10 @@ def register(cli) -> None:
     p.add_argument("--run-dir", "--checkpoint", dest="run_dir", required=True, metavar="DIR",
                    help="run directory with vae.pt and prior.pt")
     p.add_argument("--prior-name", default="prior", help="prior checkpoint name in the run directory (prior, lstm_prior)")
-    p.add_argument("--workers", type=int, default=2, help="worker threads draining the query channel")
+    p.add_argument("--workers", type=int, default=2, help="worker threads draining the query channel (default 2)")
+    p.add_argument("--concurrent-inference", action="store_true",
+                   help="let workers run the model at the same time (default off: one at a time, so queries that "
+                        "arrive meanwhile form its next batch)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
     p.add_argument("--seed", type=int, default=0, help="seed of the service's sampling")
     p.add_argument("--metrics-every-s", type=float, default=5.0, help="period of metrics/prior/<id>")
@@ -336,7 +339,7 @@ def cmd_plan(args) -> int:
 
     models = _load(args)
     if models["prior"] is not None:
-        configure_prior(models["prior"], args.precision, args.compile, args.device)
+        configure_prior(models["prior"], args.precision, args.compile, args.device, args.sampler)
     out = Path(args.run_dir or Path(args.vae_run_dir) / "plan")
     result = run_plan(args, models, out)
     print(f"planning: {result['success_500']:.0%} within 500 steps, {result[f'success_{args.max_steps}']:.0%} within "
