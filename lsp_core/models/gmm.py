@@ -140,3 +140,28 @@ def sample(mix: Mixture, temperature: float = 1.0, mixture_temperature: float = 
            generator: torch.Generator | None = None) -> torch.Tensor:
     """Draw z = tanh(u) [..., D] (see :func:`sample_unsquashed`)."""
     return torch.tanh(sample_unsquashed(mix, temperature, mixture_temperature, generator))
+
+
+def sample_raw(raw: torch.Tensor, cfg: GMMHeadConfig, temperature: float = 1.0, mixture_temperature: float = 1.0,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """``sample(split_raw(raw, cfg), ...)`` for a raw head output [B, K*(1+2D)]: the same draws from ``generator``
+    and the same bits (the same element-wise arithmetic), in about half the kernels: the chosen component's mean
+    and raw log-std are gathered in one op and only they are bounded (the fast sampler's per-step head)."""
+    if temperature < 0 or mixture_temperature < 0:
+        raise ValueError(f"temperatures must be >= 0, got temperature={temperature}, "
+                         f"mixture_temperature={mixture_temperature}")
+    k, d = cfg.num_components, cfg.latent_dim
+    logits = raw[:, :k]
+    if temperature == 0 or mixture_temperature == 0:
+        comp = logits.argmax(-1)
+    else:
+        comp = torch.multinomial(torch.softmax(logits / mixture_temperature, dim=-1), 1, generator=generator)[:, 0]
+    index = comp.view(-1, 1, 1, 1).expand(-1, 2, 1, d)
+    chosen = raw[:, k:].view(-1, 2, k, d).gather(2, index)[:, :, 0]  # [B,2,D]: mean, raw log-std
+    mean = chosen[:, 0]
+    if temperature == 0:
+        return torch.tanh(mean)
+    span = cfg.max_log_std - cfg.min_log_std
+    std = torch.exp(cfg.min_log_std + span * torch.sigmoid(chosen[:, 1] * (4.0 / span) + _sigmoid_offset(cfg)))
+    eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+    return torch.tanh(mean + temperature * std * eps)

@@ -267,7 +267,7 @@ class FastSampler:
             caches.append(cache)
         history = context.new_empty(b, length, d)
         history[:, :c] = context
-        return net.head(h[:, -1]), (caches, history, c)
+        return _linear(h[:, -1], net.out_w, net.out_b), (caches, history, c)
 
     def _advance(self, net: _Net, z_new: torch.Tensor, state):
         caches, history, count = state
@@ -276,7 +276,7 @@ class FastSampler:
             keep = self.max_len // 2
             return self._start(net, torch.cat([history[:, count - keep + 1:count], z_new[:, None]], dim=1))
         history[:, count] = z_new
-        return gmm.split_raw(net.step(z_new, caches, position), self.head_cfg), (caches, history, count + 1)
+        return net.step(z_new, caches, position), (caches, history, count + 1)
 
     @torch.no_grad()
     def sample(self, context: torch.Tensor, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
@@ -288,13 +288,13 @@ class FastSampler:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         generator = self._device_generator(generator)
         net = self.net_for(context.shape[0])
-        mix, state = self._start(net, context.to(self.device, torch.float32))
+        raw, state = self._start(net, context.to(self.device, torch.float32))
         out = []
-        for step in range(horizon):
-            z_next = gmm.sample(mix, temperature, mixture_temperature, generator)
+        for step in range(horizon):  # the reference's draws: gmm.sample(split_raw(raw)) bit for bit
+            z_next = gmm.sample_raw(raw, self.head_cfg, temperature, mixture_temperature, generator)
             out.append(z_next)
             if step + 1 < horizon:
-                mix, state = self._advance(net, z_next, state)
+                raw, state = self._advance(net, z_next, state)
         return torch.stack(out, dim=1).to(context.device)
 
     def _device_generator(self, generator: torch.Generator | None) -> torch.Generator | None:

@@ -151,3 +151,15 @@ def test_fused_single_token_step_is_bit_identical_for_explore_sized_queries(embe
             fast = prior.sample(context, 14, *temps, torch.Generator().manual_seed(batch))
             prior.sampler = None
             assert torch.equal(fast, reference)
+
+
+def test_sample_raw_draws_what_split_then_sample_draws():
+    """The fast sampler's per-step head: same generator draws and bits as gmm.sample(gmm.split_raw(raw))."""
+    for cfg in (gmm.GMMHeadConfig(8, 32), gmm.GMMHeadConfig(1, 5), gmm.GMMHeadConfig(3, 7, -4.0, 1.0)):
+        for batch in (1, 5, 64):
+            raw = 3 * torch.randn(batch, cfg.raw_size, generator=torch.Generator().manual_seed(batch))
+            for temps in SETTINGS + [(1.0, 0.0), (0.5, 2.0)]:
+                reference = gmm.sample(gmm.split_raw(raw, cfg), *temps, torch.Generator().manual_seed(9))
+                assert torch.equal(gmm.sample_raw(raw, cfg, *temps, torch.Generator().manual_seed(9)), reference)
+    with pytest.raises(ValueError, match="temperatures"):
+        gmm.sample_raw(raw, cfg, -1.0)
