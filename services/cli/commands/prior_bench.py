@@ -94,9 +94,10 @@ def _explore_phase(sessions: list, ctx, seconds: float) -> tuple[list[float], in
 def _explore_clients(run_dir: Path, clients: int, seconds: float, services: dict[str, list[str]],
                      repeats: int = 1) -> dict:
     """A router and one `lsp serve prior` per entry of ``services`` (name -> sampler/worker flags), all up at once;
-    per service ``clients`` sessions. Each repetition times 50 solo queries, then ``seconds`` of concurrent ones
-    from all its clients, service after service (the order alternates between repetitions), so the services
-    are measured interleaved under the same machine load. -> name -> {"solo", "concurrent"}."""
+    per service ``clients`` sessions. Each repetition times 50 solo queries per service (alternating query by
+    query), then ``seconds`` of concurrent ones from all of a service's clients, service after service (the order
+    alternates between repetitions), so the services are measured interleaved under the same machine load.
+    -> name -> {"solo", "concurrent"}."""
     import socket
     import subprocess
     import sys
@@ -130,11 +131,13 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float, services: dict
         concurrent = {key: {"latencies": [], "queries": 0, "seconds": 0.0, "queries_per_s": []} for key in services}
         order = list(services)
         for rep in range(repeats):
-            for key in order if rep % 2 == 0 else order[::-1]:
-                for _ in range(50):
+            keys = order if rep % 2 == 0 else order[::-1]
+            for _ in range(50):  # solo queries alternate between the services, one by one
+                for key in keys:
                     start = time.perf_counter()
                     sessions[key][0].explore(ctx, 1, 4)
                     solo[key].append(time.perf_counter() - start)
+            for key in keys:
                 latencies, queries, elapsed = _explore_phase(sessions[key], ctx, seconds)
                 record = concurrent[key]
                 record["latencies"] += latencies
