@@ -26,3 +26,23 @@ def test_bench_prior_reports_ratios_to_fp32_and_best_matmul(capsys):
     assert result["sampler"] == {"precision": "bf16", "compile": False}
     assert "plan_reference_fp32_eager" in result and plan["speedup_vs_reference"] > 0
     assert result["explore"] is None
+
+
+def test_explore_sampling_times_both_paths_and_reports_their_difference():
+    """`explore_sampling` (the bench's in-process explore figures) runs the reference path and the fast sampler on
+    the same seed: 0 difference for the bit-identical fp32 sampler, a non-zero one for bf16, and the prior's own
+    configured sampler is left in place."""
+    from lsp_core.highlevel.bench import explore_sampling
+    from lsp_core.models.prior import TransformerPrior, TransformerPriorConfig
+    from lsp_core.models.prior_sampler import FastSampler, SamplerConfig
+
+    torch.manual_seed(0)
+    prior = TransformerPrior(TransformerPriorConfig(embed_dim=32, mlp_hidden=32, num_blocks=1, max_len=4)).eval()
+    fast = FastSampler(prior, SamplerConfig())
+    prior.sampler = fast
+    out = explore_sampling(prior, fast, batches=(1, 3), horizon=6, repeats=2)
+    assert prior.sampler is fast
+    for key in ("batch_1", "batch_3"):
+        assert out[key]["max_abs_diff"] == 0 and out[key]["reference_ms"] > 0 and out[key]["fast_cpu_ms"] > 0
+    bf16 = explore_sampling(prior, FastSampler(prior, SamplerConfig("bf16", bf16_min_batch=1)), batches=(3,), repeats=1)
+    assert bf16["batch_3"]["max_abs_diff"] > 0
