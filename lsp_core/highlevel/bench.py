@@ -66,9 +66,9 @@ def _count_flops(fn) -> float:
 
 @torch.no_grad()
 def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: int = 1, seed: int = 0,
-               flops: tuple[float, float] | None = None) -> dict:
+               flops: tuple[float, float] | None = None, warmup: bool = True) -> dict:
     """Time and FLOPs of one plan query (sampling + decode), and of its sampling alone; ``flops`` (query, sample)
-    from an earlier call with the same sizes skips counting them again."""
+    from an earlier call with the same sizes skips counting them again; ``warmup`` runs one untimed query first."""
     g = torch.Generator().manual_seed(seed)
     ctx = torch.zeros(candidates, context, prior.latent_dim)
 
@@ -87,7 +87,8 @@ def plan_query(vae, prior, candidates: int = 1024, horizon: int = 64, context: i
     finally:
         if sampler is not None:
             prior.sampler = sampler
-    query()  # warm-up
+    if warmup:
+        query()
     start = time.perf_counter()
     query()
     seconds = time.perf_counter() - start

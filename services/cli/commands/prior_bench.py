@@ -168,21 +168,41 @@ BASELINE_FLAGS = ["--precision", "fp32", "--sampler", "reference", "--concurrent
 
 
 def _plan_part(args, vae, prior, rates: dict, fast: bool) -> dict:
-    """The plan query with the configured sampler (and, when that is not the reference, the reference first)."""
+    """The plan query with the configured sampler; when that is not the reference, the reference (fp32 eager) and
+    it alternate ``--repeats`` times (medians reported, each run's seconds in ``seconds_by_repeat``)."""
+    import statistics
+
     from lsp_core.highlevel.bench import plan_query
     from lsp_core.models.prior_sampler import configure_prior
 
-    out = {}
-    reference = plan_query(vae, prior, args.candidates, args.horizon) if fast else None
     configure_prior(prior, args.precision, args.compile, "cpu", args.sampler)
-    if fast:
+    sampler = getattr(prior, "sampler", None)
+    if sampler is not None:
         plan_query(vae, prior, min(args.candidates, 64), 4)  # warm-up (compiles once)
-    counted = None if reference is None else (reference["flops"], reference["sample_flops"])
-    plan = plan_query(vae, prior, args.candidates, args.horizon, flops=counted)
-    out["plan"] = {"candidates": args.candidates, "horizon": args.horizon, "gflop": plan["flops"] / 1e9,
-                   "mflop_per_latent": plan["mflop_per_latent"], **_plan_figures(plan, rates)}
-    if reference is not None:
-        out["plan_reference_fp32_eager"] = _plan_figures(reference, rates)
+    runs: dict[str, list[dict]] = {"reference": [], "configured": []}
+    counted = None
+    for rep in range(args.repeats if fast else 1):
+        keys = ("reference", "configured") if rep % 2 == 0 else ("configured", "reference")
+        for key in keys if fast else ("configured",):
+            prior.sampler = None if key == "reference" else sampler
+            run = plan_query(vae, prior, args.candidates, args.horizon, flops=counted, warmup=rep == 0)
+            counted = (run["flops"], run["sample_flops"])
+            runs[key].append(run)
+    prior.sampler = sampler
+
+    def median(group: list[dict]) -> dict:
+        seconds = statistics.median(r["seconds"] for r in group)
+        return {**group[0], "seconds": seconds, "flops_per_s": group[0]["flops"] / seconds,
+                "sample_seconds": statistics.median(r["sample_seconds"] for r in group)}
+
+    plan = median(runs["configured"])
+    out = {"plan": {"candidates": args.candidates, "horizon": args.horizon, "gflop": plan["flops"] / 1e9,
+                    "mflop_per_latent": plan["mflop_per_latent"], **_plan_figures(plan, rates),
+                    "seconds_by_repeat": [r["seconds"] for r in runs["configured"]]}}
+    if runs["reference"]:
+        reference = median(runs["reference"])
+        out["plan_reference_fp32_eager"] = {**_plan_figures(reference, rates),
+                                            "seconds_by_repeat": [r["seconds"] for r in runs["reference"]]}
         out["plan"]["speedup_vs_reference"] = reference["seconds"] / plan["seconds"]
     return out
 
