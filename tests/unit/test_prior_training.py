@@ -16,7 +16,6 @@ from lsp_core.training.prior_trainer import PriorTrainConfig, heldout_nll, laten
 from lsp_core.training.vae_trainer import TrainingDiverged
 
 torch.set_num_threads(1)
-AMC = "/work/shared/data/mocap/cmu_amc"
 CLIPS = [f"07_{i:02d}" for i in range(1, 12)] + [f"08_{i:02d}" for i in range(1, 12)]
 D = 4
 
@@ -31,9 +30,9 @@ def _branching_latents(length: int, rng: np.random.Generator) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(tmp_path_factory, amc_dir):
     root = tmp_path_factory.mktemp("prior_store")
-    import_clips([f"{AMC}/{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
+    import_clips([amc_dir / f"{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
     s = ClipStore(root).with_latents(root.parent / "vae_run")  # latents live in a VAE run, as `lsp encode` writes them
     rng = np.random.default_rng(0)
     for cid in s.ids():
@@ -74,13 +73,17 @@ def test_short_training_lowers_heldout_nll_and_gmm_beats_gaussian(store, tmp_pat
 
 
 def test_trained_prior_samples_follow_the_branching_rule(store, tmp_path):
-    """Continuations step by about +-0.6 in u on all dims at once, as the data do."""
+    """Continuations step by about +-0.6 in u on all dims at once, as the data do.
+
+    Measured mean | |step| - 0.6 | after 150 updates, training seeds 0-5: 0.12-0.165 with 4 components; a single
+    Gaussian trained alike gives 0.34-0.35 (seeds 0-2), since it puts its mean between the two branches.
+    """
     _train(tmp_path, store, 4, 150)
     prior = load_prior(tmp_path)
     context = torch.tanh(torch.as_tensor(store.latents(store.ids()[0])[0][:6]))[None].expand(64, -1, -1)
     z = prior.sample(context, 1, generator=torch.Generator().manual_seed(0))
     step = torch.atanh(z[:, 0].clamp(-0.999, 0.999)) - 0.7 * torch.atanh(context[:, -1])
-    assert (step.mean(-1).abs() - 0.6).abs().mean() < 0.15
+    assert (step.mean(-1).abs() - 0.6).abs().mean() < 0.22  # between the mixture's 0.165 and the Gaussian's 0.34
     assert 0.2 < (step.mean(-1) > 0).float().mean() < 0.8  # both branches are sampled
 
 

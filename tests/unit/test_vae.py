@@ -17,14 +17,13 @@ from lsp_core.training.vae_trainer import (TrainingDiverged, VAETrainConfig, eva
                                            train_vae)
 
 torch.set_num_threads(1)
-AMC = "/work/shared/data/mocap/cmu_amc"
 CLIPS = [f"07_{i:02d}" for i in range(1, 12)] + [f"08_{i:02d}" for i in range(1, 12)]  # walks: 19 train, 3 valid
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(tmp_path_factory, amc_dir):
     root = tmp_path_factory.mktemp("store")
-    import_clips([f"{AMC}/{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
+    import_clips([amc_dir / f"{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
     s = ClipStore(root)
     assert s.ids(split="train") and s.ids(split="valid"), "fixture needs clips in both splits"
     return s

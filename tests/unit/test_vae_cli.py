@@ -10,15 +10,14 @@ from lsp_core.runio import read_json
 from services.cli import main
 
 torch.set_num_threads(1)
-AMC = "/work/shared/data/mocap/cmu_amc"
 CLIPS = [f"07_{i:02d}" for i in range(1, 12)] + [f"08_{i:02d}" for i in range(1, 6)]
 SMALL = ["--steps", "4", "--batch", "4", "--window", "16", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
-def store_dir(tmp_path_factory):
+def store_dir(tmp_path_factory, amc_dir):
     root = tmp_path_factory.mktemp("cli_store")
-    import_clips([f"{AMC}/{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
+    import_clips([amc_dir / f"{c}.amc" for c in CLIPS], root, log=lambda m: None, progress=False)
     return root
 
 
