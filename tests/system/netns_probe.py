@@ -22,19 +22,11 @@ def _say(**fields) -> None:
 
 
 def _session(args, namespace: bool = True):
-    import zenoh
-
-    from services.bus.session import BusConfig, make_zenoh_config
+    from proc_helpers import open_session_retrying  # this script runs from tests/system (its folder is on sys.path)
+    from services.bus.session import BusConfig
 
     cfg = BusConfig(connect=[args.connect], run=args.namespace, config_file=args.zenoh_config)
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            return zenoh.open(make_zenoh_config(cfg, namespace))
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.3)
+    return open_session_retrying(cfg, namespace)
 
 
 def observe(args) -> None:

@@ -71,3 +71,20 @@ def lowlevel_pool(store_path, run_dir, namespace: str, peer_name: str):
         stop_group(proc)
         for leftover in psutil.Process().children(recursive=True):   # nothing may outlive the test
             leftover.kill()
+
+
+def open_session_retrying(cfg, namespace: bool = True, deadline_s: float = 30.0):
+    """A Zenoh session for a test client (``cfg``: a services.bus BusConfig), retried until the router
+    answers or ``deadline_s`` passes (then the last ZError is raised)."""
+    import zenoh
+
+    from services.bus.session import make_zenoh_config
+
+    deadline = time.monotonic() + deadline_s
+    while True:
+        try:
+            return zenoh.open(make_zenoh_config(cfg, namespace))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.3)

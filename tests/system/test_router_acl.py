@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from proc_helpers import stop_group, until
-from services.bus.session import BusConfig, make_zenoh_config
+from proc_helpers import open_session_retrying, stop_group, until
+from services.bus.session import BusConfig
 from services.launch.supervisor import free_port
 
 zenoh = pytest.importorskip("zenoh")
@@ -65,14 +65,7 @@ def acl_router(tmp_path_factory):
 
 def _session(folder: Path, endpoint: str, role: str, namespace: bool = True):
     cfg = BusConfig(connect=[endpoint], run="acl", config_file=str(folder / f"{role}.json5"))
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            return zenoh.open(make_zenoh_config(cfg, namespace))
-        except zenoh.ZError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.3)
+    return open_session_retrying(cfg, namespace)
 
 
 def test_only_the_learner_identity_may_put_weights(acl_router):
