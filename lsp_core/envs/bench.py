@@ -157,7 +157,8 @@ def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, block_s: fl
     wrappers (time limit, order enforcing, passive checker); raw: ``mj_step`` x 6 on the env's model. One round
     times a block of ``block_s`` of each, in alternating order (raw, gym, made / made, gym, raw) so a neighbour's
     load hits all three alike. ``ratio`` / ``made_ratio``: total steps/s over all rounds against raw's;
-    ``*_ratio_median``: the median over rounds of the per-round ratio (robust on a loaded host)."""
+    ``*_ratio_median``: the median over rounds of the per-round ratio (robust on a loaded host). Tracking's per-clip
+    references are built before timing (``references_prebuilt``), since each is a once-per-clip cost, not per step."""
     import gymnasium as gym
 
     from lsp_core.envs.gym_env import GYM_IDS, HumanoidTaskEnv
@@ -168,6 +169,8 @@ def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, block_s: fl
         made = gym.make(next(k for k, v in GYM_IDS.items() if v == env.batch_env.name), **task_kwargs)
         for e in (env, made):
             e.reset(seed=seed)
+        # steady state: a clip's tracking reference is built once, at its first reset; build them all before timing
+        prebuilt = sum(getattr(e.unwrapped.batch_env.task, "prebuild_references", lambda: 0)() for e in (env, made))
         model, data = copy.copy(env.batch_env.models[0]), copy.copy(env.batch_env.datas[0])
         actions = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(512, NUM_ACTIONS)).astype(np.float32)
         raw_actions = actions[:, None].astype(np.float64)
@@ -209,4 +212,4 @@ def bench_gym_single(task: str, seconds: float = 6.0, seed: int = 0, block_s: fl
             "seconds": round(sum(t for _, t in totals.values()), 2),
             "overhead_us_per_step": round(1e6 / rate["gym"] - 1e6 / rate["raw"], 1),
             "physics_us_per_step_in_gym": round(1e6 * env.batch_env.physics_s / max(1, totals["gym"][0]), 1),
-            "core": core}
+            "references_prebuilt": prebuilt, "core": core}

@@ -109,6 +109,13 @@ class Tracking(Task):
             self._cache[clip_id] = ref
         return self._cache[clip_id]
 
+    def prebuild_references(self) -> int:
+        """Build every clip's reference now (otherwise each clip's first reset pays it once); -> clips built."""
+        missing = [c for c in self._clip_index if c not in self._cache]
+        for clip_id in missing:
+            self.clip(clip_id)
+        return len(missing)
+
     def bind(self, n, rngs, models):
         super().bind(n, rngs, models)
         self.refs: list[reference.ClipReference | None] = [None] * n

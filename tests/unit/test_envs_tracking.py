@@ -284,3 +284,17 @@ def test_open_loop_reference_targets_track_better_than_random_actions(store_dir)
     ref_reward, ref_alive = run("reference")
     rand_reward, rand_alive = run("random")
     assert ref_alive > rand_alive and ref_reward > rand_reward + 0.2, (ref_reward, ref_alive, rand_reward, rand_alive)
+
+
+def test_prebuilt_references_equal_the_ones_a_reset_builds(store_dir):
+    lazy, eager = _env(store_dir, n=1, use_latents=False), _env(store_dir, n=1, use_latents=False)
+    assert eager.task.prebuild_references() == len(CLIPS) and eager.task.prebuild_references() == 0
+    for clip_id in CLIPS:
+        built_at_reset, prebuilt = lazy.task.clip(clip_id), eager.task._cache[clip_id]
+        np.testing.assert_array_equal(built_at_reset.qpos, prebuilt.qpos)
+        np.testing.assert_array_equal(built_at_reset.qvel, prebuilt.qvel)
+    zero = np.zeros((1, 56))
+    for obs_lazy, obs_eager in ((lazy.reset(), eager.reset()), (lazy.step(zero)[0], eager.step(zero)[0])):
+        assert obs_lazy.keys() == obs_eager.keys()
+        for key in obs_lazy:
+            np.testing.assert_array_equal(obs_lazy[key], obs_eager[key])
