@@ -43,6 +43,7 @@ from lsp_core import wire
 from lsp_core.highlevel import integrations as integ
 from lsp_core.highlevel.methods import DISTRIBUTED_METHODS, method as method_row
 from lsp_core.lowlevel.rollout import EpisodeStats
+from services.actors.rates import RATE_WINDOW_S, WindowedRate
 
 log = logging.getLogger("lsp.highlevel_actor")
 SAC_ARCH = "sac_tanh_gaussian_d2rl"
@@ -214,8 +215,6 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         raise ValueError(f"method {cfg.method!r} needs a prior source")
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(cfg.seed)
-    from services.actors.lowlevel import RATE_WINDOW_S, WindowedRate
-
     stepper, policy, version, sent, applied, steps_rate = None, None, -1, 0, 0, WindowedRate(RATE_WINDOW_S)
     base_samples, own_steps, steps, budget, throttled = 0, 0, 0, None, 0
     held, refused = None, 0
@@ -256,8 +255,7 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
         now = time.monotonic()
         steps_rate.add(now, steps)
         if report is not None:
-            stats = {"batches": sent, "env_steps": steps, "env_steps_per_s": steps_rate.rate(now),
-                     "env_steps_per_s_lifetime": steps_rate.lifetime(now),
+            stats = {"batches": sent, "env_steps": steps, **steps_rate.metrics(now, "env_steps_per_s"),
                      "policy_version": version, "weights_applied": applied, "throttled_waits": throttled,
                      "weights_refused": refused + getattr(weights, "refused", 0),
                      **stepper.counts(base_samples + own_steps)}

@@ -8,7 +8,6 @@ Tests pass the in-memory ones here;
 """
 from __future__ import annotations
 
-import collections
 import logging
 import threading
 import time
@@ -21,9 +20,9 @@ from lsp_core.envs.rewards import REWARD_TERMS as REWARD_KEYS
 from lsp_core.interfaces import TrajectorySink, WeightsSource
 from lsp_core.lowlevel.policy import POLICY_KEYS, flatten_obs, load_policy
 from lsp_core.lowlevel.rollout import VALUE_EXTRA_KEYS, EpisodeStats, collect_unroll, reward_terms
+from services.actors.rates import RATE_WINDOW_S, WindowedRate
 
 log = logging.getLogger("lsp.actor")
-RATE_WINDOW_S = 10.0      # env_steps_per_s is over the last 10 s (env_steps_per_s_lifetime: since the start)
 __all__ = ["REWARD_KEYS", "VALUE_EXTRA_KEYS", "EpisodeStats", "collect_unroll", "reward_terms", "run_actor", "serve"]
 
 
@@ -44,38 +43,6 @@ class ActorConfig:
     @property
     def env_seed(self) -> int:
         return self.seed * 100_003 + self.actor_id * 1_009
-
-
-class WindowedRate:
-    """Events per second over the last ``window_s`` seconds (what ``lsp status`` shows: an outage shows at once),
-    beside the lifetime average. ``add(now, total)`` records a running total at time ``now``; ``rate(now)`` is the
-    increase since the last record at or before ``now - window_s`` (the start, 0, when none is that old) divided by
-    the window, or by the time since the start while the run is younger than the window."""
-
-    def __init__(self, window_s: float = 10.0, start: float | None = None) -> None:
-        if not window_s > 0:
-            raise ValueError(f"WindowedRate.window_s must be > 0, got {window_s}")
-        self.window_s = window_s
-        self.start = time.monotonic() if start is None else start
-        self._points: collections.deque = collections.deque([(self.start, 0)])
-        self.total = 0
-
-    def add(self, now: float, total: int) -> None:
-        self._points.append((now, total))
-        self.total = total
-        while len(self._points) > 1 and self._points[1][0] <= now - self.window_s:
-            self._points.popleft()          # keep one record at or before the window's start
-
-    def rate(self, now: float) -> float:
-        base = 0
-        for t, total in self._points:
-            if t > now - self.window_s:
-                break
-            base = total
-        return (self.total - base) / max(min(self.window_s, now - self.start), 1e-9)
-
-    def lifetime(self, now: float) -> float:
-        return self.total / max(now - self.start, 1e-9)
 
 
 class InMemoryWeights(WeightsSource):
@@ -136,8 +103,7 @@ def run_actor(cfg: ActorConfig, envs, weights: WeightsSource, sink: TrajectorySi
         now = time.monotonic()
         steps_rate.add(now, env_steps)
         if report is not None:
-            report({"unrolls": sent, "env_steps": env_steps, "env_steps_per_s": steps_rate.rate(now),
-                    "env_steps_per_s_lifetime": steps_rate.lifetime(now),
+            report({"unrolls": sent, "env_steps": env_steps, **steps_rate.metrics(now, "env_steps_per_s"),
                     "policy_version": version, "weights_refused": refused + getattr(weights, "refused", 0),
                     "episodes": unroll["episode_lengths"],
                     "episode_returns": unroll["episode_returns"]})

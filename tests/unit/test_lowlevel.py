@@ -220,7 +220,7 @@ def test_lowlevel_vmpo_improves_tracking_over_the_untrained_policy(small_store, 
 
 def test_windowed_rate_is_the_last_window_and_lifetime_is_kept():
     """Hand-computed: 100 steps/s for 20 s, then nothing for 5 s (an outage), then 50 steps/s."""
-    from services.actors.lowlevel import WindowedRate
+    from services.actors.rates import WindowedRate
 
     rate = WindowedRate(10.0, start=0.0)
     for t in range(1, 21):
