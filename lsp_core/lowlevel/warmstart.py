@@ -32,12 +32,12 @@ class WarmStartConfig:
     """Behaviour cloning + value regression before V-MPO (not in the paper; see the module docstring)."""
 
     envs: int = 32                    # tracking envs stepped together while collecting
-    samples: int = 30_000             # (state, action) pairs collected
+    samples: int = 200_000            # (state, action) pairs collected (100 s on a quiet 2-core host)
     teacher_gain: float = 1.0         # labels: evaluate.feedback_reference(gain, offset); gain 0, offset 1 is the
     teacher_offset: int = 2           # open-loop reference controller (measured on held-out walk starts, loaded CPU:
     #                                   39.9 steps / 0.407 reward per step vs 38.7 / 0.350 open loop)
     noise_std: float = 0.2            # DART: each env's executed action adds N(0, s^2), s ~ U(0, noise_std)
-    steps: int = 1200                 # gradient steps
+    steps: int = 8000                 # gradient steps (190 s there; BC MSE 0.23, against 0.37 after 2000 steps on 60k)
     batch_size: int = 256
     lr: float = 1e-3
     target_std: float = 0.15          # the policy's std after the warm start (V-MPO's exploration)
