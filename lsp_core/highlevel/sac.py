@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lsp_core.models.d2rl import D2RLMLP
+from lsp_core.runio import load_optimizer_state
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -293,8 +294,7 @@ class SACLearner:
         self.critic_target.load_state_dict(state["critic_target"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.policy_opt.load_state_dict(state["policy_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        for name in ("policy_opt", "critic_opt", "alpha_opt"):          # moments from the run, lr from the config
+            load_optimizer_state(getattr(self, name), state[name], self.cfg.lr)
         self.version = int(state["version"])
         self.generator.set_state(state["generator"])

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from lsp_core.runio import load_optimizer_state
+
 
 @dataclass(frozen=True)
 class VMPOConfig:
@@ -353,6 +355,6 @@ class VMPOLearner:
         self.target_policy.load_state_dict(state["target_policy"])
         with torch.no_grad():
             self.log_duals.copy_(state["log_duals"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.dual_optimizer.load_state_dict(state["dual_optimizer"])
+        load_optimizer_state(self.optimizer, state["optimizer"], self.cfg.lr)      # the config's step size
+        load_optimizer_state(self.dual_optimizer, state["dual_optimizer"], self.cfg.dual_lr)
         self.version = int(state["version"])

@@ -83,6 +83,10 @@ def test_sac_state_dict_round_trip_and_refuses_other_shapes():
     assert ma == pytest.approx(mb, rel=1e-3), {k: (ma[k], mb[k]) for k in ma if ma[k] != mb[k]}
     with pytest.raises(ValueError, match="obs/act dims"):
         SACLearner(SACConfig(hidden=16, layers=2), obs_dim=4, act_dim=2).load_state_dict(a.state_dict())
+    other_lr = SACLearner(SACConfig(hidden=16, layers=2, lr=5e-5), obs_dim=3, act_dim=2, seed=5)
+    other_lr.load_state_dict(a.state_dict())            # resumed with another lr: Adam steps at the configured one
+    assert {g["lr"] for opt in (other_lr.policy_opt, other_lr.critic_opt, other_lr.alpha_opt)
+            for g in opt.param_groups} == {5e-5} != {a.cfg.lr}
 
 
 def test_regularize_term_pulls_policy_towards_prior_samples():

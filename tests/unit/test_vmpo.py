@@ -161,6 +161,31 @@ def test_vmpo_learner_resume_reproduces_the_next_update():
         assert torch.allclose(p, q)
 
 
+def test_vmpo_resume_with_another_learning_rate_steps_at_the_configured_one():
+    """A checkpoint restores Adam's moments, not its step size: a learner configured with lr 1e-3 that resumes a
+    run saved at lr 3e-3 takes the lr 1e-3 step (and the same for the duals' optimiser)."""
+    gen = torch.Generator().manual_seed(5)
+    w = torch.randn(4, 2, generator=gen)
+    saved = _learner(seed=3)
+    for _ in range(5):
+        saved.step(_bandit_batch(saved, gen, w))
+    state = copy.deepcopy(saved.state_dict())
+    resumed = _learner(seed=3, lr=1e-3, dual_lr=2e-3)
+    resumed.load_state_dict(state)
+    assert [g["lr"] for g in resumed.optimizer.param_groups] == [1e-3]
+    assert [g["lr"] for g in resumed.dual_optimizer.param_groups] == [2e-3]
+    same_lr = _learner(seed=3)
+    same_lr.load_state_dict(copy.deepcopy(state))
+    batch = _bandit_batch(saved, gen, w)
+    before = [p.detach().clone() for p in resumed.policy.parameters()]
+    resumed.step(batch)
+    same_lr.step(batch)
+    # Adam's first steps move each weight by about lr: the resumed learner's moves are a third of the saved lr's
+    small = max((p - q).abs().max().item() for p, q in zip(resumed.policy.parameters(), before))
+    large = max((p - q).abs().max().item() for p, q in zip(same_lr.policy.parameters(), before))
+    assert small == pytest.approx(large / 3, rel=0.05)
+
+
 def test_vmpo_target_policy_refreshes_every_interval():
     gen = torch.Generator().manual_seed(4)
     w = torch.randn(4, 2, generator=gen)
