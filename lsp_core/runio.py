@@ -93,13 +93,13 @@ class CorruptCheckpoint(ValueError):
     """A checkpoint whose bytes do not match its checksum, that does not load, or that holds non-finite tensors."""
 
 
-
 def load_optimizer_state(optimizer, state: dict, lr: float) -> None:
     """Restore an optimiser from a checkpoint's ``state_dict`` but step at ``lr``, the learner's configured rate:
     the moments are the run's, the step size is the config's (a run resumed with ``--set lr=...`` uses it)."""
     optimizer.load_state_dict(state)
     for group in optimizer.param_groups:
         group["lr"] = lr
+
 
 def nonfinite_tensors(obj: Any, prefix: str = "") -> list[str]:
     """Names (``a.b.c``) of the floating-point tensors/arrays in a nested dict/list with NaN or inf values."""
