@@ -133,9 +133,9 @@ def register(cli) -> None:
     p.add_argument("--seconds", type=float, default=None, help="wall-clock budget (default: the preset's; paper: none)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget in minutes (default: --seconds)")
     p.add_argument("--warmstart-samples", type=int, default=None,
-                   help="cpu preset: (state, action) pairs of the warm start (default: 200000)")
+                   help="cpu preset: (state, action) pairs of the warm start (default: WarmStartConfig.samples)")
     p.add_argument("--warmstart-steps", type=int, default=None,
-                   help="cpu preset: gradient steps of the warm start (default: 8000)")
+                   help="cpu preset: gradient steps of the warm start (default: WarmStartConfig.steps)")
     p.add_argument("--seed", type=int, default=0, help="learner and actor seeds (actors derive theirs from it and their id)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
