@@ -15,8 +15,10 @@ VMPO_PRESETS: dict[str, dict] = {
               "target_update_interval": 20},
     # Not the paper's recipe (docs/CONTRACTS.md "Low-level evaluation and the cpu preset"): a 4 x 256 D2RL network a
     # CPU can step, warm-started by lsp_core.lowlevel.warmstart before V-MPO fine-tunes it (`lsp train lowlevel --preset cpu`).
+    # Its lr falls linearly to a fifth over 18,000 updates (about 54 min of a quiet 2-core host): at a constant 1e-4 the
+    # held-out walk peaked near update 10,000 and slid back, and a resume at 3e-5 recovered it (docs/results.md).
     "cpu": {"hidden": 256, "layers": 4, "batch_trajectories": 32, "lr": 1e-4, "dual_lr": 1e-3,
-            "target_update_interval": 20, "eps_alpha_sigma": 1e-4},
+            "target_update_interval": 20, "eps_alpha_sigma": 1e-4, "lr_decay_updates": 18000, "lr_final_fraction": 0.2},
     "tiny": {"hidden": 64, "layers": 4, "batch_trajectories": 16, "lr": 1e-3, "dual_lr": 1e-2,
              "target_update_interval": 10, "eps_alpha_sigma": 1e-3},
 }

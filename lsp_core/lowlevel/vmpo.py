@@ -51,6 +51,8 @@ class VMPOConfig:
     hidden: int = 1024                    # App. C.3: 4 hidden layers of 1024 units
     layers: int = 4
     precision: str = "fp32"               # "bf16": policy/critic forward under bf16 autocast, losses fp32 (CONTRACTS.md)
+    lr_decay_updates: int = 0             # 0: constant lr (App. C.3); N: lr falls linearly to lr * lr_final_fraction
+    lr_final_fraction: float = 0.1        # over updates 0..N and stays there (the cpu preset's deviation)
 
     def __post_init__(self) -> None:
         from lsp_core.hardware import check_precision
@@ -63,6 +65,10 @@ class VMPOConfig:
         for name in ("unroll_len", "batch_trajectories", "target_update_interval", "hidden", "layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"VMPOConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr_decay_updates < 0:
+            raise ValueError(f"VMPOConfig.lr_decay_updates must be >= 0, got {self.lr_decay_updates}")
+        if not 0.0 < self.lr_final_fraction <= 1.0:
+            raise ValueError(f"VMPOConfig.lr_final_fraction must be in (0, 1], got {self.lr_final_fraction}")
         if not 0.0 < self.top_fraction <= 1.0:
             raise ValueError(f"VMPOConfig.top_fraction must be in (0, 1], got {self.top_fraction}")
         if not 0.0 <= self.discount <= 1.0:
@@ -75,6 +81,17 @@ class VMPOConfig:
         if unknown:
             raise ValueError(f"VMPOConfig has no field(s) {sorted(unknown)}")
         return cls(**values)
+
+
+def scheduled_lr(cfg: VMPOConfig, updates: int) -> float:
+    """The policy/critic step size after ``updates`` gradient updates: ``cfg.lr`` throughout when
+    ``cfg.lr_decay_updates`` is 0 (App. C.3's constant rate); otherwise falling linearly from ``cfg.lr`` to
+    ``cfg.lr * cfg.lr_final_fraction`` at update ``lr_decay_updates`` and constant after. Keyed to updates, not
+    wall time, so a resumed run (``version`` comes back from the checkpoint) continues the same schedule."""
+    if cfg.lr_decay_updates == 0:
+        return cfg.lr
+    progress = min(max(updates, 0) / cfg.lr_decay_updates, 1.0)
+    return cfg.lr * (1.0 - (1.0 - cfg.lr_final_fraction) * progress)
 
 
 FINAL_KEYS = ("final_index", "final_obs_policy", "final_obs_value_extra")
@@ -314,6 +331,9 @@ class VMPOLearner:
             self.optimizer.zero_grad(set_to_none=True)      # a batch that would poison the networks: skipped
             self.dual_optimizer.zero_grad(set_to_none=True)
             return {"train/skipped_nonfinite": 1.0, "train/version": self.version}
+        lr = scheduled_lr(cfg, self.version)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         self.optimizer.step()
         self.dual_optimizer.step()
         with torch.no_grad():
@@ -326,7 +346,7 @@ class VMPOLearner:
                 "loss/total": total.detach(), "dual/eta": eta, **kl_stats,
                 "train/advantage_mean": adv.detach().mean(), "train/return_mean": returns.sum(-1).mean(),
                 "train/reward_mean": batch.rewards.sum(-1).mean(), "train/grad_norm": grad_norm.detach(),
-                "train/policy_std": std.detach().mean(), "train/version": self.version,
+                "train/policy_std": std.detach().mean(), "train/version": self.version, "train/lr": lr,
                 "train/truncations_without_final_obs": unknown}
 
     def policy_weights(self) -> tuple[dict, dict[str, np.ndarray]]:
@@ -355,6 +375,7 @@ class VMPOLearner:
         self.target_policy.load_state_dict(state["target_policy"])
         with torch.no_grad():
             self.log_duals.copy_(state["log_duals"])
-        load_optimizer_state(self.optimizer, state["optimizer"], self.cfg.lr)      # the config's step size
-        load_optimizer_state(self.dual_optimizer, state["dual_optimizer"], self.cfg.dual_lr)
         self.version = int(state["version"])
+        # the config's step size (its schedule at the checkpoint's update count), not the checkpoint's
+        load_optimizer_state(self.optimizer, state["optimizer"], scheduled_lr(self.cfg, self.version))
+        load_optimizer_state(self.dual_optimizer, state["dual_optimizer"], self.cfg.dual_lr)

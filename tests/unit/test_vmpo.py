@@ -9,7 +9,7 @@ import torch
 from lsp_core.hardware import floats
 from lsp_core.models.d2rl import GaussianPolicy, MultiHeadValue, policy_from_arch
 from lsp_core.lowlevel.vmpo import (Unroll, VMPOConfig, VMPOLearner, diag_gaussian_kl, gaussian_kl_loss, gaussian_log_prob,
-                              nstep_returns, temperature_loss, top_half_weights, weighted_log_prob_loss)
+                              nstep_returns, scheduled_lr, temperature_loss, top_half_weights, weighted_log_prob_loss)
 
 torch.set_num_threads(1)
 
@@ -184,6 +184,42 @@ def test_vmpo_resume_with_another_learning_rate_steps_at_the_configured_one():
     small = max((p - q).abs().max().item() for p, q in zip(resumed.policy.parameters(), before))
     large = max((p - q).abs().max().item() for p, q in zip(same_lr.policy.parameters(), before))
     assert small == pytest.approx(large / 3, rel=0.05)
+
+
+def test_scheduled_lr_falls_linearly_then_holds():
+    """Hand-computed: lr 1e-4 falling to a fifth over 100 updates is 1e-4 at 0, 6e-5 at 50, 2e-5 at 100 and after;
+    lr_decay_updates 0 (the paper's constant rate) is 1e-4 everywhere."""
+    cfg = VMPOConfig(lr=1e-4, lr_decay_updates=100, lr_final_fraction=0.2)
+    assert [scheduled_lr(cfg, u) for u in (0, 50, 100, 5000)] == pytest.approx([1e-4, 6e-5, 2e-5, 2e-5], rel=1e-12)
+    assert {scheduled_lr(VMPOConfig(lr=1e-4), u) for u in (0, 50, 10**6)} == {1e-4}
+    with pytest.raises(ValueError, match="lr_final_fraction"):
+        VMPOConfig(lr_final_fraction=0.0)
+    with pytest.raises(ValueError, match="lr_decay_updates"):
+        VMPOConfig(lr_decay_updates=-1)
+
+
+def test_vmpo_learner_steps_at_the_scheduled_lr_also_after_resuming():
+    """Halfway through a 10-update decay to 0.2, the update is 0.6 times the size a constant-lr learner takes from
+    the same state; a learner resumed from that checkpoint carries the scheduled lr, not the configured one."""
+    gen = torch.Generator().manual_seed(6)
+    w = torch.randn(4, 2, generator=gen)
+    saved = _learner(seed=3)
+    for _ in range(5):
+        saved.step(_bandit_batch(saved, gen, w))
+    state = copy.deepcopy(saved.state_dict())
+    decaying = _learner(seed=3, lr_decay_updates=10, lr_final_fraction=0.2)
+    decaying.load_state_dict(copy.deepcopy(state))
+    assert [g["lr"] for g in decaying.optimizer.param_groups] == pytest.approx([3e-3 * 0.6])
+    constant = _learner(seed=3)
+    constant.load_state_dict(copy.deepcopy(state))
+    batch = _bandit_batch(saved, gen, w)
+    before = [p.detach().clone() for p in constant.policy.parameters()]
+    metrics = decaying.step(batch)
+    constant.step(batch)
+    assert metrics["train/lr"] == pytest.approx(3e-3 * 0.6)
+    small = max((p - q).abs().max().item() for p, q in zip(decaying.policy.parameters(), before))
+    large = max((p - q).abs().max().item() for p, q in zip(constant.policy.parameters(), before))
+    assert small == pytest.approx(0.6 * large, rel=0.05)
 
 
 def test_vmpo_target_policy_refreshes_every_interval():
