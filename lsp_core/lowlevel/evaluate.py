@@ -250,7 +250,7 @@ def checkpoint_curve(run_dir: str | Path, store: str | Path, cfg: EvalConfig, en
 
 
 def plot_curves(report: dict, curve: list[dict], metrics_path: Path, out_png: Path, tag: str = "walk",
-                label: str = "loaded") -> Path:
+                label: str = "host not stated") -> Path:
     """PNG: held-out mean steps and reward per step of each checkpoint against training minutes (``curve``),
     the actors' own episode lengths (``metrics.jsonl``), and the zero-action / reference-controller levels."""
     import matplotlib
@@ -279,6 +279,6 @@ def plot_curves(report: dict, curve: list[dict], metrics_path: Path, out_png: Pa
         axes[0].plot([(r["time"] - t0) / 60.0 for r in metrics], [r["rollout/episode_length"] for r in metrics],
                      lw=0.6, alpha=0.6, label="actors (train clips, sampling)")
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"pi_lo on the physical humanoid, held-out {tag} clips (2-core CPU, {label})", fontsize=9)
+    fig.suptitle(f"pi_lo on the physical humanoid, held-out {tag} clips ({label})", fontsize=9)
     fig.tight_layout()
     return save_png(fig, out_png)

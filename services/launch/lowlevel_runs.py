@@ -334,7 +334,7 @@ def plot_learning_curve(metrics_path: Path, out_png: Path) -> Path | None:
     return save_png(fig, out_png)
 
 
-def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None) -> dict | None:
+def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, overrides: dict | None = None) -> dict | None:
     """The cpu preset's first stage (``lsp_core.lowlevel.warmstart``), in this process on one thread: the
     untrained learner as version 0 (the baseline), then the warm-started one as version 1 (also kept as
     ``warmstart.pt``), which the V-MPO learner resumes from. Skipped (None) when the run has checkpoints."""
@@ -352,7 +352,7 @@ def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None) -> dic
     torch.set_num_threads(1)
     cfg = cfg or WarmStartConfig()
     envs = make_envs("tracking", cfg.envs, cfg.seed, store, **task_kwargs)
-    learner, _ = make_vmpo(obs_spec_from_env(envs), "cpu", {}, 0, seed=0)    # the learner service's seed
+    learner, _ = make_vmpo(obs_spec_from_env(envs), "cpu", overrides or {}, 0, seed=0)    # the learner service's seed
     checkpoints.save(learner.state_dict(), 0)
     start = time.monotonic()
     stats = warm_start(learner, envs, cfg, log=lambda m: print(m, flush=True))
@@ -363,6 +363,13 @@ def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None) -> dic
     stats["warmstart/wall_s"] = round(time.monotonic() - start, 1)
     write_json(run_dir / "warmstart.json", {"config": cfg, "stats": stats})
     return stats
+
+
+def learner_argv(preset: str, set_flags: list[str]) -> list[str]:
+    """The ``lsp learner`` flags of ``lsp train lowlevel``: the preset, its checkpoint/reuse settings and each
+    ``--set KEY=VALUE`` override."""
+    return ["--preset", preset, *LEARNER_ARGS.get(preset, ["--checkpoint-every-s", "30"]),
+            *(flag for item in set_flags for flag in ("--set", item))]
 
 
 def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
@@ -376,13 +383,17 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     seconds = args.seconds if args.seconds is not None else (None if args.updates else defaults["seconds"])
     run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
-    learner_args = ["--preset", args.preset, *LEARNER_ARGS.get(args.preset, ["--checkpoint-every-s", "30"])]
+    set_flags = list(getattr(args, "set", None) or [])          # --set KEY=VALUE, checked by the CLI
+    learner_args = learner_argv(args.preset, set_flags)
     if args.preset == "cpu":
         from lsp_core.lowlevel.warmstart import WarmStartConfig
 
         chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
+        from services.learner.service import parse_set_flags
+
         prepare_warm_start(run_dir, store, task_kwargs, WarmStartConfig(seed=getattr(args, "seed", 0) or 0,
-                                                                      **{k: v for k, v in chosen.items() if v}))
+                                                                      **{k: v for k, v in chosen.items() if v}),
+                           overrides=parse_set_flags(set_flags))
     env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
     env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import logging
 import time
 from dataclasses import dataclass
@@ -255,6 +256,27 @@ class LearnerCore:
 
         out.update({k: v for k, v in floats(self.last_metrics).items() if isinstance(v, (int, float))})
         return out
+
+
+def parse_set_flags(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` flags (JSON values) as an algorithm-config override dict; ValueError names a bad one."""
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: write KEY=VALUE (e.g. lr=0.001)")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: the value must be JSON (e.g. lr=0.001, name=\"x\")") from None
+    return overrides
+
+
+def check_vmpo_overrides(preset: str, overrides: dict) -> None:
+    """ValueError naming an unknown VMPOConfig field or a bad value of preset + ``overrides``."""
+    from lsp_core.lowlevel.vmpo import VMPOConfig
+
+    VMPOConfig.from_dict({**VMPO_PRESETS[preset], **overrides})
 
 
 def config_from_args(args) -> LearnerConfig:

@@ -1,5 +1,5 @@
-"""Bad input to ``lsp data import``, ``lsp train vae`` and ``lsp render`` ends in one line naming what was
-wrong, a non-zero exit and nothing half-written (DESIGN.md "Stages and the artifacts between them")."""
+"""Bad input to ``lsp data import``, ``lsp train vae``, ``lsp train lowlevel`` and ``lsp render`` ends in one line
+naming what was wrong, a non-zero exit and nothing half-written (DESIGN.md "Stages and the artifacts between them")."""
 import os
 import subprocess
 import sys
@@ -130,3 +130,14 @@ def test_render_rejects_an_unknown_suffix_before_simulating(capsys, tmp_path):
         pytest.skip("no GL: lsp render skips before checking --out")
     assert main(["render", "--task", "gototargets", "--out", str(tmp_path / "ep.avi"), "--steps", "2"]) == 78
     assert "use .png (a strip of frames), .gif or .mp4" in _one_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("item, named", [("lr_decay=5", "lr_decay"), ("lr=fast", "'lr=fast'"), ("lr", "KEY=VALUE"),
+                                         ("lr_final_fraction=2", "lr_final_fraction")])
+def test_train_lowlevel_names_a_bad_set_override_before_starting_anything(tmp_path, capsys, item, named):
+    from services.cli.common import EXIT_CONFIG
+
+    rc = main(["train", "lowlevel", "--preset", "cpu", "--run-dir", str(tmp_path / "run"), "--set", item])
+    assert rc == EXIT_CONFIG
+    assert named in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "run").exists()

@@ -172,11 +172,13 @@ def _train(small_store, tmp_path, *extra):
 
 
 def test_lowlevel_train_command_short_run(small_store, tmp_path):
-    """Short version of the learning check: 2 actors through the router, a few updates, evaluation, plot."""
-    out, result = _train(small_store, tmp_path, "--updates", "6", "--envs-per-actor", "4")
+    """Short version of the learning check: 2 actors through the router, a few updates, evaluation, plot; a
+    ``--set`` override reaches the learner's config (the tiny preset's lr is 1e-3)."""
+    out, result = _train(small_store, tmp_path, "--updates", "6", "--envs-per-actor", "4", "--set", "lr=0.0005")
     assert result["final_version"] >= 6 and result["before"]["version"] == 0, out.stderr[-2000:]
     assert result["learning_curve_png"] and os.path.getsize(result["learning_curve_png"]) > 0
-    assert (tmp_path / "run" / "config.json").exists() and (tmp_path / "run" / "logs" / "actor-1.log").exists()
+    assert (tmp_path / "run" / "logs" / "actor-1.log").exists()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["algo_config"]["lr"] == 0.0005
 
 
 def test_vmpo_in_process_improves_tracking_over_the_untrained_policy(spec, small_store):

@@ -137,6 +137,9 @@ def register(cli) -> None:
     p.add_argument("--warmstart-steps", type=int, default=None,
                    help="cpu preset: gradient steps of the warm start (default: WarmStartConfig.steps)")
     p.add_argument("--seed", type=int, default=0, help="learner and actor seeds (actors derive theirs from it and their id)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="VMPOConfig override for the learner (and the cpu warm start's networks), repeatable, as "
+                        "`lsp learner --set` (e.g. --set lr_decay_updates=0)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
 
@@ -272,20 +275,12 @@ def _learner_setup(args):
     """(LearnerConfig, ObsSpec, algorithm overrides, BusConfig) from the flags; ValueError names a bad one."""
     from services.bus.session import bus_config_from_args
     from services.cli.commands.highlevel_bus import sac_learner_overrides
-    from services.learner.service import VMPO_PRESETS, ObsSpec, config_from_args
+    from services.learner.service import ObsSpec, check_vmpo_overrides, config_from_args, parse_set_flags
 
     cfg = config_from_args(args)
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            raise ValueError(f"--set {item!r}: the value must be JSON (e.g. lr=0.001, name=\"x\")") from None
+    overrides = parse_set_flags(args.set)
     if args.algo == "vmpo":
-        from lsp_core.lowlevel.vmpo import VMPOConfig
-
-        VMPOConfig.from_dict({**VMPO_PRESETS[cfg.preset], **overrides})       # unknown keys, bad values
+        check_vmpo_overrides(cfg.preset, overrides)        # unknown keys, bad values
     if args.algo == "sac" and not args.obs_spec:
         raise ValueError("--algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
     if args.obs_spec:
@@ -350,6 +345,12 @@ def cmd_train_lowlevel(args) -> int:
     _logging()
     if args.minutes is not None:
         args.seconds = 60.0 * args.minutes
+    from services.learner.service import check_vmpo_overrides, parse_set_flags
+
+    try:
+        check_vmpo_overrides(args.preset, parse_set_flags(args.set))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args))
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from services.cli.common import add_data_flag, print_json
@@ -41,7 +42,8 @@ def register(cli) -> None:
                    help="also write a PNG strip of the newest pi_lo beside its reference on the longest held-out "
                         "--curve-tag clip, from its first frame (MuJoCo offscreen; stick figures without OpenGL) "
                         "(default: none)")
-    p.add_argument("--host-label", default="loaded", help="figure label for the host load (default loaded)")
+    p.add_argument("--host-label", default=None,
+                   help="the PNG title's host, as it is (e.g. '2-core CPU, quiet'; default: this host's core count)")
     p.add_argument("--out", default=None, help="report JSON path (default: DIR/eval_lowlevel.json)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
@@ -76,7 +78,7 @@ def cmd_eval_lowlevel(args) -> int:
     if args.strip:
         report["strip"] = _strip(args, store.path, env_kwargs)
     png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
-                               tag=args.curve_tag, label=args.host_label)
+                               tag=args.curve_tag, label=args.host_label or f"{len(os.sched_getaffinity(0))}-core CPU")
     report["png"] = str(png)
     write_json(Path(args.out) if args.out else run_dir / "eval_lowlevel.json", report)
     if args.json:
