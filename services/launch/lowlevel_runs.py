@@ -387,10 +387,9 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
     learner_args = learner_argv(args.preset, set_flags)
     if args.preset == "cpu":
         from lsp_core.lowlevel.warmstart import WarmStartConfig
-
-        chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
         from services.learner.service import parse_set_flags
 
+        chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
         prepare_warm_start(run_dir, store, task_kwargs, WarmStartConfig(seed=getattr(args, "seed", 0) or 0,
                                                                       **{k: v for k, v in chosen.items() if v}),
                            overrides=parse_set_flags(set_flags))
