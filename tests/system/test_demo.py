@@ -1,4 +1,7 @@
-"""The README's main job: `lsp demo` runs every stage end to end on real mocap (a few minutes)."""
+"""The README's main job: `lsp demo` runs every stage end to end on real mocap. CI runs it as `--quick` (each
+training budget at a quarter, services/cli/common.py QUICK_DEMO_SCALE): every stage, its outputs and the summary are
+the same code as the full demo, which took 332 s of the suite's 825 s when run here (the full demo is run by hand
+before each stop)."""
 import json
 import os
 import subprocess
@@ -9,7 +12,7 @@ from pathlib import Path
 def test_demo_runs_every_stage_and_writes_its_outputs(mocap_dir, tmp_path):
     out = tmp_path / "demo"
     env = dict(os.environ, LSP_DATA=str(mocap_dir))
-    result = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--run-dir", str(out), "--json"],
+    result = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--quick", "--run-dir", str(out), "--json"],
                             capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).resolve().parents[2])
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])

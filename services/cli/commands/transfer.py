@@ -404,13 +404,13 @@ def demo_transfer(args, out_dir: Path) -> dict:
 
     summary, curves = compare(["none", "explore"], [getattr(args, "seed", 0)], small_cfg, make_task, models, log=print)
     png = plot_curves(curves, out / "plots" / "explore_vs_none.png", "kinematic GoToTargets (demo budget)")
+    plan_steps = demo_budget(args, 200)
     plan_args = argparse.Namespace(task="gotosphere", preset="tiny", goals=1, candidates=32, horizon=32,
-                                   max_steps=demo_budget(args, 200),
-                                   seed=getattr(args, "seed", 0))
+                                   max_steps=plan_steps, seed=getattr(args, "seed", 0))
     plan = run_plan(plan_args, models, out, log=print)
     return {"models": models["source"], "curve_png": str(png), "plan_png": plan["plot"],
             "none_mean_return": summary["none"]["mean_return"], "explore_mean_return": summary["explore"]["mean_return"],
-            "plan_success_200": plan["success_200"]}
+            f"plan_success_{plan_steps}": plan[f"success_{plan_steps}"]}
 
 
 DEMO_STEPS = [(50, "transfer: explore vs no prior, one planning episode", demo_transfer)]
