@@ -161,15 +161,25 @@ def test_vmpo_learner_resume_reproduces_the_next_update():
         assert torch.allclose(p, q)
 
 
-def test_vmpo_resume_with_another_learning_rate_steps_at_the_configured_one():
-    """A checkpoint restores Adam's moments, not its step size: a learner configured with lr 1e-3 that resumes a
-    run saved at lr 3e-3 takes the lr 1e-3 step (and the same for the duals' optimiser)."""
-    gen = torch.Generator().manual_seed(5)
+def _saved_after_five_updates(seed):
+    """(learner after 5 bandit updates, a deep copy of its checkpoint, the batch generator, the bandit's W)."""
+    gen = torch.Generator().manual_seed(seed)
     w = torch.randn(4, 2, generator=gen)
     saved = _learner(seed=3)
     for _ in range(5):
         saved.step(_bandit_batch(saved, gen, w))
-    state = copy.deepcopy(saved.state_dict())
+    return saved, copy.deepcopy(saved.state_dict()), gen, w
+
+
+def _largest_move(learner, before):
+    """The largest change of any policy weight from ``before``."""
+    return max((p - q).abs().max().item() for p, q in zip(learner.policy.parameters(), before))
+
+
+def test_vmpo_resume_with_another_learning_rate_steps_at_the_configured_one():
+    """A checkpoint restores Adam's moments, not its step size: a learner configured with lr 1e-3 that resumes a
+    run saved at lr 3e-3 takes the lr 1e-3 step (and the same for the duals' optimiser)."""
+    saved, state, gen, w = _saved_after_five_updates(5)
     resumed = _learner(seed=3, lr=1e-3, dual_lr=2e-3)
     resumed.load_state_dict(state)
     assert [g["lr"] for g in resumed.optimizer.param_groups] == [1e-3]
@@ -181,9 +191,7 @@ def test_vmpo_resume_with_another_learning_rate_steps_at_the_configured_one():
     resumed.step(batch)
     same_lr.step(batch)
     # Adam's first steps move each weight by about lr: the resumed learner's moves are a third of the saved lr's
-    small = max((p - q).abs().max().item() for p, q in zip(resumed.policy.parameters(), before))
-    large = max((p - q).abs().max().item() for p, q in zip(same_lr.policy.parameters(), before))
-    assert small == pytest.approx(large / 3, rel=0.05)
+    assert _largest_move(resumed, before) == pytest.approx(_largest_move(same_lr, before) / 3, rel=0.05)
 
 
 def test_scheduled_lr_falls_linearly_then_holds():
@@ -201,12 +209,7 @@ def test_scheduled_lr_falls_linearly_then_holds():
 def test_vmpo_learner_steps_at_the_scheduled_lr_also_after_resuming():
     """Halfway through a 10-update decay to 0.2, the update is 0.6 times the size a constant-lr learner takes from
     the same state; a learner resumed from that checkpoint carries the scheduled lr, not the configured one."""
-    gen = torch.Generator().manual_seed(6)
-    w = torch.randn(4, 2, generator=gen)
-    saved = _learner(seed=3)
-    for _ in range(5):
-        saved.step(_bandit_batch(saved, gen, w))
-    state = copy.deepcopy(saved.state_dict())
+    saved, state, gen, w = _saved_after_five_updates(6)
     decaying = _learner(seed=3, lr_decay_updates=10, lr_final_fraction=0.2)
     decaying.load_state_dict(copy.deepcopy(state))
     assert [g["lr"] for g in decaying.optimizer.param_groups] == pytest.approx([3e-3 * 0.6])
@@ -217,9 +220,7 @@ def test_vmpo_learner_steps_at_the_scheduled_lr_also_after_resuming():
     metrics = decaying.step(batch)
     constant.step(batch)
     assert metrics["train/lr"] == pytest.approx(3e-3 * 0.6)
-    small = max((p - q).abs().max().item() for p, q in zip(decaying.policy.parameters(), before))
-    large = max((p - q).abs().max().item() for p, q in zip(constant.policy.parameters(), before))
-    assert small == pytest.approx(0.6 * large, rel=0.05)
+    assert _largest_move(decaying, before) == pytest.approx(0.6 * _largest_move(constant, before), rel=0.05)
 
 
 def test_vmpo_target_policy_refreshes_every_interval():
