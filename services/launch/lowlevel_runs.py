@@ -365,34 +365,31 @@ def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, overri
     return stats
 
 
-def learner_argv(preset: str, set_flags: list[str]) -> list[str]:
-    """The ``lsp learner`` flags of ``lsp train lowlevel``: the preset, its checkpoint/reuse settings and each
-    ``--set KEY=VALUE`` override."""
-    return ["--preset", preset, *LEARNER_ARGS.get(preset, ["--checkpoint-every-s", "30"]),
-            *(flag for item in set_flags for flag in ("--set", item))]
-
-
 def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
     """``lsp train lowlevel``: router, V-MPO learner and ``--actors`` actor processes through the router for
-    ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds."""
+    ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds.
+    ``args.set`` (``--set KEY=VALUE``, checked by the CLI before the store opens) goes to the warm start's networks
+    and, as flags, to the learner."""
     from services.bus.session import BusConfig
     from services.launch.supervisor import env_argv
+    from services.learner.service import parse_set_flags
 
     defaults = LOWLEVEL_DEFAULTS[args.preset]
     envs_per_actor = args.envs_per_actor or defaults["envs_per_actor"]
     seconds = args.seconds if args.seconds is not None else (None if args.updates else defaults["seconds"])
     run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"lowlevel{os.getpid()}"
-    set_flags = list(getattr(args, "set", None) or [])          # --set KEY=VALUE, checked by the CLI
-    learner_args = learner_argv(args.preset, set_flags)
+    set_flags = list(getattr(args, "set", None) or [])
+    overrides = parse_set_flags(set_flags)
+    learner_args = ["--preset", args.preset, *LEARNER_ARGS.get(args.preset, ["--checkpoint-every-s", "30"]),
+                    *(flag for item in set_flags for flag in ("--set", item))]
     if args.preset == "cpu":
         from lsp_core.lowlevel.warmstart import WarmStartConfig
-        from services.learner.service import parse_set_flags
 
         chosen = {"samples": getattr(args, "warmstart_samples", None), "steps": getattr(args, "warmstart_steps", None)}
         prepare_warm_start(run_dir, store, task_kwargs, WarmStartConfig(seed=getattr(args, "seed", 0) or 0,
                                                                       **{k: v for k, v in chosen.items() if v}),
-                           overrides=parse_set_flags(set_flags))
+                           overrides=overrides)
     env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
     env_args += ["--seed", str(getattr(args, "seed", 0))]      # learner and actors (actors add their id)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, envs_per_actor, env_args, learner_args))
