@@ -44,6 +44,11 @@ class TrackingConfig(TaskConfig):
     min_steps: int = 10  # latest start frame is T - 1 - min_steps (dm_control default)
     future_root_steps: tuple[int, ...] = (1, 2, 4, 8, 16)  # App. C: future relative root positions for V
     max_steps: int = 100_000  # episodes end at the clip's end or on early termination
+    # long-horizon references (lsp_core.lowlevel.continuations; a deviation from App. C.3): a continuations.npz whose
+    # entries extend their clips; "" = none. Past a clip's own end an episode ends on a fall, not the 0.3 error cut
+    continuations: str = ""
+    fall_root_height_m: float = 0.5  # a fall: the walker's root (pelvis) below this height (it stands at ~0.9 m)
+    continuation_share: float = 0.5  # with continuations: the share of episodes that start on a continued clip
 
     name = "tracking"
 
@@ -57,6 +62,10 @@ class TrackingConfig(TaskConfig):
             raise ValueError("TrackingConfig.termination_error_threshold must be > 0")
         if not self.future_root_steps or min(self.future_root_steps) < 1:
             raise ValueError(f"TrackingConfig.future_root_steps must be >= 1, got {self.future_root_steps}")
+        if not (self.fall_root_height_m == self.fall_root_height_m and 0 < self.fall_root_height_m < 2):
+            raise ValueError(f"TrackingConfig.fall_root_height_m must be in (0, 2) m, got {self.fall_root_height_m}")
+        if not 0.0 <= self.continuation_share <= 1.0:
+            raise ValueError(f"TrackingConfig.continuation_share must be in [0, 1], got {self.continuation_share}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,6 +7,13 @@ and the walker is scored against the reference frame at the new index with the C
 (``lsp_core.envs.rewards``); the episode terminates when the termination error exceeds 0.3
 and is truncated at the clip's last frame.
 
+Long-horizon references (``TrackingConfig.continuations``, :mod:`lsp_core.lowlevel.continuations`): each entry of
+the file becomes one more clip, ``<source>~c<j>``, whose frames are the source clip's followed by a prior-sampled,
+VAE-decoded continuation; it starts like any clip (uniform over its frames, so a share of episodes runs from the
+source's own frames through the seam). At frames past the seam an episode ends on a fall (root below
+``fall_root_height_m``) instead of the termination-error cut, and the CoMic termination term is floored at 0 there
+(otherwise a large error would pay the policy to fall). ``info["continued"]`` marks those steps.
+
 Observation keys besides ``proprio``:
 - ``latent`` [32]: the reference's latent z_{t+k} = tanh(mu_{t+k}) (``lsp encode`` keeps the pre-tanh
   posterior mean in the VAE run ``vae_run``, App. C.2; k = the encoder's half width from that run's
@@ -48,7 +55,7 @@ def tracking_offset(meta: dict, configured: int | None, where: str = "the latent
 
 class Tracking(Task):
     kinematics = True
-    info_keys = rewards.REWARD_TERMS + ("termination_error", "clip_end")
+    info_keys = rewards.REWARD_TERMS + ("termination_error", "clip_end", "continued")
 
     def __init__(self, cfg: config.TrackingConfig, model, store=None) -> None:
         super().__init__(cfg, model)
@@ -81,22 +88,66 @@ class Tracking(Task):
             raise ValueError(f"clip store {cfg.store}: every clip is shorter than min_steps + 2 = {cfg.min_steps + 2}")
         self.clip_ids = [c for c, k in zip(ids, keep) if k]
         self.frames = frames[keep]
+        self.seams = self.frames.copy()              # frames from here on are a continuation (none in a real clip)
+        self._extensions: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+        if cfg.continuations:
+            self._add_continuations(cfg.continuations)
         self._clip_index = {c: k for k, c in enumerate(self.clip_ids)}
         self.offsets = np.concatenate([[0], np.cumsum(self.frames)[:-1]])
         self._flat = {k: np.zeros((int(self.frames.sum()),) + shape) for k, shape in _FLAT_FIELDS.items()}
-        self.num_starts = frames[keep] - 1 - cfg.min_steps
+        self.num_starts = self.frames - 1 - cfg.min_steps
         self.cum_starts = np.cumsum(self.num_starts)
+        continued = self.seams < self.frames
+        # a reset picks a continued clip with probability continuation_share (uniform over its start frames), else a
+        # real clip; without continuations every start is on a real clip
+        self._start_groups = [np.flatnonzero(~continued), np.flatnonzero(continued)]
+        self._group_cum = [np.cumsum(self.num_starts[g]) for g in self._start_groups]
         self.dt_s = config.CONTROL_DT_S
         self._cache: dict[str, reference.ClipReference] = {}
         S = len(cfg.future_root_steps)
         self.obs_layout = {"latent": (LATENT_DIM,), "ref_offset_xy": (2,), "future_root": (3 * S,)}
         self.future = np.asarray(cfg.future_root_steps)
 
+    def _add_continuations(self, path: str) -> None:
+        """Append the entries of a continuations file whose source clip is among this task's clips."""
+        from lsp_core.lowlevel.continuations import load_continuations
+
+        cont = load_continuations(path)
+        known = {c: int(f) for c, f in zip(self.clip_ids, self.frames)}
+        counts: dict[str, int] = {}
+        ids, frames, seams = [], [], []
+        for source, qpos, z in zip(cont.sources, cont.qpos, cont.z):
+            if source not in known:
+                continue
+            if z.shape != (len(qpos), LATENT_DIM):
+                raise ValueError(f"continuations file {path}: entry of {source!r} has latents {z.shape} for "
+                                 f"{len(qpos)} frames")
+            j = counts[source] = counts.get(source, -1) + 1
+            cid = f"{source}~c{j}"
+            self._extensions[cid] = (source, qpos, z)
+            ids.append(cid), frames.append(known[source] + len(qpos)), seams.append(known[source])
+        if not ids:
+            raise ValueError(f"continuations file {path}: none of its {len(cont)} entries continues a clip of split "
+                             f"{self.cfg.split!r} of {self.cfg.store}")
+        self.clip_ids += ids
+        self.frames = np.concatenate([self.frames, frames])
+        self.seams = np.concatenate([self.seams, seams])
+
+    def _clip_arrays(self, clip_id: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """qpos [T,63] and latents z = tanh(mu) [T,32] (None without latents) of a clip or a continued clip."""
+        source, qpos, z = self._extensions.get(clip_id, (clip_id, None, None))
+        real_qpos = self.store.qpos(source)
+        real_z = np.tanh(self.store.latents(source)[0]) if self.cfg.use_latents else None
+        if qpos is None:
+            return real_qpos, real_z
+        return (np.concatenate([real_qpos, qpos]),
+                None if real_z is None else np.concatenate([real_z, z]).astype(np.float32))
+
     def clip(self, clip_id: str) -> reference.ClipReference:
         """The reference of a clip (built once, cached, and copied into the flat per-frame arrays)."""
         if clip_id not in self._cache:
-            mu = np.tanh(self.store.latents(clip_id)[0]) if self.cfg.use_latents else None
-            ref = reference.build_reference(self.model, self.idx, clip_id, self.store.qpos(clip_id), self.dt_s, mu)
+            qpos, mu = self._clip_arrays(clip_id)
+            ref = reference.build_reference(self.model, self.idx, clip_id, qpos, self.dt_s, mu)
             c = self._clip_index[clip_id]
             if ref.frames != self.frames[c]:
                 raise ValueError(f"clip store {self.cfg.store}: clip {clip_id!r} has {ref.frames} frames, "
@@ -123,10 +174,14 @@ class Tracking(Task):
         self.clip_index = np.zeros(n, int)
 
     def reset(self, i, rng, model, data):
-        k = int(rng.integers(self.cum_starts[-1]))
-        c = int(np.searchsorted(self.cum_starts, k, side="right"))
-        start = k - (self.cum_starts[c - 1] if c else 0)
-        self.start_at(i, data, self.clip_ids[c], int(start))
+        group = 0
+        if len(self._start_groups[1]):
+            group = int(rng.random() < self.cfg.continuation_share)
+        members, cum = self._start_groups[group], self._group_cum[group]
+        k = int(rng.integers(cum[-1]))
+        j = int(np.searchsorted(cum, k, side="right"))
+        start = k - (cum[j - 1] if j else 0)
+        self.start_at(i, data, self.clip_ids[members[j]], int(start))
 
     def start_at(self, i: int, data, clip_id: str, frame: int) -> None:
         """Put env i on ``clip_id`` at ``frame`` (state from the reference); BatchEnv runs mj_forward."""
@@ -183,10 +238,16 @@ class Tracking(Task):
     def evaluate(self, buf, datas):
         self.t += 1
         terms, error = self.score(buf)
-        reward = sum(terms.values())
+        continued = self.t >= self.seams[self.clip_index]
         terminated = error > self.cfg.termination_error_threshold
+        if continued.any():
+            fallen = buf.xpos[:, self.idx.root, 2] < self.cfg.fall_root_height_m
+            terminated = np.where(continued, fallen, terminated)
+            terms["termination"] = np.where(continued, np.maximum(terms["termination"], 0.0), terms["termination"])
+        reward = sum(terms.values())
         clip_end = self.t >= self.frames[self.clip_index] - 1
-        info = {**terms, "termination_error": error, "clip_end": clip_end.astype(np.float64)}
+        info = {**terms, "termination_error": error, "clip_end": clip_end.astype(np.float64),
+                "continued": continued.astype(np.float64)}
         return reward, terminated, clip_end & ~terminated, info
 
     def observe(self, buf, rows, out):

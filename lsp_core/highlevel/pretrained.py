@@ -30,11 +30,11 @@ class SmallFitConfig:
     vae_steps: int = 120
     vae_window: int = 64
     vae_batch: int = 16
-    # KL over latent dims (VAETrainConfig.kl_reduction). The paper's reading, and the default of the documented
-    # commands, is "sum"; this 80-300-update fit for tests and demos keeps "mean", so its models stay as they were
-    # (with "sum" the short-fit VAE made prior-guided MPC no better than uniform random latents on the planning test:
-    # mean closest distance 0.878 vs 0.876 m, kinematic GoToSphere, 64 candidates)
+    # KL over latent dims and pose distances (VAETrainConfig.kl_reduction, recon_form): the released balance, as the
+    # documented commands (with the summed KL the short-fit VAE made prior-guided MPC no better than uniform random
+    # latents on the planning test: mean closest distance 0.878 vs 0.876 m, kinematic GoToSphere, 64 candidates)
     vae_kl_reduction: str = "mean"
+    vae_recon_form: str = "element_mean"
     prior_embed: int = 64
     prior_blocks: int = 2
     prior_steps: int = 300
@@ -100,7 +100,8 @@ def fit_small_models(store, run_dir: str | Path, cfg: SmallFitConfig = SmallFitC
     train_vae(run_dir, store, VAEConfig(channels=cfg.vae_channels, num_res_blocks=cfg.vae_res_blocks),
               VAETrainConfig(window=cfg.vae_window, batch_size=cfg.vae_batch, steps=cfg.vae_steps, seed=cfg.seed,
                              warmup_steps=10, lr=1e-3, checkpoint_every=cfg.vae_steps,
-                             kl_reduction=cfg.vae_kl_reduction), progress=False, log=log)
+                             kl_reduction=cfg.vae_kl_reduction, recon_form=cfg.vae_recon_form),
+              progress=False, log=log)
     vae = load_vae(run_dir)
     encode_store(vae, store, run_dir, progress=False)
     model_cfg, train_cfg = small_prior_configs(cfg, vae.latent_dim)

@@ -1,10 +1,12 @@
 """Evaluation of the demonstration models (paper Section 4.1 prior samples, App. coverage).
 
 VAE, on held-out clips, latents = tanh(mu) of the encoder:
-- ``joint_error_cm``: mean per-joint position error with the reference root X/Y path (pose only);
-- ``joint_error_global_cm``: the same with the decoded X/Y velocities integrated over windows of
+- ``joint_error_ref_root_cm``: mean per-joint position error with the reference root X/Y path (pose only);
+- ``joint_error_decoded_root_cm``: the same with the decoded X/Y velocities integrated over windows of
   ``window`` frames from the reference position at each window start (the App. C.1 training setting);
-- ``root_drift_cm_10s``: root X/Y distance after 10 s of integrating decoded velocities from a common start.
+- ``root_drift_cm_10s``: root X/Y distance after 10 s of integrating decoded velocities from a common start;
+- ``kl_per_frame``: KL(q(u|x) || N(0, 1)) per frame summed over the latent dims (nats); ``active_dims``: dims
+  whose mean KL exceeds 0.01 nats per frame; ``mean_abs_latent``: mean |tanh mu| (the latent space's use).
 
 Prior: held-out negative log-likelihood per step of tanh(mu) windows; for sampled 10 s continuations,
 the mean log-probability of the *re-encoded* decoded motion under the prior and a foot-skating
@@ -21,7 +23,9 @@ import numpy as np
 import torch
 
 from lsp_core.body import features as feats
+from lsp_core.models.vae import kl_to_standard_normal
 from lsp_core.training import vae_loss
+from lsp_core.training.vae_trainer import ACTIVE_DIM_NATS
 
 TEN_SECONDS = int(round(10.0 / feats.DT_S))  # 333 frames at 33.3 Hz
 FEET = ("ltoes", "rtoes")
@@ -45,11 +49,15 @@ def evaluate_vae(vae, store, window: int = 256) -> dict:
     """Held-out reconstruction figures (see module docstring) over the store's valid split."""
     vae.eval()
     ids = store.ids(split="valid") or store.ids()
-    err_sum = glob_sum = frames = 0.0
+    err_sum = glob_sum = frames = abs_sum = 0.0
+    kl_dims = 0.0
     drifts = []
     for cid in ids:
         x = torch.as_tensor(store.features(cid), dtype=torch.float32)[None]
-        rec = reconstruct(vae, x)
+        mu, std = vae.encode(x)
+        rec = vae.decode(torch.tanh(mu))
+        kl_dims = kl_dims + kl_to_standard_normal(mu[0], std[0]).sum(0)
+        abs_sum += torch.tanh(mu).abs().sum().item()
         ref_pos, _ = feats.features_to_pose_torch(x)
         pos, _ = feats.features_to_pose_torch(_with_reference_xy(rec, x))
         err_sum += vae_loss.joint_position_error(pos, ref_pos).sum().item()
@@ -61,7 +69,10 @@ def evaluate_vae(vae, store, window: int = 256) -> dict:
         frames += x.shape[1]
         drifts.append(_root_drift(x[0], rec[0]))
     full = [d for d, n in drifts if n == TEN_SECONDS]
-    return {"joint_error_cm": 100 * err_sum / frames, "joint_error_global_cm": 100 * glob_sum / frames,
+    kl_mean = kl_dims / frames
+    return {"joint_error_ref_root_cm": 100 * err_sum / frames, "joint_error_decoded_root_cm": 100 * glob_sum / frames,
+            "kl_per_frame": float(kl_mean.sum()), "active_dims": int((kl_mean > ACTIVE_DIM_NATS).sum()),
+            "latent_dims": int(kl_mean.numel()), "mean_abs_latent": abs_sum / frames / kl_mean.numel(),
             "root_drift_cm_10s": 100 * float(np.mean(full if full else [d * TEN_SECONDS / n for d, n in drifts])),
             "root_drift_basis": f"{len(full)} clips of >= 10 s" if full else
             f"no held-out clip lasts 10 s: whole-clip drift of {len(drifts)} clips scaled linearly to 10 s",

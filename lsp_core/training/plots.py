@@ -85,10 +85,10 @@ def plot_loss_curves(run_dir: Path, path: Path) -> Path:
     """Every ``*/loss``, ``*/nll`` and held-out curve in the run's metrics.jsonl, one panel per model."""
     plt = _pyplot()
     rows = read_metrics(Path(run_dir) / "metrics.jsonl")
-    keys = sorted({k for r in rows for k in r if k.endswith(("/loss", "/nll", "/joint_error_cm", "/recons"))})
+    keys = sorted({k for r in rows for k in r if k.endswith(("/loss", "/nll", "_cm", "/recons"))})
     groups: dict[str, list[str]] = {}
     for key in keys:
-        kind = "joint error (cm)" if key.endswith("joint_error_cm") else "loss"
+        kind = "joint error (cm)" if key.endswith("_cm") else "loss"
         groups.setdefault(f"{key.split('/')[0].removesuffix('_valid')}: {kind}", []).append(key)
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(5 * max(1, len(groups)), 4), squeeze=False)
     for ax, (group, group_keys) in zip(axes[0], sorted(groups.items())):

@@ -298,3 +298,70 @@ def test_prebuilt_references_equal_the_ones_a_reset_builds(store_dir):
         assert obs_lazy.keys() == obs_eager.keys()
         for key in obs_lazy:
             np.testing.assert_array_equal(obs_lazy[key], obs_eager[key])
+
+
+def _hand_continuation(store_dir, path):
+    """A continuations file written by hand: clip 02_01 continued by 10 frames of its last pose moved 2.4 m along x
+    (upright, far off the walker: error > 0.3) and 10 frames of that pose lying on its back, the root at 0.25 m
+    (a fall)."""
+    from lsp_core.lowlevel.continuations import Continuations, save_continuations
+    from lsp_core.mocap.store import ClipStore
+
+    last = ClipStore(store_dir).qpos("02_01")[-1]
+    far, low = np.repeat(last[None], 10, 0), np.repeat(last[None], 10, 0)
+    far[:, 0] += 2.4
+    low[:, 2] = 0.25
+    low[:, 3:7] = [np.cos(np.pi / 4), 0.0, -np.sin(np.pi / 4), 0.0]      # pitched back 90 degrees: lying
+    cont = Continuations(["02_01"], [np.concatenate([far, low])], [np.zeros((20, 32), np.float32)],
+                         {"format": "lsp-continuations-1"})
+    return save_continuations(path, cont)
+
+
+def test_continued_clip_ends_on_a_fall_not_on_the_error_cut(store_dir, tmp_path):
+    path = _hand_continuation(store_dir, tmp_path / "continuations.npz")
+    env = _env(store_dir, n=2, seed=6, continuations=str(path))
+    task = env.task
+    cid = "02_01~c0"
+    real_T = task.clip("02_01").frames
+    assert cid in task.clip_ids and task.clip(cid).frames == real_T + 20
+    np.testing.assert_allclose(task.clip(cid).qpos[:real_T], task.clip("02_01").qpos)
+    env.reset()
+    # env 0 on the upright, far-off frames past the seam; env 1 at the same error on the real clip's last frames
+    for i, (clip, frame) in enumerate(((cid, real_T + 2), ("02_01", real_T - 5))):
+        task.start_at(i, env.datas[i], clip, frame)
+        ref = task.clip(clip)
+        qpos = ref.qpos[frame].copy()
+        if i == 0:
+            qpos[0] -= 2.4        # the walker where the clip was: 2.4 m behind its continued reference
+        else:
+            qpos[0] += 2.4
+        task.t[i] -= 1
+        env.set_state(i, qpos, ref.qvel[frame], ref.activation[frame])
+    _, _, terminated, truncated, info = env.step(np.stack([env.datas[i].act.copy() for i in range(2)]))
+    assert (info["termination_error"] > 0.3).all()
+    assert terminated.tolist() == [False, True] and info["continued"].tolist() == [1.0, 0.0]
+    assert info["termination"][0] == 0.0 and info["termination"][1] < 0      # floored at 0 past the seam only
+    # a start on the lying frames: the root is below 0.5 m, so the continued episode ends as a fall
+    env.reset()
+    task.start_at(0, env.datas[0], cid, real_T + 14)
+    mujoco.mj_forward(env.models[0], env.datas[0])
+    env.buf.gather(0, env.datas[0], True)
+    _, _, terminated, _, info = env.step(np.stack([env.datas[i].act.copy() for i in range(2)]))
+    assert terminated[0] and info["continued"][0] == 1.0
+
+
+def test_continuation_share_picks_continued_clips(store_dir, tmp_path):
+    path = _hand_continuation(store_dir, tmp_path / "continuations.npz")
+    for share, expected in ((0.0, 0), (1.0, 32)):
+        env = _env(store_dir, n=32, seed=7, continuations=str(path), continuation_share=share)
+        env.reset()
+        assert sum(r.clip_id.endswith("~c0") for r in env.task.refs) == expected
+
+
+def test_a_malformed_continuations_file_is_refused_by_name(store_dir, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="bad.npz"):
+        _env(store_dir, continuations=str(bad))
+    with pytest.raises(FileNotFoundError, match="missing.npz"):
+        _env(store_dir, continuations=str(tmp_path / "missing.npz"))

@@ -75,14 +75,52 @@ def test_reconstruction_loss_perfect_is_minus_095(store):
     assert torch.allclose(terms["loss"], torch.full_like(terms["loss"], -0.5 * (1 + 0.1 + 0.15 + 0.65)))
 
 
-def test_reconstruction_loss_translation_hand_computed(store):
-    """Every body moved 2 cm along x: d_jpos = 0.02, d_jrot = 0, r_bq = 1, r_root and r_app by hand."""
+@pytest.mark.parametrize("form,d_jpos_of", [("element_mean", lambda d: d / 3), ("body_sum", lambda d: d)])
+def test_reconstruction_loss_translation_hand_computed(store, form, d_jpos_of):
+    """Every body moved 2 cm along x: d_jpos = 0.02 / 3 as a mean over xyz entries (0.02 summed per body),
+    d_jrot = 0, r_bq = 1, r_root and r_app by hand."""
     pos, rot = _pose(store)
     d = 0.02
     shifted = pos + torch.tensor([d, 0.0, 0.0], dtype=pos.dtype)
-    terms = vae_loss.reconstruction_terms(shifted, rot, pos, rot)
-    expected = -0.5 * (1 - d / 0.6 + 0.1 * math.exp(-10 * d * d) + 0.15 * math.exp(-40 * 5 * d * d) + 0.65)
+    terms = vae_loss.reconstruction_terms(shifted, rot, pos, rot, form=form)
+    expected = -0.5 * (1 - d_jpos_of(d) / 0.6 + 0.1 * math.exp(-10 * d * d) + 0.15 * math.exp(-40 * 5 * d * d) + 0.65)
     assert torch.allclose(terms["loss"], torch.full_like(terms["loss"], expected), atol=1e-9)
+
+
+def test_element_mean_d_jrot_is_the_mean_over_the_features_rotation_entries(store):
+    """One 6D entry of one body off by 0.29 in the decoded features: d_jrot = 0.29 / (29 x 6)."""
+    x = torch.as_tensor(store.features(store.ids()[0])[:10], dtype=torch.float64)[None]
+    recon = x.clone()
+    recon[..., feats.LOCAL_ROT.start + 4] += 0.29
+    pos, rot = feats.features_to_pose_torch(recon)
+    ref_pos, ref_rot = feats.features_to_pose_torch(x)
+    terms = vae_loss.reconstruction_terms(pos, rot, ref_pos, ref_rot, six=vae_loss.rotation_columns(recon),
+                                          ref_six=vae_loss.rotation_columns(x))
+    assert torch.allclose(terms["d_jrot"], torch.full_like(terms["d_jrot"], 0.29 / 174), atol=1e-12)
+
+
+def test_r_bq_uses_the_rewards_half_angle_distance():
+    """The VAE's bounded rotation distance equals the reward's bounded_quat_dist of the same rotations, and is half
+    the rotation angle; the body_sum form keeps the full angle."""
+    from lsp_core.body.kinematics import matrix_to_quat
+    from lsp_core.envs.rewards import bounded_quat_dist
+
+    gen = torch.Generator().manual_seed(3)
+    a = feats.rot_from_6d(torch.randn(64, 6, generator=gen, dtype=torch.float64))
+    b = feats.rot_from_6d(torch.randn(64, 6, generator=gen, dtype=torch.float64))
+    ours = vae_loss.bounded_rotation_distance(a, b)
+    reward = bounded_quat_dist(matrix_to_quat(a).numpy(), matrix_to_quat(b).numpy())
+    assert np.allclose(ours.numpy(), reward, atol=1e-6)
+    assert torch.allclose(ours, 0.5 * vae_loss.rotation_angle(a, b))
+    # one body turned by 0.6 rad: r_bq = exp(-2 0.3^2) (element_mean) vs exp(-2 0.6^2) (body_sum)
+    x = torch.zeros(1, 1, 32, 3, dtype=torch.float64)
+    rot = torch.eye(3, dtype=torch.float64).expand(1, 1, 32, 3, 3).clone()
+    turned = rot.clone()
+    c, s = math.cos(0.6), math.sin(0.6)
+    turned[0, 0, 5] = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float64)
+    half = vae_loss.reconstruction_terms(x, turned, x, rot)["r_bq"]
+    full = vae_loss.reconstruction_terms(x, turned, x, rot, form="body_sum")["r_bq"]
+    assert float(half) == pytest.approx(math.exp(-2 * 0.09)) and float(full) == pytest.approx(math.exp(-2 * 0.36))
 
 
 def test_kinematic_loss_matches_qpos_forward_kinematics(store):
@@ -105,10 +143,12 @@ def test_short_training_lowers_heldout_loss(store, tmp_path):
     mean, std = store.feature_stats
     valid = WindowSampler(feature_clips(store, "valid"), 32, 16).fixed_windows()
     torch.manual_seed(0)
-    before = evaluate_vae_windows(VAE(VAEConfig(), mean, std), valid, 0.2)["vae_valid/loss"]
+    before = evaluate_vae_windows(VAE(VAEConfig(), mean, std), valid, 0.2)
     train_vae(tmp_path, store, VAEConfig(), _cfg(steps=100, batch_size=16, log_every=50), progress=False, log=lambda m: None)
-    after = evaluate_vae_windows(load_vae(tmp_path), valid, 0.2)["vae_valid/loss"]
-    assert after < before - 0.2, (before, after)  # measured: 0.30 -> -0.17
+    after = evaluate_vae_windows(load_vae(tmp_path), valid, 0.2)
+    print({k: (before[k], after[k]) for k in before})
+    assert after["vae_valid/loss"] < before["vae_valid/loss"] - 0.1, (before, after)
+    assert after["vae_valid/joint_error_ref_root_cm"] < 0.5 * before["vae_valid/joint_error_ref_root_cm"]
 
 
 def test_resume_reproduces_an_uninterrupted_run(store, tmp_path):

@@ -50,7 +50,7 @@ def test_model_commands_end_to_end(store_dir, tmp_path, capsys):
 
     assert main(["eval", "vae", "--run-dir", str(run), "--data", data, "--json"]) == 0
     vae_eval = _last_json(capsys)
-    assert vae_eval["joint_error_cm"] > 0 and vae_eval["root_drift_cm_10s"] >= 0
+    assert vae_eval["joint_error_ref_root_cm"] > 0 and vae_eval["root_drift_cm_10s"] >= 0
 
     assert main(["eval", "prior", "--run-dir", str(run), "--data", data, "--json", "--samples", "2"] + SMALL) == 0
     captured = capsys.readouterr()

@@ -26,9 +26,11 @@ def test_kl_per_frame_by_hand():
         VAETrainConfig(kl_reduction="max")
 
 
-def test_paper_default_is_the_summed_kl_with_weight_0_2():
+def test_default_is_the_released_balance_kl_mean_with_weight_0_2():
     cfg = VAETrainConfig()
-    assert (cfg.kl_reduction, cfg.kl_weight) == ("sum", 0.2)
+    assert (cfg.kl_reduction, cfg.kl_weight, cfg.recon_form) == ("mean", 0.2, "element_mean")
+    with pytest.raises(ValueError, match="recon_form"):
+        VAETrainConfig(recon_form="sum")
 
 
 @pytest.mark.parametrize("reduction", ["sum", "mean"])
@@ -54,3 +56,44 @@ def test_batch_loss_adds_0_2_times_the_hand_computed_kl(small_store, reduction):
     assert loss.item() == pytest.approx(float(metrics["vae/recons"]) + 0.2 * expected, rel=1e-5, abs=1e-6)
     if reduction == "sum":                                            # the two readings differ by a factor of D = 32
         assert expected == pytest.approx(D * per_dim.mean())
+
+
+def _pinned_vae(store, active: int, cfg=None):
+    """A VAE whose posterior is its stats bias alone: the first ``active`` dims at mu 1, std 1 (KL 0.5 nats each),
+    the rest at mu 0, std 1 (KL 0)."""
+    cfg = cfg or VAEConfig(channels=8, num_res_blocks=1)
+    mean, std = store.feature_stats
+    vae = VAE(cfg, mean, std)
+    D = cfg.latent_dim
+    mu = np.zeros(D)
+    mu[:active] = 1.0
+    raw = np.full(D, cfg.min_log_std + np.log(np.expm1(-cfg.min_log_std)))  # softplus floor inverted: log std = 0
+    with torch.no_grad():
+        vae.to_stats.weight.zero_()
+        vae.to_stats.bias.copy_(torch.as_tensor(np.concatenate([mu, raw]), dtype=torch.float32))
+    return vae
+
+
+@pytest.mark.parametrize("active", [0, 5, 32])
+def test_heldout_diagnostics_count_active_dims_by_hand(small_store, active):
+    from lsp_core.training.vae_trainer import evaluate_vae_windows
+
+    vae = _pinned_vae(small_store, active)
+    x = torch.as_tensor(small_store.features(small_store.ids()[0])[:24], dtype=torch.float32)[None].repeat(2, 1, 1)
+    mask = torch.ones(2, 24)
+    mask[1, 18:] = 0.0
+    out = evaluate_vae_windows(vae, [WindowBatch({"x": x}, mask, ["a", "b"], [0, 0])], 0.2)
+    assert out["vae_valid/active_dims"] == active
+    assert out["vae_valid/kl_per_frame"] == pytest.approx(0.5 * active, abs=1e-4)
+    assert out["vae_valid/mean_abs_latent"] == pytest.approx(active * math.tanh(1.0) / 32, abs=1e-5)
+    # both joint errors are reported under their own names; the reference-root one never integrates velocities
+    assert out["vae_valid/joint_error_ref_root_cm"] > 0 and out["vae_valid/joint_error_decoded_root_cm"] > 0
+
+
+def test_eval_vae_reports_active_dims_by_hand(small_store):
+    from lsp_core.training.eval import evaluate_vae
+
+    out = evaluate_vae(_pinned_vae(small_store, 7), small_store, window=32)
+    assert (out["active_dims"], out["latent_dims"]) == (7, 32)
+    assert out["kl_per_frame"] == pytest.approx(3.5, abs=1e-3)
+    assert out["mean_abs_latent"] == pytest.approx(7 * math.tanh(1.0) / 32, abs=1e-5)
