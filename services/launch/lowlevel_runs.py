@@ -164,7 +164,38 @@ def tracking_argv(task: str, store, task_kwargs: dict) -> list[str]:
     argv = ["--task", task, "--data", str(store), "--latents", "yes" if task_kwargs.get("use_latents") else "no"]
     if task_kwargs.get("vae_run"):
         argv += ["--vae-run-dir", str(task_kwargs["vae_run"])]
+    if task_kwargs.get("continuations"):
+        argv += ["--continuations", str(task_kwargs["continuations"])]
     return argv
+
+
+CONTINUATIONS_NAME = "continuations.npz"
+
+
+def ensure_continuations(run_dir: Path, store, vae_run, prior_run, horizon_steps: int | None = None) -> Path:
+    """``run_dir/continuations.npz``: the long-horizon references of ``lsp train lowlevel --long-horizon``, sampled
+    once (every clip of the store, train and held-out) and kept, so a resumed run trains on the same ones."""
+    import dataclasses
+
+    from lsp_core.highlevel.pretrained import load_frozen
+    from lsp_core.lowlevel.continuations import ContinuationConfig, generate_continuations, save_continuations
+    from lsp_core.mocap import ClipStore
+
+    path = Path(run_dir) / CONTINUATIONS_NAME
+    if path.exists():
+        log.info("long horizon: reusing %s", path)
+        return path
+    vae, prior = load_frozen(vae_run, prior_run)
+    cfg = ContinuationConfig()
+    if horizon_steps:
+        cfg = dataclasses.replace(cfg, horizon_steps=int(horizon_steps))
+    start = time.monotonic()
+    cont = generate_continuations(vae.eval(), prior.eval(), ClipStore(store).with_latents(vae_run), cfg,
+                                  log=lambda m: print(m, flush=True))
+    save_continuations(path, cont)
+    print(f"long horizon: {len(cont)} continuations of {cfg.horizon_steps} frames in {time.monotonic() - start:.1f} s "
+          f"-> {path}", flush=True)
+    return path
 
 
 def measure_env_and_actor(store, task_kwargs: dict, task: str, envs_per_actor: int, preset: str, seconds: float) -> dict:

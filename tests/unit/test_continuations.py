@@ -52,3 +52,22 @@ def test_generated_continuations_start_where_the_clip_ends_and_round_trip(tiny_m
     assert back.sources == cont.sources and back.config["horizon_steps"] == 40
     for a, b in zip(back.qpos, cont.qpos):
         np.testing.assert_allclose(a, b, rtol=1e-6)
+
+
+def test_prior_latent_horizon_starts_at_each_clips_end_and_zero_action_falls(tiny_models, small_store, tmp_path):
+    """From each clip's end under prior latents: with every actuator at 0 the walker falls within 2 s (measured: all 8
+    fall, 19 steps on average; the open-loop reference controller 20.4)."""
+    from lsp_core.lowlevel import evaluate
+    from lsp_core.lowlevel.horizon import HorizonConfig, PriorLatentHorizon
+
+    run, vae, prior = tiny_models
+    cont = generate_continuations(vae, prior, small_store.with_latents(run),
+                                  ContinuationConfig(horizon_steps=90, seed=1), log=lambda m: None)
+    path = save_continuations(tmp_path / "c.npz", cont)
+    horizon = PriorLatentHorizon(HorizonConfig(episodes=8, horizon_steps=90, upright_at=30, split="all"),
+                                 str(small_store.path), str(path), use_latents=True, vae_run=str(run))
+    assert all(frame == horizon.env.task.seams[horizon.env.task.clip_ids.index(c)] - 1 for c, frame in horizon.starts)
+    zero = horizon.run(evaluate.zero_action)
+    assert zero["episodes"] == 8 and zero["horizon_steps"] == 90
+    assert zero["fall_fraction"] >= 0.75 and zero["mean_steps_before_fall"] < 66
+    assert zero["upright_fraction_at_30"] >= 1.0 - zero["fall_fraction"]      # still up at the cap: up at 30

@@ -30,6 +30,9 @@ def _env_flags(p, task: str | None = "tracking", task_default: str = "tracking")
     p.add_argument("--latents", default="auto", choices=["auto", "yes", "no"],
                    help="feed the latents of --vae-run-dir to the tracking policy (auto, the default: when it is given)")
     p.add_argument("--vae-run-dir", "--vae-run", dest="vae_run_dir", default=None, metavar="DIR", help=VAE_RUN_HELP)
+    p.add_argument("--continuations", default=None, metavar="FILE",
+                   help="tracking: a continuations.npz (`lsp train lowlevel --long-horizon` writes one) whose prior-sampled "
+                        "continuations extend their clips; past a clip's end episodes end on a fall (default: none)")
 
 
 def _task_kwargs(args) -> dict:
@@ -41,7 +44,13 @@ def _task_kwargs(args) -> dict:
         return {"use_latents": False}
     if not vae_run:
         raise SystemExit("--latents yes needs --vae-run-dir VAE_RUN (the VAE whose `lsp encode` latents feed z_(t+k))")
-    return {"use_latents": True, "vae_run": str(Path(vae_run).resolve())}
+    out = {"use_latents": True, "vae_run": str(Path(vae_run).resolve())}
+    if getattr(args, "continuations", None):
+        path = Path(args.continuations)
+        if not path.is_file():
+            raise ConfigError(f"--continuations {path}: no such file")
+        out["continuations"] = str(path.resolve())
+    return out
 
 
 def _store_path(args) -> str | None:
@@ -140,6 +149,14 @@ def register(cli) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="VMPOConfig override for the learner (and the cpu warm start's networks), repeatable, as "
                         "`lsp learner --set` (e.g. --set lr_decay_updates=0)")
+    p.add_argument("--long-horizon", action="store_true",
+                   help="continue every clip by prior samples decoded by the VAE (--prior-run-dir's prior) into "
+                        "DIR/continuations.npz (kept across resumes) and train on them: past a clip's end episodes end "
+                        "on a fall, not the error cut (docs/CONTRACTS.md 'Long-horizon tracking'; default: off)")
+    p.add_argument("--prior-run-dir", default=None, metavar="DIR",
+                   help="--long-horizon: the run holding prior.pt on the VAE's latents (default: --vae-run-dir)")
+    p.add_argument("--horizon-steps", type=int, default=None,
+                   help="--long-horizon: frames appended to each clip (default: ContinuationConfig.horizon_steps, 300)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
     _env_flags(p)
 
@@ -351,7 +368,20 @@ def cmd_train_lowlevel(args) -> int:
         check_vmpo_overrides(args.preset, parse_set_flags(args.set))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args))
+    task_kwargs = _task_kwargs(args)
+    if args.long_horizon:
+        if not task_kwargs.get("use_latents"):
+            raise ConfigError("--long-horizon needs --vae-run-dir VAE_RUN (its VAE decodes the prior's continuations)")
+        if args.horizon_steps is not None and args.horizon_steps < 1:
+            raise ConfigError(f"--horizon-steps must be >= 1, got {args.horizon_steps}")
+        prior_run = Path(args.prior_run_dir or args.vae_run_dir)
+        if not (prior_run / "prior.pt").is_file():
+            raise ConfigError(f"--long-horizon: no prior.pt in {prior_run} (train one with `lsp train prior --run-dir "
+                              f"{prior_run}`, or name it with --prior-run-dir)")
+        run_dir = Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}")
+        task_kwargs["continuations"] = str(lowlevel.ensure_continuations(
+            run_dir, _store_path(args), args.vae_run_dir, prior_run, args.horizon_steps).resolve())
+    result = lowlevel.train_lowlevel(args, _store_path(args), task_kwargs)
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1
 

@@ -38,6 +38,14 @@ def register(cli) -> None:
                    help="re-enactment steps per sequence, capped by the held-out clip (default 333 = the paper's 10 s)")
     p.add_argument("--reenact-context", type=int, default=16,
                    help="demonstration latents that condition the prior before it samples (default 16)")
+    p.add_argument("--horizon-episodes", type=int, default=64,
+                   help="episodes of the prior-latent horizon: pi_lo from each held-out clip's end under prior-sampled "
+                        "latents until it falls (default 64; 0: skip; needs --vae-run-dir and a prior)")
+    p.add_argument("--horizon-steps", type=int, default=300,
+                   help="cap of the prior-latent horizon's episodes in control steps (default 300 = 9 s)")
+    p.add_argument("--continuations", default=None, metavar="FILE",
+                   help="continuations of the prior-latent horizon (default: DIR/continuations.npz when the run was "
+                        "trained --long-horizon, else sampled from the prior into DIR/eval_continuations.npz)")
     p.add_argument("--strip", default=None, metavar="PNG",
                    help="also write a PNG strip of the newest pi_lo beside its reference on the longest held-out "
                         "--curve-tag clip, from its first frame (MuJoCo offscreen; stick figures without OpenGL) "
@@ -75,6 +83,8 @@ def cmd_eval_lowlevel(args) -> int:
         report["curve"] = [{"version": r["version"], "minutes": round(r["minutes"], 2), **r[args.curve_tag]} for r in curve]
     if args.reenact_sequences > 0 and env_kwargs["use_latents"]:
         report.update(_reenact(args, store.path))
+    if args.horizon_episodes > 0 and env_kwargs["use_latents"]:
+        report["prior_latent_horizon"] = _horizon(args, store.path, env_kwargs)
     if args.strip:
         report["strip"] = _strip(args, store.path, env_kwargs)
     png = evaluate.plot_curves(report, curve, run_dir / "metrics.jsonl", run_dir / "plots" / "eval_lowlevel.png",
@@ -105,6 +115,42 @@ def _reenact(args, store_path) -> dict:
         return reenact.reenact_report(args.run_dir, store_path, vae_run, prior_run, cfg)
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(f"lsp eval lowlevel: re-enactment (Sec. 4): {exc}") from None
+
+
+def _horizon(args, store_path, env_kwargs: dict) -> dict:
+    """pi_lo, its untrained version and the open-loop reference controller under prior-sampled latents from held-out
+    contexts until a fall (lsp_core.lowlevel.horizon)."""
+    from lsp_core.lowlevel import evaluate
+    from lsp_core.lowlevel.horizon import HorizonConfig, PriorLatentHorizon
+    from services.launch.lowlevel_runs import CONTINUATIONS_NAME, ensure_continuations
+
+    run_dir = Path(args.run_dir)
+    path = Path(args.continuations) if args.continuations else run_dir / CONTINUATIONS_NAME
+    try:
+        if not path.exists():
+            if args.continuations:
+                raise FileNotFoundError(f"--continuations {path}: no such file")
+            vae_run = Path(args.vae_run_dir)
+            prior_run = Path(args.prior_run_dir) if args.prior_run_dir not in (None, "none") else vae_run
+            if not (prior_run / "prior.pt").exists():
+                return {"skipped": f"no prior.pt in {prior_run} to sample continuations from"}
+            eval_path = run_dir / "eval_continuations.npz"
+            if not eval_path.exists():
+                ensure_continuations(run_dir / "eval_horizon", store_path, vae_run, prior_run, args.horizon_steps)
+                (run_dir / "eval_horizon" / CONTINUATIONS_NAME).replace(eval_path)
+            path = eval_path
+        cfg = HorizonConfig(episodes=args.horizon_episodes, horizon_steps=args.horizon_steps, seed=args.seed)
+        horizon = PriorLatentHorizon(cfg, str(store_path), str(path), **env_kwargs)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"lsp eval lowlevel: prior-latent horizon: {exc}") from None
+    found = evaluate._checkpoints(run_dir)
+    policy, version = evaluate._policy(found[-1][1])
+    untrained, _ = evaluate._policy(found[0][1])
+    out = {"continuations": str(path), "policy_version": version,
+           "policy": horizon.run(evaluate.policy_controller(policy)),
+           "untrained": horizon.run(evaluate.policy_controller(untrained)),
+           "reference_controller": horizon.run(evaluate.reference_controller)}
+    return out
 
 
 def _strip(args, store_path, env_kwargs: dict) -> dict:
