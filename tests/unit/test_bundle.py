@@ -1,0 +1,65 @@
+"""Model bundles (lsp_core.lowlevel.bundle): written with a manifest, checked file by file, resumed into a new run."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lsp_core.lowlevel.bundle import BundleError, check_bundle, resume_into, write_bundle
+from lsp_core.runio import file_sha256, learner_checkpoint_name, learner_checkpoints
+
+
+def _runs(tmp_path: Path) -> tuple[Path, Path]:
+    model, low = tmp_path / "model", tmp_path / "low"
+    for name, body in (("vae.pt", b"vae"), ("prior.pt", b"prior"), ("config.json", b"{}")):
+        (model / name).parent.mkdir(parents=True, exist_ok=True)
+        (model / name).write_bytes(body)
+    for version in (0, 7, 12):
+        path = low / "checkpoints" / learner_checkpoint_name(version)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"ckpt%d" % version)
+        path.with_name(path.name + ".sha256").write_text(file_sha256(path))
+    (low / "metrics.jsonl").write_text('{"learner/updates": 12}\n')
+    return model, low
+
+
+def test_bundle_holds_the_baseline_and_the_newest_and_checks_each_file(tmp_path):
+    model, low = _runs(tmp_path)
+    out = tmp_path / "models" / "b"
+    manifest = write_bundle(out, model, low, {"commands": ["lsp train lowlevel ..."], "env_steps": 123})
+    paths = {f["path"] for f in manifest["files"]}
+    assert {"vae.pt", "prior.pt", "config.json", "metrics.jsonl"} <= paths
+    assert f"checkpoints/{learner_checkpoint_name(0)}" in paths and f"checkpoints/{learner_checkpoint_name(12)}" in paths
+    assert f"checkpoints/{learner_checkpoint_name(7)}" not in paths               # only the baseline and the newest
+    assert manifest["policy_version"] == 12 and manifest["env_steps"] == 123
+    assert check_bundle(out)["name"] == "b"
+    (out / "latents").mkdir()
+    (out / "latents" / "02_01.npz").write_bytes(b"x")                              # store-specific: ignored
+    check_bundle(out)
+    (out / "prior.pt").write_bytes(b"changed")
+    with pytest.raises(BundleError, match="prior.pt does not match"):
+        check_bundle(out)
+    (out / "prior.pt").write_bytes(b"prior")
+    (out / "stray.txt").write_text("?")
+    with pytest.raises(BundleError, match="stray.txt is not in the manifest"):
+        check_bundle(out)
+    with pytest.raises(BundleError, match="no manifest.json"):
+        check_bundle(tmp_path)
+
+
+def test_resume_seeds_a_new_run_and_a_rewrite_drops_old_versions(tmp_path):
+    model, low = _runs(tmp_path)
+    out = tmp_path / "models" / "b"
+    write_bundle(out, model, low, {})
+    run = tmp_path / "next"
+    resume_into(out, run)
+    assert [v for v, _ in learner_checkpoints(run / "checkpoints")] == [12, 0]
+    assert (run / "metrics.jsonl").read_text() == '{"learner/updates": 12}\n'
+    with pytest.raises(BundleError, match="already has checkpoints"):
+        resume_into(out, run)
+    newer = run / "checkpoints" / learner_checkpoint_name(20)                       # the next period trains on
+    newer.write_bytes(b"ckpt20")
+    manifest = write_bundle(out, model, run, {})
+    assert manifest["policy_version"] == 20
+    assert not (out / "checkpoints" / learner_checkpoint_name(12)).exists()       # one version per bundle
+    check_bundle(out)
