@@ -149,6 +149,9 @@ def register(cli) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="VMPOConfig override for the learner (and the cpu warm start's networks), repeatable, as "
                         "`lsp learner --set` (e.g. --set lr_decay_updates=0)")
+    p.add_argument("--resume-from", default=None, metavar="BUNDLE",
+                   help="seed a new --run-dir from a model bundle's checkpoints and curve (e.g. models/lowlevel_cpu) and "
+                        "train on from its pi_lo; pack the result with `lsp models pack` (default: none)")
     p.add_argument("--long-horizon", action="store_true",
                    help="continue every clip by prior samples decoded by the VAE (--prior-run-dir's prior) into "
                         "DIR/continuations.npz (kept across resumes) and train on them: past a clip's end episodes end "
@@ -369,6 +372,13 @@ def cmd_train_lowlevel(args) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     task_kwargs = _task_kwargs(args)
+    if args.resume_from:
+        from lsp_core.lowlevel.bundle import BundleError, resume_into
+
+        try:
+            resume_into(args.resume_from, Path(args.run_dir or Path("runs") / f"lowlevel_{args.preset}"))
+        except BundleError as exc:
+            raise ConfigError(str(exc)) from None
     if args.long_horizon:
         if not task_kwargs.get("use_latents"):
             raise ConfigError("--long-horizon needs --vae-run-dir VAE_RUN (its VAE decodes the prior's continuations)")

@@ -98,8 +98,8 @@ def _add_run_flags(p) -> None:
                    help="kinematic: the VAE-decoded character; physics: MuJoCo humanoid with a frozen pi_lo "
                    "(--lowlevel-run-dir)")
     p.add_argument("--lowlevel-run-dir", "--lowlevel-run", dest="lowlevel_run_dir", default=None, metavar="DIR",
-                   help="low-level run directory or learner_*.pt checkpoint (V-MPO pi_lo; needed by --low-level physics; "
-                   "default: none)")
+                   help="low-level run directory, model bundle or learner_*.pt checkpoint (V-MPO pi_lo; used by "
+                   "--low-level physics; default: the shipped bundle models/lowlevel_cpu)")
     add_preset_flag(p, "tiny", "value set (App. C.4; tiny: CPU minutes)", STAGE_PRESETS["highlevel"], "the high level")
     p.add_argument("--samples", type=int, default=None, help="total environment samples (default: the preset's)")
     p.add_argument("--prior-context", type=int, default=None, help="c: past latents that condition the prior in "
@@ -151,7 +151,13 @@ def _load_lowlevel(args):
     if getattr(args, "low_level", "kinematic") != "physics":
         return None
     if not args.lowlevel_run_dir:
-        raise SystemExit("--low-level physics needs --lowlevel-run-dir (a `lsp train lowlevel` / `lsp up --algo vmpo` run)")
+        from services.cli.commands.bundles import default_bundle
+
+        shipped = default_bundle()
+        if shipped is None:
+            raise SystemExit("--low-level physics needs --lowlevel-run-dir (a `lsp train lowlevel` / `lsp up --algo vmpo` "
+                             "run, or a bundle in models/)")
+        args.lowlevel_run_dir = str(shipped)
     from lsp_core.envs import PROPRIO_SIZE
     from lsp_core.lowlevel.policy import load_frozen_lowlevel
 
