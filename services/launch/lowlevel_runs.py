@@ -241,7 +241,7 @@ def _learner_counters(monitor) -> dict:
             "dropped_buffer_full": learner.get("learner/dropped_buffer_full", 0)}
 
 
-def bench_pool(args, store, task_kwargs: dict) -> dict:
+def bench_pool(args, store, task_kwargs: dict, extra_learner_args: tuple[str, ...] = ()) -> dict:
     """``lsp bench pool``: the pool's total env steps/s as ingested and validated by the learner
     (``--train``: while V-MPO trains), against same-run single-core baselines; learner memory growth."""
     import psutil
@@ -253,7 +253,7 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
                                      min(5.0, args.seconds / 3))
     endpoint, run = f"tcp/127.0.0.1:{free_port()}", f"benchpool{os.getpid()}"
     run_dir = Path("runs") / run
-    learner_args = ["--preset", args.preset] + ([] if args.train else ["--no-train"])
+    learner_args = ["--preset", args.preset] + ([] if args.train else ["--no-train"]) + list(extra_learner_args)
     env_args = env_argv(args) if store is None else tracking_argv(args.task, store, task_kwargs)
     sup = Supervisor(make_children(run, endpoint, run_dir, args.actors, args.envs_per_actor, env_args, learner_args))
     sup.start()
@@ -287,6 +287,22 @@ def bench_pool(args, store, task_kwargs: dict) -> dict:
             "dropped_overflow": last["dropped_overflow"], "dropped_bad": last["dropped_bad"],
             "dropped_stale": last["dropped_stale"], "measured_s": dt, "cpu_count": os.cpu_count(),
             "load_avg_1min": os.getloadavg()[0]}     # other work on the machine skews every ratio
+
+
+def bench_loop(args, store, task_kwargs: dict) -> dict:
+    """``lsp bench loop``: the pool while V-MPO trains with the training's learner flags (``LEARNER_ARGS``): env steps/s
+    the learner consumes, against raw MuJoCo mj_step on every core of this host (the single-core figure measured
+    in the same run, times the cores), and their ratio."""
+    import argparse
+
+    pool_args = argparse.Namespace(**{**vars(args), "train": True})
+    learner_flags = tuple(LEARNER_ARGS.get(args.preset, []))
+    out = bench_pool(pool_args, store, task_kwargs, learner_flags)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    raw_all = cores * out["raw_control_steps_per_s_single_core"]
+    return {"env_steps_per_s_consumed": out["env_steps_per_s"], "raw_mujoco_steps_per_s_all_cores": raw_all,
+            "ratio_vs_raw_mujoco": out["env_steps_per_s"] / raw_all, "cores": cores,
+            "learner_updates_per_s": out["learner_updates_per_s"], "learner_flags": list(learner_flags), "pool": out}
 
 
 LOWLEVEL_DEFAULTS = LOWLEVEL_RUN_SIZES     # per preset: envs per actor and run length (lsp_core.lowlevel.presets)

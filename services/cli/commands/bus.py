@@ -119,6 +119,18 @@ def register(cli) -> None:
     p.add_argument("--hidden", type=int, default=1024, help="width of the broadcast weights' layers")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
+    p = cli.command("bench", "loop", cmd_bench_loop,
+                    help="env steps/s the V-MPO learner consumes while training, against raw MuJoCo on the same cores "
+                         "measured in the same run (their ratio)",
+                    example="lsp bench loop --preset cpu --seconds 60 --data runs/store --vae-run-dir runs/tiny --json")
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
+    p.add_argument("--seconds", type=float, default=60.0, help="measuring time once the loop flows")
+    add_preset_flag(p, "cpu", "V-MPO preset of the learner (with the training's learner flags)", STAGE_PRESETS["lowlevel"],
+                    "the V-MPO learner")
+    p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
+    _env_flags(p)
+
     p = cli.command("bench", "pool", cmd_bench_pool, help="env steps/s of an actor pool publishing to a validating learner",
                     example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/store --json")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
@@ -355,6 +367,18 @@ def cmd_bench_pool(args) -> int:
 
     _logging("WARNING")
     result = lowlevel.bench_pool(args, _store_path(args), _task_kwargs(args))
+    print_json(result) if args.json else print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_bench_loop(args) -> int:
+    from services.launch import lowlevel_runs as lowlevel
+
+    _logging("WARNING")
+    if not (args.seconds > 0 and args.actors >= 1 and args.envs_per_actor >= 1):
+        raise ConfigError(f"--seconds must be > 0 and --actors, --envs-per-actor >= 1 (got {args.seconds}, "
+                          f"{args.actors}, {args.envs_per_actor})")
+    result = lowlevel.bench_loop(args, _store_path(args), _task_kwargs(args))
     print_json(result) if args.json else print(json.dumps(result, indent=2))
     return 0
 
