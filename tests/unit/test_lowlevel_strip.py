@@ -38,3 +38,28 @@ def test_strip_draws_the_controller_beside_its_reference_on_the_longest_clip(sma
     assert out["steps"] == int(ep["steps"][0]) and out["terminated"] == (not bool(ep["clip_end"][0]))
     image = matplotlib.image.imread(out["png"])
     assert out["renderer"] in ("mujoco offscreen", "stick figures") and image.shape[0] > 100 and image.std() > 0.05
+
+
+def test_watch_plays_the_same_episode_as_the_evaluation_and_renders_it(small_store, tmp_path):
+    """``lsp render --lowlevel-run-dir``'s episode (lsp_core.lowlevel.watch.play) lasts as many steps as the
+    evaluation's rollout from the same start; its frames are real images (skipped without OpenGL)."""
+    import pytest
+
+    from lsp_core.envs.render import Renderer, gl_available, save_frames
+    from lsp_core.lowlevel.watch import longest_clip, play
+
+    ev = evaluate.TrackingEvaluation(evaluate.EvalConfig(split="all", tags=("walk",), starts_per_tag=1),
+                                     str(small_store.path), clip_store=small_store, use_latents=False)
+    env = ev.env
+    clip = longest_clip(env.task, "walk")
+    ep = evaluate.rollout(env, evaluate.reference_controller, [(clip, 0)] * env.n, 1000)
+    ok, why = gl_available()
+    renderer = Renderer(env, width=64, height=48) if ok else None
+    out = play(env, evaluate.reference_controller, (clip, 0), 1000, renderer, every=10)
+    assert out["steps"] == int(ep["steps"][0]) and out["continued_steps"] == 0
+    if not ok:
+        pytest.skip(why)
+    renderer.close()
+    assert 2 <= len(out["frames"]) <= 1 + out["steps"] // 10          # the first frame, then every 10th step
+    gif = save_frames(out["frames"], tmp_path / "pi_lo.gif")
+    assert gif.stat().st_size > 1000 and np.std(out["frames"][0]) > 5

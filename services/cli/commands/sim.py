@@ -18,6 +18,15 @@ def register(cli) -> None:
     p.add_argument("--every", type=int, default=3, help="keep every k-th frame")
     p.add_argument("--seed", type=int, default=0, help="env and random-policy seed")
     add_data_flag(p, help="clip store for --task tracking (default: $LSP_DATA)")
+    g = p.add_argument_group("pi_lo (--task tracking)", "play a V-MPO low level on held-out clips or under prior latents")
+    g.add_argument("--lowlevel-run-dir", default=None, metavar="DIR",
+                   help="low-level run, model bundle or learner_*.pt to play (e.g. models/lowlevel_cpu; default: none)")
+    g.add_argument("--vae-run-dir", default=None, metavar="DIR",
+                   help="the VAE run whose latents feed pi_lo (default: --lowlevel-run-dir when it is a bundle)")
+    g.add_argument("--source", default="heldout", choices=["heldout", "prior"],
+                   help="heldout: the longest held-out --tag clip from its first frame; prior: a held-out clip's end, "
+                        "then the prior's latents until a fall (default heldout)")
+    g.add_argument("--tag", default="walk", help="clip tag for --source heldout (default walk)")
 
     b = cli.command("bench", "env", cmd_bench_env, help="BatchEnv steps/s vs raw mj_step on the same model (one JSON line)",
                     example="lsp bench env --task tracking --n 16 --seconds 6 --json")
@@ -76,12 +85,66 @@ def cmd_render(args) -> int:
         print(f"lsp render: skipped: {message}")
         return 0
     args.out = _render_target(Path(args.out))
+    if args.lowlevel_run_dir:
+        return _render_lowlevel(args)
     env = BatchEnv(args.task, 1, seed=args.seed, **_task_kwargs(args.task, args.data))
     renderer = Renderer(env)
     result = record_episode(env, _load_policy(args.policy), args.steps, every=max(1, args.every), renderer=renderer)
     out = save_frames(result.pop("frames"), args.out)
     renderer.close()
     print(f"wrote {out}: {result['steps']} steps, return {result['return']:.3f}")
+    return 0
+
+
+def _render_lowlevel(args) -> int:
+    """``lsp render --task tracking --lowlevel-run-dir DIR``: pi_lo on a held-out clip or under prior latents."""
+    from lsp_core.envs import BatchEnv, make_config
+    from lsp_core.envs.render import Renderer, save_frames
+    from lsp_core.lowlevel.evaluate import policy_controller
+    from lsp_core.lowlevel.policy import load_frozen_lowlevel
+    from lsp_core.lowlevel.watch import longest_clip, play
+    from services.cli.common import ConfigError
+
+    if args.task != "tracking":
+        raise ConfigError(f"--lowlevel-run-dir plays pi_lo on --task tracking, not {args.task!r}")
+    run = Path(args.lowlevel_run_dir)
+    vae_run = Path(args.vae_run_dir) if args.vae_run_dir else run
+    if not (vae_run / "vae.pt").exists():
+        raise ConfigError(f"--vae-run-dir {vae_run}: no vae.pt (name the VAE whose latents feed this pi_lo)")
+    store = _task_kwargs("tracking", args.data)["store"]
+    try:
+        policy, version = load_frozen_lowlevel(run)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ConfigError(f"--lowlevel-run-dir {run}: {exc}") from None
+    kwargs = {"store": store, "split": "valid", "use_latents": True, "vae_run": str(vae_run.resolve())}
+    if args.source == "prior":
+        from services.launch.lowlevel_runs import CONTINUATIONS_NAME, ensure_continuations
+
+        cont = run / CONTINUATIONS_NAME if (run / CONTINUATIONS_NAME).exists() else run / "eval_continuations.npz"
+        if not cont.exists():
+            if not (vae_run / "prior.pt").exists():
+                raise ConfigError(f"--source prior: no prior.pt in {vae_run} to sample continuations from")
+            ensure_continuations(run / "eval_horizon", store, vae_run, vae_run)
+            (run / "eval_horizon" / CONTINUATIONS_NAME).replace(cont)
+        kwargs.update(continuations=str(cont.resolve()), continuation_share=1.0)
+    try:
+        env = BatchEnv(make_config("tracking", **kwargs), 1, seed=args.seed)
+    except (ValueError, FileNotFoundError) as exc:
+        raise ConfigError(f"lsp render: {exc}") from None
+    task = env.task
+    if args.source == "prior":
+        continued = [k for k in range(len(task.clip_ids)) if task.seams[k] < task.frames[k]]
+        k = continued[args.seed % len(continued)]
+        start = (task.clip_ids[k], int(task.seams[k]) - 1)
+    else:
+        start = (longest_clip(task, args.tag), 0)
+    renderer = Renderer(env)
+    result = play(env, policy_controller(policy), start, args.steps, renderer, every=max(1, args.every))
+    out = save_frames(result.pop("frames"), args.out, fps=33.3 / max(1, args.every))
+    renderer.close()
+    end = "fell / terminated" if result["terminated"] else "still up"
+    print(f"wrote {out}: pi_lo v{version}, {args.source} latents from {start[0]} frame {start[1]}, {result['steps']} "
+          f"steps ({end}), reward/step {result['reward_per_step']:.3f}")
     return 0
 
 
