@@ -115,6 +115,7 @@ def evaluate_samples(prior, vae, store, num_samples: int = 100, context: int = 8
         contexts.append(torch.cat([ctx, ctx[-1:].expand(context - len(ctx), -1)]) if len(ctx) < context else ctx)
     ctx = torch.stack(contexts)
     sampled = prior.sample(ctx, horizon, temperature=temperature, generator=gen)
+    spread = latent_spread(sampled, real_z)
     decoded = vae.decode(sampled)
     re_mu, _ = vae.encode(decoded)
     sample_lp = _mean_log_prob(prior, torch.tanh(re_mu))
@@ -129,7 +130,20 @@ def evaluate_samples(prior, vae, store, num_samples: int = 100, context: int = 8
     return {"samples": num_samples, "sample_seconds": round(horizon * feats.DT_S, 2),
             "sample_log_prob": sample_lp, "real_log_prob": real_lp / real_frames,
             "real_round_trip_log_prob": real_round_trip_lp / real_frames,
-            "sample_foot_skating_cm_s": foot_skating(sample_pos), "real_foot_skating_cm_s": real_skate / real_frames}
+            "sample_foot_skating_cm_s": foot_skating(sample_pos), "real_foot_skating_cm_s": real_skate / real_frames,
+            **spread}
+
+
+def latent_spread(sampled: torch.Tensor, real_z: list[torch.Tensor]) -> dict:
+    """Per-dim standard deviation of prior samples [B,H,D] against that of the encoded held-out latents (a list of
+    [T,D]): a prior that collapses (or a latent space whose dims carry nothing) shows ratios far from 1."""
+    sample_std = sampled.reshape(-1, sampled.shape[-1]).std(0)
+    real_std = torch.cat(real_z).std(0)
+    ratio = sample_std / real_std.clamp_min(1e-6)
+    return {"sample_std_per_dim": [round(float(v), 4) for v in sample_std],
+            "real_std_per_dim": [round(float(v), 4) for v in real_std],
+            "spread_ratio_median": float(ratio.median()), "spread_ratio_min": float(ratio.min()),
+            "spread_ratio_max": float(ratio.max())}
 
 
 def _mean_log_prob(prior, z: torch.Tensor) -> float:

@@ -97,3 +97,16 @@ def test_eval_vae_reports_active_dims_by_hand(small_store):
     assert (out["active_dims"], out["latent_dims"]) == (7, 32)
     assert out["kl_per_frame"] == pytest.approx(3.5, abs=1e-3)
     assert out["mean_abs_latent"] == pytest.approx(7 * math.tanh(1.0) / 32, abs=1e-5)
+
+
+def test_latent_spread_by_hand():
+    from lsp_core.training.eval import latent_spread
+
+    sampled = torch.zeros(2, 3, 2)
+    sampled[0, :, 0] = torch.tensor([1.0, -1.0, 1.0])
+    sampled[1, :, 0] = torch.tensor([-1.0, 1.0, -1.0])               # dim 0: std of six +-1 values
+    real = [torch.tensor([[2.0, 0.5], [-2.0, -0.5]]), torch.tensor([[2.0, 0.5], [-2.0, -0.5]])]
+    out = latent_spread(sampled, real)
+    s_std, r_std = torch.tensor([1.0, -1.0] * 3).std().item(), torch.tensor([2.0, -2.0] * 2).std().item()
+    assert out["sample_std_per_dim"][0] == pytest.approx(s_std, abs=1e-4) and out["sample_std_per_dim"][1] == 0.0
+    assert out["spread_ratio_max"] == pytest.approx(s_std / r_std, rel=1e-4) and out["spread_ratio_min"] == 0.0
