@@ -44,6 +44,21 @@ def _checkpoint_files(folder: Path, version_path: Path) -> list[Path]:
     return [version_path] + sorted(p for p in folder.glob(version_path.name + ".*") if not p.name.endswith(".corrupt"))
 
 
+POLICY_KEYS = ("algo", "version", "config", "policy_arch", "policy")
+
+
+def _policy_only(src: Path, dst: Path) -> Path:
+    """``src`` (a learner checkpoint) reduced to its policy (``POLICY_KEYS``), written to ``dst`` with its checksum."""
+    from lsp_core.runio import load_torch, save_checked
+
+    state = load_torch(src)
+    if isinstance(state, dict) and set(state) - set(POLICY_KEYS):
+        save_checked(dst, {k: state[k] for k in POLICY_KEYS if k in state})
+    elif src.resolve() != dst.resolve():
+        _copy(src, dst)
+    return dst
+
+
 def git_commit(repo: Path | None = None) -> str | None:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
@@ -71,16 +86,18 @@ def write_bundle(out_dir: str | Path, model_run: str | Path, lowlevel_run: str |
     found = learner_checkpoints(ckpt_dir)            # newest first
     if not found:
         raise FileNotFoundError(f"bundle: no learner_<version>.pt under {ckpt_dir}")
-    versions = {found[0][1]}
-    baseline = [p for v, p in found if v == 0]
-    versions.update(baseline)
-    for path in versions:
-        for f in _checkpoint_files(ckpt_dir, path):
-            wanted[f"checkpoints/{f.name}"] = f
+    newest = found[0][1]
+    for f in _checkpoint_files(ckpt_dir, newest):
+        wanted[f"checkpoints/{f.name}"] = f
+    baseline = [p for v, p in found if v == 0 and p != newest]
     for extra in ("metrics.jsonl", "eval_lowlevel.json", "warmstart.json", "plots/eval_lowlevel.png",
                   "plots/lowlevel_learning_curve.png"):
         if (lowlevel_run / extra).exists():
             wanted[extra] = lowlevel_run / extra
+    if baseline:          # version 0, the untrained baseline of `lsp eval lowlevel`: its policy is all that is read
+        stripped = _policy_only(baseline[0], out_dir / "checkpoints" / baseline[0].name)
+        for f in _checkpoint_files(stripped.parent, stripped):
+            wanted[f"checkpoints/{f.name}"] = f
     total = sum(p.stat().st_size for p in wanted.values())
     if total > MAX_BUNDLE_BYTES:
         raise BundleError(f"bundle {out_dir}: {total / 2**20:.1f} MiB is over the {MAX_BUNDLE_BYTES / 2**20:.0f} MiB bound")

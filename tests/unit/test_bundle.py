@@ -6,7 +6,15 @@ from pathlib import Path
 import pytest
 
 from lsp_core.lowlevel.bundle import BundleError, check_bundle, resume_into, write_bundle
-from lsp_core.runio import file_sha256, learner_checkpoint_name, learner_checkpoints
+import torch
+
+from lsp_core.runio import learner_checkpoint_name, learner_checkpoints, load_torch, save_checked
+
+
+def _state(version: int) -> dict:
+    return {"algo": "vmpo", "version": version, "config": {}, "policy_arch": {"net": "gaussian_d2rl"},
+            "policy": {"w": torch.full((2,), float(version))}, "critic": {"w": torch.zeros(3)},
+            "optimizer": {"state": {}}}
 
 
 def _runs(tmp_path: Path) -> tuple[Path, Path]:
@@ -17,8 +25,7 @@ def _runs(tmp_path: Path) -> tuple[Path, Path]:
     for version in (0, 7, 12):
         path = low / "checkpoints" / learner_checkpoint_name(version)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(b"ckpt%d" % version)
-        path.with_name(path.name + ".sha256").write_text(file_sha256(path))
+        save_checked(path, _state(version))
     (low / "metrics.jsonl").write_text('{"learner/updates": 12}\n')
     return model, low
 
@@ -32,6 +39,9 @@ def test_bundle_holds_the_baseline_and_the_newest_and_checks_each_file(tmp_path)
     assert f"checkpoints/{learner_checkpoint_name(0)}" in paths and f"checkpoints/{learner_checkpoint_name(12)}" in paths
     assert f"checkpoints/{learner_checkpoint_name(7)}" not in paths               # only the baseline and the newest
     assert manifest["policy_version"] == 12 and manifest["env_steps"] == 123
+    baseline = load_torch(out / "checkpoints" / learner_checkpoint_name(0))
+    assert set(baseline) == {"algo", "version", "config", "policy_arch", "policy"}      # the policy is all eval reads
+    assert set(load_torch(out / "checkpoints" / learner_checkpoint_name(12))) == set(_state(12))   # newest whole
     assert check_bundle(out)["name"] == "b"
     (out / "latents").mkdir()
     (out / "latents" / "02_01.npz").write_bytes(b"x")                              # store-specific: ignored
@@ -57,8 +67,7 @@ def test_resume_seeds_a_new_run_and_a_rewrite_drops_old_versions(tmp_path):
     assert (run / "metrics.jsonl").read_text() == '{"learner/updates": 12}\n'
     with pytest.raises(BundleError, match="already has checkpoints"):
         resume_into(out, run)
-    newer = run / "checkpoints" / learner_checkpoint_name(20)                       # the next period trains on
-    newer.write_bytes(b"ckpt20")
+    save_checked(run / "checkpoints" / learner_checkpoint_name(20), _state(20))        # the next period trains on
     manifest = write_bundle(out, model, run, {})
     assert manifest["policy_version"] == 20
     assert not (out / "checkpoints" / learner_checkpoint_name(12)).exists()       # one version per bundle
