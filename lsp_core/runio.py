@@ -1,7 +1,8 @@
 """Run directories and atomic files (docs/DESIGN.md "Stages and the artifacts between them").
 
 A run directory holds ``config.json`` (the full typed config), checkpoints written
-atomically (temp file + ``os.replace``; learner checkpoints with a SHA-256 beside them, :func:`save_checked`),
+atomically (temp file + ``os.replace``; learner checkpoints with their SHA-256 inside,
+:mod:`lsp_core.checkpoint_io`),
 ``metrics.jsonl`` (one flat dict per line, keys
 namespaced like ``loss/recons``) and ``plots/*.png``.
 """
@@ -18,6 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterator
+
+from lsp_core.checkpoint_io import (CorruptCheckpoint, load_checked, nonfinite_tensors,  # noqa: F401 (re-exported)
+                                    free_bytes, remove_temp_files, save_checked)
 
 # Learner checkpoints: ``learner_<version>.pt``, version zero-padded to 9 digits (the one naming rule)
 LEARNER_CHECKPOINT = re.compile(r"^learner_(\d+)\.pt$")
@@ -89,78 +93,12 @@ def load_torch(path: str | os.PathLike) -> Any:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-class CorruptCheckpoint(ValueError):
-    """A checkpoint whose bytes do not match its checksum, that does not load, or that holds non-finite tensors."""
-
-
 def load_optimizer_state(optimizer, state: dict, lr: float) -> None:
     """Restore an optimiser from a checkpoint's ``state_dict`` but step at ``lr``, the learner's configured rate:
     the moments are the run's, the step size is the config's (a run resumed with ``--set lr=...`` uses it)."""
     optimizer.load_state_dict(state)
     for group in optimizer.param_groups:
         group["lr"] = lr
-
-
-def nonfinite_tensors(obj: Any, prefix: str = "") -> list[str]:
-    """Names (``a.b.c``) of the floating-point tensors/arrays in a nested dict/list with NaN or inf values."""
-    import numpy as np
-    import torch
-
-    if isinstance(obj, dict):
-        return [n for k, v in obj.items() for n in nonfinite_tensors(v, f"{prefix}{k}.")]
-    if isinstance(obj, (list, tuple)):
-        return [n for i, v in enumerate(obj) for n in nonfinite_tensors(v, f"{prefix}{i}.")]
-    if isinstance(obj, torch.Tensor) and obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
-        return [prefix.rstrip(".")]
-    if isinstance(obj, np.ndarray) and obj.dtype.kind == "f" and not np.isfinite(obj).all():
-        return [prefix.rstrip(".")]
-    return []
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def checksum_path(path: str | os.PathLike) -> Path:
-    return Path(f"{path}.sha256")
-
-
-def save_checked(path: str | os.PathLike, obj: Any) -> None:
-    """``torch.save`` atomically with the file's SHA-256 beside it (``<path>.sha256``, written first), refusing
-    state with non-finite tensors (ValueError): a checkpoint is sound when written."""
-    import torch
-
-    bad = nonfinite_tensors(obj)
-    if bad:
-        raise ValueError(f"refusing to checkpoint non-finite tensors: {bad[:5]}")
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-        with atomic_path(checksum_path(path)) as sum_tmp:
-            sum_tmp.write_text(file_sha256(tmp) + "\n")
-
-
-def load_checked(path: str | os.PathLike) -> Any:
-    """Load a :func:`save_checked` file: the checksum must match (a file without one, from before checksums,
-    loads with only the finite check) and every tensor must be finite; else :class:`CorruptCheckpoint`."""
-    side = checksum_path(path)
-    if side.exists():
-        want, got = side.read_text().strip(), file_sha256(path)
-        if want != got:
-            raise CorruptCheckpoint(f"{path}: SHA-256 {got[:12]}... does not match the stored {want[:12]}...")
-    try:
-        state = load_torch(path)
-    except Exception as exc:  # torch raises many types for damaged zip archives
-        raise CorruptCheckpoint(f"{path} does not load: {type(exc).__name__}: {exc}") from None
-    bad = nonfinite_tensors(state)
-    if bad:
-        raise CorruptCheckpoint(f"{path} holds non-finite tensors: {bad[:5]}")
-    return state
 
 
 def save_png(fig, path: str | os.PathLike, dpi: int = 100, **savefig_kwargs) -> Path:
@@ -205,7 +143,9 @@ class MetricsWriter:
     runs/``). ``close()`` draws ``plots/learning_curve.png`` from metrics.jsonl.
 
     A file whose last line was cut off by a crash gets a newline first, so the first new row starts a
-    fresh line. Without the ``tensorboard`` package only metrics.jsonl is written (one warning)."""
+    fresh line. Without the ``tensorboard`` package only metrics.jsonl is written (one warning). A row that
+    cannot be written (full disk, I/O error) is dropped and counted (``failed_rows``), with one warning per run
+    of failures naming the free space: a metrics file never stops a run."""
 
     def __init__(self, path: str | os.PathLike, tensorboard: bool = True,
                  curve_png: str | None = "learning_curve.png") -> None:
@@ -214,14 +154,27 @@ class MetricsWriter:
         partial = self.path.exists() and self.path.stat().st_size > 0 and _last_byte(self.path) != b"\n"
         self._file = open(self.path, "a", buffering=1)
         if partial:
-            self._file.write("\n")                 # the crashed writer's half line stays one bad line, skipped on read
+            with contextlib.suppress(OSError):    # a full disk: the first row that fits starts after the half line
+                self._file.write("\n")             # the crashed writer's half line stays one bad line, skipped on read
         self.curve_png = curve_png
-        self._rows = 0
+        self._rows = self.failed_rows = 0
+        self._failing = False
         self._tb = _summary_writer(self.path.parent / "tensorboard") if tensorboard else None
 
     def write(self, metrics: dict) -> None:
         record = {"time": time.time(), **metrics}
-        self._file.write(json.dumps(record, default=_json_default) + "\n")
+        try:
+            self._file.write(json.dumps(record, default=_json_default) + "\n")
+        except OSError as exc:
+            self.failed_rows += 1
+            if not self._failing:
+                log.warning("could not write %s (%s; %s free); dropping rows until it works again", self.path,
+                            exc, format_bytes(free_bytes(self.path.parent)))
+            self._failing = True
+            return
+        if self._failing:
+            log.info("%s is written again (%d rows dropped)", self.path, self.failed_rows)
+            self._failing = False
         self._rows += 1
         if self._tb is not None:
             step = next((int(metrics[k]) for k in STEP_KEYS if isinstance(metrics.get(k), (int, float))), self._rows)
@@ -230,7 +183,10 @@ class MetricsWriter:
                     self._tb.add_scalar(key, value, step, walltime=record["time"])
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError as exc:       # the last buffered row on a full disk
+            log.warning("could not finish %s: %s", self.path, exc)
         if self._tb is not None:
             self._tb.close()
         if self.curve_png:
@@ -238,6 +194,17 @@ class MetricsWriter:
                 plot_learning_curve(self.path, self.path.parent / "plots" / self.curve_png)
             except Exception as exc:   # a picture must never fail a finished run
                 log.warning("could not draw %s: %s", self.curve_png, exc)
+
+
+def format_bytes(count: int | None) -> str:
+    """``1.5 MB``-style size for messages (``?`` when unknown)."""
+    if count is None:
+        return "?"
+    for unit in ("B", "KB", "MB", "GB"):
+        if abs(count) < 1000:
+            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
+        count /= 1000
+    return f"{count:.1f} TB"
 
 
 def _last_byte(path: Path) -> bytes:

@@ -17,6 +17,7 @@ import collections
 import dataclasses
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,19 +105,27 @@ class LearnerConfig:
                 raise ValueError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_version_lag < 0:
             raise ValueError(f"LearnerConfig.max_version_lag must be >= 0, got {self.max_version_lag}")
+        for name in ("checkpoint_every_s", "metrics_every_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"LearnerConfig.{name} must be a finite number > 0, got {value!r}")
+        if self.max_updates is not None and self.max_updates < 0:
+            raise ValueError(f"LearnerConfig.max_updates must be >= 0, got {self.max_updates}")
 
 
 BASELINE_NAME = learner_checkpoint_name(0)
+SAVE_RETRY_S = 10.0        # after a failed save (full disk, I/O error), the next try comes this soon
 
 
 class Checkpoints:
-    """``<dir>/learner_<version>.pt`` written atomically with a SHA-256 beside it (``.pt.sha256``); keeps the newest
-    N; loads the newest sound one.
+    """``<dir>/learner_<version>.pt``, each one file with its SHA-256 inside and one commit point
+    (:func:`lsp_core.checkpoint_io.save_checked`); keeps the newest N; loads the newest sound one.
 
-    Loading verifies the checksum and that every tensor is finite (:func:`lsp_core.runio.load_checked`); a corrupt
+    Loading verifies the digest and that every tensor is finite (:func:`lsp_core.runio.load_checked`); a corrupt
     file is moved aside to ``<name>.corrupt`` with a warning (so it is neither resumed nor counted by the
     rotation) and the next older one is tried. The rotation never deletes the file it just wrote, so the last
-    sound checkpoint always stays.
+    sound checkpoint always stays. :meth:`remove_leftovers` deletes the temp files of writes that a kill cut
+    short; the learner, the directory's one writer, calls it when it starts.
     """
 
     def __init__(self, directory: Path, keep: int) -> None:
@@ -126,8 +135,18 @@ class Checkpoints:
     def paths(self) -> list[Path]:
         return [p for _, p in learner_checkpoints(self.directory)]
 
+    def remove_leftovers(self) -> int:
+        from lsp_core.runio import remove_temp_files
+
+        removed = remove_temp_files(self.directory)
+        if removed:
+            log.info("removed %d temp file(s) of interrupted checkpoint writes in %s", len(removed), self.directory)
+        return len(removed)
+
     def save(self, state: dict, version: int) -> Path:
-        from lsp_core.runio import checksum_path, save_checked
+        """Write ``learner_<version>.pt``; ValueError for non-finite state, OSError (full disk, I/O error) with the
+        previous checkpoints untouched."""
+        from lsp_core.checkpoint_io import checksum_path, save_checked
 
         path = self.directory / learner_checkpoint_name(version)
         save_checked(path, state)              # refuses non-finite state (ValueError)
@@ -137,7 +156,7 @@ class Checkpoints:
         return path
 
     def _move_aside(self, path: Path, why: Exception) -> None:
-        from lsp_core.runio import checksum_path
+        from lsp_core.checkpoint_io import checksum_path
 
         target = path.with_name(f"{path.name}.corrupt")
         log.warning("checkpoint %s is not sound (%s); moved aside to %s, trying an older one", path, why, target.name)
@@ -171,11 +190,15 @@ class LearnerCore:
         self.episode_returns: collections.deque = collections.deque(maxlen=200)
         self.step_rewards: collections.deque = collections.deque(maxlen=200)
         self.resumed_from: Path | None = None
+        self.save_failing = False
+        self.checkpoint_time: float | None = None      # wall clock of the newest sound checkpoint (for its age)
 
     def resume(self) -> int:
+        self.checkpoints.remove_leftovers()
         found = self.checkpoints.load_latest()
         if found is not None:
             state, self.resumed_from = found
+            self.checkpoint_time = self.resumed_from.stat().st_mtime
             self.algo.load_state_dict(state)
             log.info("resumed %s at version %d from %s", self.cfg.algo, self.algo.version, self.resumed_from)
         return self.algo.version
@@ -231,18 +254,38 @@ class LearnerCore:
         return True
 
     def save(self) -> Path | None:
-        """Checkpoint the current state; non-finite state is never written (rolled back instead; returns None)."""
+        """Checkpoint the current state; returns None when it was not written: non-finite state is never written
+        (rolled back instead), and a full disk or an I/O error is logged once per run of failures with the free
+        space and counted (``learner/checkpoint_failures``) while training goes on (:attr:`save_failing`: the
+        service retries sooner)."""
+        from lsp_core.runio import format_bytes, free_bytes
+
         try:
-            return self.checkpoints.save(self.algo.state_dict(), self.algo.version)
+            path = self.checkpoints.save(self.algo.state_dict(), self.algo.version)
         except ValueError as exc:
             log.error("%s", exc)
             self.rollback()
             return None
+        except OSError as exc:
+            self.counts["checkpoint_failures"] += 1
+            if not self.save_failing:
+                log.error("checkpoint of version %d not written to %s (%s; %s free); training goes on and the save is "
+                          "retried", self.algo.version, self.checkpoints.directory, exc,
+                          format_bytes(free_bytes(self.checkpoints.directory)))
+            self.save_failing = True
+            return None
+        if self.save_failing:
+            log.info("checkpoint %s written after %d failed attempt(s)", path.name, self.counts["checkpoint_failures"])
+        self.save_failing = False
+        self.checkpoint_time = time.time()
+        return path
 
     def summary(self) -> dict:
         lags = getattr(self.feeder, "lags", [])
         out = {f"learner/{k}": v for k, v in {**self.counts, **getattr(self.feeder, "counts", {})}.items()}
         out["policy_version"] = self.algo.version
+        if self.checkpoint_time is not None:
+            out["learner/checkpoint_age_s"] = max(0.0, time.time() - self.checkpoint_time)
         if lags:
             out.update({"lag/min": min(lags), "lag/avg": float(np.mean(lags)), "lag/max": max(lags)})
             lags.clear()
@@ -318,8 +361,11 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
     if core.resume() == 0 and cfg.train and not core.checkpoints.paths():
         core.save()                   # version 0: the untrained policy, the learning check's baseline
     algo_config = core.algo.state_dict().get("config", {})
-    write_json(run_dir / "config.json", {"learner": dataclasses.asdict(cfg), "spec": dataclasses.asdict(spec),
-                                         "algo_config": algo_config, "bus": dataclasses.asdict(bus_cfg)})
+    try:
+        write_json(run_dir / "config.json", {"learner": dataclasses.asdict(cfg), "spec": dataclasses.asdict(spec),
+                                             "algo_config": algo_config, "bus": dataclasses.asdict(bus_cfg)})
+    except OSError as exc:                         # a full disk must not stop a restart; the old config.json stays
+        log.error("could not write %s: %s", run_dir / "config.json", exc)
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     rates = _Rates()
     with StopOnSignal() as stop, Bus(bus_cfg, "learner", ident, stop) as bus:
@@ -346,7 +392,8 @@ def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: 
                 writer.write(summary)
                 log.info(_health_line(summary, summary))
                 last_metrics = now
-            if cfg.train and now - last_ckpt >= cfg.checkpoint_every_s:
+            every_s = min(cfg.checkpoint_every_s, SAVE_RETRY_S) if core.save_failing else cfg.checkpoint_every_s
+            if cfg.train and now - last_ckpt >= every_s:
                 core.save()
                 last_ckpt = now
         if cfg.train:
