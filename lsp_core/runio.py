@@ -123,8 +123,12 @@ def run_identity(run_dir: str | os.PathLike, name: str = "learner_id") -> str:
         if value and all(c in "0123456789abcdef" for c in value):
             return value
     value = uuid.uuid4().hex
-    with atomic_path(path) as tmp:
-        tmp.write_text(value + "\n")
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_text(value + "\n")
+    except OSError as exc:      # a full disk: this process still has an identity, a restart will draw another
+        log.error("could not write %s (%s; %s free); this identity lasts until the process ends", path, exc,
+                  format_bytes(free_bytes(path.parent)))
     return value
 
 
@@ -160,6 +164,7 @@ class MetricsWriter:
         self._rows = self.failed_rows = 0
         self._failing = False
         self._tb = _summary_writer(self.path.parent / "tensorboard") if tensorboard else None
+        self._tb_dir = self.path.parent / "tensorboard" if self._tb is not None else None   # None: no tensorboard
 
     def write(self, metrics: dict) -> None:
         record = {"time": time.time(), **metrics}
@@ -176,11 +181,21 @@ class MetricsWriter:
             log.info("%s is written again (%d rows dropped)", self.path, self.failed_rows)
             self._failing = False
         self._rows += 1
+        if self._tb is None and self._tb_dir is not None:
+            with contextlib.suppress(OSError):             # after a failure: a fresh event file, once one fits
+                self._tb = _summary_writer(self._tb_dir)
         if self._tb is not None:
             step = next((int(metrics[k]) for k in STEP_KEYS if isinstance(metrics.get(k), (int, float))), self._rows)
-            for key, value in metrics.items():
-                if key not in STEP_KEYS and isinstance(value, (int, float)) and not isinstance(value, bool):
-                    self._tb.add_scalar(key, value, step, walltime=record["time"])
+            try:
+                for key, value in metrics.items():
+                    if key not in STEP_KEYS and isinstance(value, (int, float)) and not isinstance(value, bool):
+                        self._tb.add_scalar(key, value, step, walltime=record["time"])
+            except Exception as exc:   # its writer thread died (a full disk): reopened when a row is written again
+                log.warning("TensorBoard events in %s stopped (%s); reopened once rows are written again",
+                            self._tb_dir, exc)
+                with contextlib.suppress(Exception):
+                    self._tb.close()
+                self._tb = None
 
     def close(self) -> None:
         try:
@@ -188,7 +203,10 @@ class MetricsWriter:
         except OSError as exc:       # the last buffered row on a full disk
             log.warning("could not finish %s: %s", self.path, exc)
         if self._tb is not None:
-            self._tb.close()
+            try:
+                self._tb.close()
+            except Exception as exc:   # its writer thread died on a full disk
+                log.warning("could not finish the TensorBoard events in %s: %s", self._tb_dir, exc)
         if self.curve_png:
             try:
                 plot_learning_curve(self.path, self.path.parent / "plots" / self.curve_png)

@@ -151,3 +151,13 @@ def test_metrics_writer_drops_rows_on_a_full_disk_and_writes_again_afterwards(tm
     writer.write({"step": 9, "loss/x": 2.0})
     writer.close()
     assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl")][-1] == 9
+
+
+def test_run_identity_on_a_full_disk_still_gives_this_process_an_identity(tmp_path):
+    from lsp_core.runio import run_identity
+
+    with file_size_limit(0):
+        ident = run_identity(tmp_path)
+    assert len(ident) == 32 and not (tmp_path / "learner_id").exists() and not list(tmp_path.glob(".*.tmp"))
+    assert run_identity(tmp_path) != ident == ident                # written once space is back (a new one)
+    assert run_identity(tmp_path) == (tmp_path / "learner_id").read_text().strip()
