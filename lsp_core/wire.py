@@ -30,7 +30,12 @@ Kinds:
   of ints/floats/strings that rebuilds the network); optional ``schedule`` (a flat map: the learner's
   schedule state that actors follow, e.g. high-level SAC's ``samples``, ``gamma``, ``option_length``,
   ``prior_context``, ``samples_budget``; see services/learner/sac.py).
-- ``metrics``: ``role``, ``id``, ``values`` (flat map of numbers).
+- ``metrics``: ``role`` (one of :data:`METRIC_ROLES`), ``id`` (a plain name, :data:`NAME_PATTERN`), ``values``: at
+  most :data:`MAX_METRIC_VALUES` entries, keys plain metric names (:data:`METRIC_KEY_PATTERN`), values numbers
+  only (no strings, no bools), finite, |x| <= 2**53; rates (``*_per_s``) in [0, :data:`METRIC_RATE_MAX`] (physical
+  ceilings: ``env_steps_per_s`` 1e6, ``updates_per_s`` and ``unrolls_per_s`` 1e5, ``prior/queries_per_s`` 1e7,
+  others 1e9), ``policy_version`` a count. A receiver takes role and id from the key (``metrics/<role>/<id>``) and
+  refuses a message whose body names another.
 - ``prior_query``: one query to the prior service, ``op`` plus the op's fields (:data:`PRIOR_OPS`), optional
   ``seed``. ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), optional ``context_len`` [B] in [0, c],
   ``n``, ``horizon``, ``temperature``, ``mixture_temperature``; ``option``: ``first`` [B,D], ``k``; ``score``:
@@ -56,6 +61,7 @@ removing a field bumps :data:`SCHEMA_VERSION`.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -63,7 +69,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAX_BYTES = {"unroll": 16 << 20, "transitions": 16 << 20, "weights": 512 << 20, "metrics": 1 << 20,
+MAX_BYTES = {"unroll": 16 << 20, "transitions": 16 << 20, "weights": 512 << 20, "metrics": 64 << 10,
              "prior_query": 8 << 20, "prior_reply": 64 << 20}
 MAX_NDIM = 8                      # no message needs more dimensions
 MAX_INT = 2 ** 53                 # ids, versions, counters: exact in a float64 and far beyond any real run
@@ -148,6 +154,65 @@ def _float_list(name: str, value: Any) -> list:
     return value
 
 
+METRIC_ROLES = ("actor", "learner", "prior", "router", "status", "launcher")
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")          # ids: one plain key segment, <= 64 chars
+METRIC_KEY_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_./:-]{0,95}")   # e.g. loss/policy, prior/queries_per_s
+MAX_METRIC_VALUES = 256
+METRIC_RATE_MAX = {"env_steps_per_s": 1e6, "updates_per_s": 1e5, "unrolls_per_s": 1e5, "prior/queries_per_s": 1e7}
+DEFAULT_RATE_MAX = 1e9
+
+
+def _metric_role(name: str, value: Any) -> str:
+    if value not in METRIC_ROLES:
+        raise WireError(name, f"{str(value)[:32]!r} is not a role; expected one of {list(METRIC_ROLES)}")
+    return value
+
+
+def _plain_name(name: str, value: Any) -> str:
+    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value):
+        raise WireError(name, f"{str(value)[:32]!r} is not a plain name ({NAME_PATTERN.pattern})")
+    return value
+
+
+def _metric_values(name: str, value: Any) -> dict:
+    """The ``values`` of a metrics message: bounded, numbers only, rates within their physical ceilings."""
+    if not isinstance(value, dict):
+        raise WireError(name, f"expected a map, got {type(value).__name__}")
+    if len(value) > MAX_METRIC_VALUES:
+        raise WireError(name, f"{len(value)} entries; at most {MAX_METRIC_VALUES}")
+    for key, item in value.items():
+        if not isinstance(key, str) or not METRIC_KEY_PATTERN.fullmatch(key):
+            raise WireError(name, f"key {str(key)[:32]!r} is not a metric name ({METRIC_KEY_PATTERN.pattern})")
+        field = f"{name}.{key}"
+        if isinstance(item, bool) or not isinstance(item, (int, float)):
+            raise WireError(field, f"expected a number, got {type(item).__name__}")
+        if not (math.isfinite(item) and abs(item) <= MAX_INT):
+            raise WireError(field, f"{item:g} is not a finite number with |x| <= 2**53")
+        if key.endswith("_per_s") and not 0 <= item <= METRIC_RATE_MAX.get(key, DEFAULT_RATE_MAX):
+            raise WireError(field, f"{item:g} is outside [0, {METRIC_RATE_MAX.get(key, DEFAULT_RATE_MAX):g}]")
+        if key == "policy_version":
+            _count(field, item)
+    return value
+
+
+def sendable_metrics(values: dict) -> dict:
+    """The entries of ``values`` that a metrics message may carry (:func:`_metric_values`): numbers (numpy scalars
+    converted), finite, in bounds, under plain names; the rest (strings, lists, a NaN loss) are left out, so one
+    odd value never costs the whole message."""
+    out = {}
+    for key, item in values.items():
+        if isinstance(item, (np.integer, np.floating)):
+            item = item.item()
+        try:
+            _metric_values("values", {key: item})
+        except WireError:
+            continue
+        out[key] = item
+        if len(out) == MAX_METRIC_VALUES:
+            break
+    return out
+
+
 _F32 = Array(("float32",), 3)
 _BOOL2 = Array(("bool",), 2)
 _F32_2, _F32_1, _BOOL1 = Array(("float32",), 2), Array(("float32",), 1), Array(("bool",), 1)
@@ -160,7 +225,7 @@ FIELDS: dict[str, dict[str, Any]] = {
                     "obs": _F32_2, "actions": _F32_2, "rewards": _F32_1, "next_obs": _F32_2, "terminated": _BOOL1,
                     "episode_lengths": _int_list, "episode_returns": _float_list},
     "weights": {"policy": _scalar(str), "version": _count, "arch": _flat_map, "params": dict},
-    "metrics": {"role": _scalar(str), "id": _scalar(str), "values": _flat_map},
+    "metrics": {"role": _metric_role, "id": _plain_name, "values": _metric_values},
 }
 # Optional fields per kind (additive extensions, validated when present; see the schema rule above).
 OPTIONAL: dict[str, dict[str, Any]] = {

@@ -205,8 +205,7 @@ class Bus:
         return entity
 
     def publish_metrics(self, values: dict) -> None:
-        flat = {k: v for k, v in values.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
-        self._metrics_pub.put(wire.encode("metrics", role=self.role, id=self.ident, values=flat))
+        self._metrics_pub.put(wire.encode("metrics", role=self.role, id=self.ident, values=wire.sendable_metrics(values)))
 
     def close(self) -> None:
         for entity in reversed(self._declared):

@@ -1,9 +1,11 @@
 """What a run is doing, read off the bus: ``lsp status`` (one-shot, ``--json`` or ``--watch``) and the
 launcher's periodic line (DESIGN.md "Launcher"; STYLE.md habit 10, show the system's health).
 
-:class:`StatusMonitor` reads ``alive/**`` liveliness and ``metrics/**`` on the bus and aggregates per-actor
-and total env steps/s, learner updates/s, version lag, losses, the mean return of recent episodes and the
-prior service's queries/s. :func:`status_table` draws it as a compact table with rounded numbers.
+:class:`StatusMonitor` reads ``alive/**`` liveliness and ``metrics/**`` on the bus into a :class:`StatusBook`,
+which aggregates per-actor and total env steps/s, learner updates/s, version lag, losses, the mean return of
+recent episodes, the age of the learner's last checkpoint and the prior service's queries/s. Every message is
+checked as the ``metrics`` wire kind first; a refused one is counted and shown, never raised.
+:func:`status_table` draws it as a compact table with rounded numbers.
 """
 from __future__ import annotations
 
@@ -19,34 +21,29 @@ STALE_AFTER_S = 4.0       # no metrics for this long: "stale" (actors, learner a
 FIRST_STALE_S = 15.0      # a service heard once (its period unknown yet) is stale after this long
 
 
-# What `lsp status` believes (DESIGN.md "Trust": monitors check what they read too). Rates above these are
-# impossible on any machine this runs on (physics: ~2.9k control steps/s per core, docs/DESIGN.md "Measured
-# ceilings"), so a metrics message claiming more is refused and counted, not shown.
-PLAUSIBLE_MAX = {"env_steps_per_s": 1e6, "updates_per_s": 1e5, "unrolls_per_s": 1e5, "prior/queries_per_s": 1e7}
+MAX_SERVICES = 1024       # (role, id) pairs remembered; metrics of more are refused (a flood of forged ids)
+FORGET_GONE_S = 120.0     # metrics of a service without a liveliness token are forgotten after this long
+MAX_REASON = 160          # characters of a refusal reason kept for the table
 
 
-def implausible(values: dict) -> str | None:
-    """Why a metrics message cannot be true (a forged or broken peer), or None: a rate beyond
-    :data:`PLAUSIBLE_MAX`, or a negative rate."""
-    for key, value in values.items():
-        if isinstance(value, str):
-            continue
-        if key in PLAUSIBLE_MAX and not 0 <= value <= PLAUSIBLE_MAX[key]:
-            return f"{key} = {value:g} is outside [0, {PLAUSIBLE_MAX[key]:g}]"
-        if key.endswith("_per_s") and value < 0:
-            return f"{key} = {value:g} is negative"
-    return None
+def metrics_key(key_expr: str) -> tuple[str, str] | None:
+    """(role, id) of a ``[<namespace>/]metrics/<role>/<id>`` key, or None for any other key."""
+    parts = key_expr.split("/")
+    if len(parts) < 3 or parts[-3] != "metrics":
+        return None
+    return parts[-2], parts[-1]
 
 
-class StatusMonitor:
-    """Latest metrics per (role, id) and the live services of one run, from a bus session.
+class StatusBook:
+    """What a monitor believes, without a bus: :meth:`take` one metrics message (its key and bytes) at a time,
+    :meth:`snapshot` with the liveliness keys seen alive.
 
-    Metrics that fail :func:`implausible` are refused (``refused_metrics`` in the snapshot, with the last reason).
-    A service whose last metrics are older than ``stale_after_s`` is ``stale`` (see the module docstring)."""
+    A message is decoded as the ``metrics`` wire kind (schema, types and bounds: :mod:`lsp_core.wire`); role and id
+    come from the key, and a body that names another is refused, as is a new (role, id) beyond
+    :data:`MAX_SERVICES`. Refused messages are counted (``refused_metrics``, with the last reason) and shown, never
+    raised. A service whose last metrics are older than ``stale_after_s`` is ``stale`` (see the module docstring)."""
 
-    def __init__(self, bus, stale_after_s: float = STALE_AFTER_S) -> None:
-        from services.bus.session import AliveSet
-
+    def __init__(self, stale_after_s: float = STALE_AFTER_S) -> None:
         if not stale_after_s > 0:
             raise ValueError(f"StatusMonitor.stale_after_s (--stale-after-s) must be > 0, got {stale_after_s}")
         self.stale_after_s = stale_after_s
@@ -55,45 +52,59 @@ class StatusMonitor:
         self.gaps: dict[tuple[str, str], collections.deque] = {}      # the last few gaps between metrics messages
         self.refused, self.refused_reason = 0, None
         self._lock = threading.Lock()
-        self.alive = AliveSet(bus, "alive/**")
-        bus.declare(bus.session.declare_subscriber("metrics/**", self._on_metrics))
 
-    def _on_metrics(self, sample) -> None:
+    def _refuse(self, key_expr: str, why: str) -> None:
+        with self._lock:
+            self.refused, self.refused_reason = self.refused + 1, f"{key_expr[:48]}: {why}"[:MAX_REASON]
+        log.debug("refused metrics on %s: %s", key_expr[:96], why[:MAX_REASON])
+
+    def take(self, key_expr: str, payload: bytes, now: float | None = None) -> bool:
+        """Record one message; False (counted) when it is refused."""
         from lsp_core import wire
 
+        now = time.monotonic() if now is None else now
+        key = metrics_key(key_expr)
         try:
-            msg = wire.decode(sample.payload.to_bytes(), expect="metrics")
+            msg = wire.decode(payload, expect="metrics")
         except wire.WireError as exc:
-            log.debug("ignored bad metrics on %s: %s", sample.key_expr, exc)
-            return
-        key, now, values = (msg["role"], msg["id"]), time.monotonic(), dict(msg["values"])
-        why = implausible(values)
-        if why is not None:
-            with self._lock:
-                self.refused, self.refused_reason = self.refused + 1, f"{msg['role']}/{msg['id']}: {why}"
-            log.debug("refused metrics on %s: %s", sample.key_expr, why)
-            return
+            self._refuse(key_expr, str(exc))
+            return False
+        if key is None or key != (msg["role"], msg["id"]):
+            self._refuse(key_expr, f"the body names {msg['role']}/{msg['id']}, not the key's service")
+            return False
+        values = dict(msg["values"])
         with self._lock:
-            if msg["role"] == "prior" and key in self.metrics and now > self.seen_at[key]:
+            if key not in self.metrics and len(self.metrics) >= MAX_SERVICES:
+                self.refused += 1
+                self.refused_reason = f"{key_expr[:48]}: more than {MAX_SERVICES} services"
+                return False
+            if key[0] == "prior" and key in self.metrics and now > self.seen_at[key]:
                 done = values.get("prior/queries", 0) - self.metrics[key].get("prior/queries", 0)
                 values["prior/queries_per_s"] = max(0.0, done) / (now - self.seen_at[key])
             if key in self.seen_at:
                 self.gaps.setdefault(key, collections.deque(maxlen=4)).append(now - self.seen_at[key])
             self.metrics[key] = values
             self.seen_at[key] = now
+        return True
 
     def stale_limit(self, key: tuple[str, str]) -> float:
         """How long ``key`` may stay silent before it is ``stale``: ``stale_after_s`` or 2.5 reporting periods."""
         gaps = self.gaps.get(key)
         return max(self.stale_after_s, 2.5 * min(gaps)) if gaps else max(self.stale_after_s, FIRST_STALE_S)
 
-    def snapshot(self) -> dict:
-        """The ``lsp status --json`` object."""
+    def snapshot(self, alive_keys=()) -> dict:
+        """The ``lsp status --json`` object; ``alive_keys``: the ``alive/<role>/<id>`` liveliness keys up now.
+        Totals count only services with a token up; a gone service's metrics are forgotten after FORGET_GONE_S."""
         now = time.monotonic()
+        from lsp_core.wire import NAME_PATTERN
+
+        alive = {key for key in (tuple(k.split("/")[-2:]) for k in list(alive_keys)[:MAX_SERVICES])
+                 if len(key) == 2 and all(NAME_PATTERN.fullmatch(part) for part in key)}   # plain names only
         with self._lock:
+            for key in [k for k, t in self.seen_at.items() if k not in alive and now - t > FORGET_GONE_S]:
+                self.metrics.pop(key, None), self.seen_at.pop(key, None), self.gaps.pop(key, None)
             metrics, seen_at = dict(self.metrics), dict(self.seen_at)
             limits = {key: self.stale_limit(key) for key in seen_at}
-        alive = {tuple(key.split("/")[-2:]) for key in self.alive.alive}
         services = []
         for role, ident in sorted(alive | set(metrics)):
             if role in MONITOR_ROLES:
@@ -111,7 +122,8 @@ class StatusMonitor:
         version = learner.get("policy_version")
         lags = [max(0, version - v) for v in versions] if version is not None else []   # metrics are ~1 s apart
         prior = next((s for s in services if s["role"] == "prior"), None)
-        return {"services": services, "num_actors_alive": len(actors),
+        age = learner.get("learner/checkpoint_age_s")
+        return {"services": services, "num_actors_alive": len(actors), "checkpoint_age_s": age,
                 "num_actors_stale": sum(s["role"] == "actor" and s["state"] == "stale" for s in services),
                 "refused_metrics": self.refused, "refused_metrics_reason": self.refused_reason,
                 "env_steps_per_s": float(sum(s.get("env_steps_per_s", 0.0) for s in actors)),
@@ -126,6 +138,26 @@ class StatusMonitor:
                                                      "queries_per_s": prior.get("prior/queries_per_s", 0.0)}}
 
 
+class StatusMonitor:
+    """A :class:`StatusBook` fed from a bus session: ``alive/**`` liveliness and ``metrics/**`` of one run."""
+
+    def __init__(self, bus, stale_after_s: float = STALE_AFTER_S) -> None:
+        from services.bus.session import AliveSet
+
+        self.book = StatusBook(stale_after_s)
+        self.alive = AliveSet(bus, "alive/**")
+        bus.declare(bus.session.declare_subscriber("metrics/**", self._on_metrics))
+
+    def _on_metrics(self, sample) -> None:
+        try:
+            self.book.take(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception as exc:  # a subscriber callback must never raise into the bus binding
+            log.warning("metrics on %s not taken: %s", str(sample.key_expr)[:96], exc)
+
+    def snapshot(self) -> dict:
+        return self.book.snapshot(self.alive.alive)
+
+
 def status_line(snap: dict) -> str:
     lag = snap["version_lag"]
     lag_text = f"{lag['min']}/{lag['avg']:.1f}/{lag['max']}" if lag else "-"
@@ -136,6 +168,7 @@ def status_line(snap: dict) -> str:
             f"({snap['learner_updates_per_s']:.2f}/s) version {snap['policy_version']} lag {lag_text} "
             f"loss/policy {snap['losses'].get('loss/policy', float('nan')):.3f}"
             + (f" return {snap['episode_return']:.2f}" if snap.get("episode_return") is not None else "")
+            + (f" checkpoint {snap['checkpoint_age_s']:.0f}s ago" if snap.get("checkpoint_age_s") is not None else "")
             + (f" prior {'up' if snap['prior']['alive'] else 'DOWN'} {snap['prior']['queries_per_s']:.0f} q/s"
                if snap.get("prior") else ""))
 
@@ -159,7 +192,8 @@ def fmt(value, digits: int = 3) -> str:
 
 
 TABLE_COLUMNS = (("env steps/s", "env_steps_per_s"), ("version", "policy_version"), ("updates/s", "updates_per_s"),
-                 ("return", "rollout/episode_return"), ("loss/policy", "loss/policy"))
+                 ("return", "rollout/episode_return"), ("loss/policy", "loss/policy"),
+                 ("checkpoint age s", "learner/checkpoint_age_s"))
 
 
 def _other(entry: dict) -> str:
@@ -188,7 +222,7 @@ def status_table(snap: dict) -> str:
     if len(rows) == 1:
         lines.append("(no services seen in this run yet)")
     if snap.get("refused_metrics"):
-        lines.append(f"refused {snap['refused_metrics']} implausible metrics messages "
+        lines.append(f"refused {snap['refused_metrics']} metrics messages "
                      f"(last: {snap['refused_metrics_reason']})")
     return "\n".join(lines + [status_line(snap)])
 

@@ -270,15 +270,22 @@ def supervise(sup: Supervisor, bus_cfg, seconds: float | None, stop: threading.E
                     raise BusUnavailable(f"no router at {', '.join(bus_cfg.connect)} after {bus_cfg.open_timeout_s:g}s "
                                          f"({ROUTER_HINT})")
             if monitor is not None and now - last >= every_s:
-                snap, last = monitor.snapshot(), now
-                print(status_line(snap), flush=True)
-                if until is not None and until(snap):
+                last = now
+                try:                     # what peers say is shown, never fatal (DESIGN.md "Trust")
+                    snap = monitor.snapshot()
+                    print(status_line(snap), flush=True)
+                    done = until is not None and until(snap)
+                except Exception as exc:
+                    log.warning("status line skipped: %s: %s", type(exc).__name__, str(exc)[:160])
+                    done = False
+                if done:
                     break
             if seconds is not None and now - start >= seconds:
                 break
             signalled.wait(0.2)
         if monitor is not None:
-            snap = monitor.snapshot()
+            with contextlib.suppress(Exception):
+                snap = monitor.snapshot()
     return snap
 
 

@@ -7,6 +7,8 @@ rule is missing or wrong.)"""
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
 import uuid
 
@@ -134,6 +136,37 @@ def test_forged_weights_poisoned_unrolls_forged_metrics_and_a_corrupt_checkpoint
         stop.set()
         pump.join(5)
         token.undeclare()
+
+    # hostile metrics on keys an actor login may write: a string where a rate belongs, a body claiming to be the
+    # learner, a 100 KB string. The launcher (which prints a status line every 2 s) and `lsp status` live on
+    hostile = [msgpack.packb({"schema": wire.SCHEMA_VERSION, "kind": "metrics", "role": role, "id": "0", "values": values},
+                             use_bin_type=True)
+               for role, values in (("actor", {"env_steps_per_s": "fast"}),
+                                    ("learner", {"policy_version": 999999, "loss/policy": -1.0}),
+                                    ("actor", {"note": "x" * 100_000}))]
+    refused_before = monitor.snapshot()["refused_metrics"]
+    for payload in hostile * 3:
+        bus.session.put("metrics/actor/0", payload)
+    assert _until(lambda: monitor.snapshot()["refused_metrics"] >= refused_before + 9, 10)
+    import time
+
+    time.sleep(5.0)
+    assert proc.poll() is None, "lsp up stopped on a metrics message"
+    assert learner().get("policy_version", 0) < 999999
+    endpoint = bus.cfg.connect[0]
+    for extra in ([], ["--json"]):
+        stop = threading.Event()
+        pump = threading.Thread(target=lambda: [bus.session.put("metrics/actor/0", payload) for _ in
+                                                iter(lambda: stop.wait(0.2), True) for payload in hostile], daemon=True)
+        pump.start()
+        try:
+            out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--connect", endpoint, "--namespace",
+                                  bus.cfg.run, "--wait-s", "3", *extra], capture_output=True, text=True, timeout=60)
+        finally:
+            stop.set()
+            pump.join(5)
+        assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+        assert "refused" in out.stdout and len(out.stdout) < 20_000 and "x" * 100 not in out.stdout   # strings capped
 
     # kill -9 the learner, flip a byte of its newest checkpoint: it is moved aside and the older sound one resumed
     ckpts = run_dir / "checkpoints"
