@@ -38,6 +38,17 @@ class ObsSpec:
     act_dim: int
     reward_names: tuple[str, ...]
 
+    def __post_init__(self) -> None:
+        for name in ("obs_policy_dim", "obs_value_dim", "act_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1 << 20:
+                raise ValueError(f"ObsSpec.{name} must be an integer in [1, 2**20], got {value!r}")
+        if self.obs_value_dim < self.obs_policy_dim:
+            raise ValueError(f"ObsSpec.obs_value_dim ({self.obs_value_dim}) must be >= obs_policy_dim "
+                             f"({self.obs_policy_dim}): the value sees the policy's inputs and more")
+        if not self.reward_names or not all(isinstance(n, str) and n for n in self.reward_names):
+            raise ValueError(f"ObsSpec.reward_names must be non-empty strings, got {self.reward_names!r}")
+
 
 @runtime_checkable
 class WeightsSource(Protocol):

@@ -80,6 +80,9 @@ class VMPOConfig:
         unknown = set(values) - names
         if unknown:
             raise ValueError(f"VMPOConfig has no field(s) {sorted(unknown)}")
+        from lsp_core.config_types import check_field_types
+
+        check_field_types(cls, values, "--set ")          # true for an int, 64.5 for an int, nan for a float
         return cls(**values)
 
 

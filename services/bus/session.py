@@ -16,6 +16,7 @@ import collections
 import json
 import logging
 import os
+import re
 import signal
 import threading
 import time
@@ -46,12 +47,28 @@ class BusConfig:
     open_timeout_s: float = 60.0               # how long to wait for a router before BusUnavailable
 
     def __post_init__(self) -> None:
-        if not self.open_timeout_s >= 0:
-            raise ValueError(f"BusConfig.open_timeout_s (--timeout) must be >= 0, got {self.open_timeout_s}")
+        if not 0 <= self.open_timeout_s <= 1e9:
+            raise ValueError(f"BusConfig.open_timeout_s (--timeout) must be in [0, 1e9] s, got {self.open_timeout_s}")
         if self.mode not in ("client", "peer", "router"):
             raise ValueError(f"BusConfig.mode must be client, peer or router, got {self.mode!r}")
-        if not self.run or any(c in self.run for c in "/*$?# "):
-            raise ValueError(f"BusConfig.run {self.run!r} must be a non-empty name without / * $ ? # or spaces")
+        if not isinstance(self.run, str) or not wire.NAME_PATTERN.fullmatch(self.run):
+            raise ValueError(f"--namespace {str(self.run)[:80]!r} must be a plain name: one path segment of letters, "
+                             "digits, _ . - (not starting with . or -), at most 64 characters")
+        if self.config_file is not None:
+            check_zenoh_config_file(self.config_file)
+
+
+def check_zenoh_config_file(path: str) -> None:
+    """ValueError naming ``--zenoh-config`` and Zenoh's own parse error when ``path`` is missing or does not load."""
+    import zenoh
+
+    if not os.path.isfile(path):
+        raise ValueError(f"--zenoh-config {path}: no such file")
+    try:
+        zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh.ZError, or an OSError reading it
+        text = re.sub(r" at \S+\.rs:\d+\.?$", "", " ".join(str(exc).split()))     # not the binding's source line
+        raise ValueError(f"--zenoh-config {path} does not load: {text[:300]}") from None
 
 
 def add_bus_flags(parser, mode: str = "client", timeout_s: float = 60.0) -> None:

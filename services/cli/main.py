@@ -62,11 +62,22 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one line (``lsp <command>: <message>``) instead of the usage dump: a bad value
+    (a string for a number, an unknown choice) exits 78 like every other refused flag, other usage errors 2."""
+
+    def error(self, message: str):
+        from services.cli.common import EXIT_CONFIG
+
+        bad_value = message.startswith("argument ") and ("invalid" in message or "expected one argument" in message)
+        self.exit(EXIT_CONFIG if bad_value else 2, f"{self.prog}: {message}\n")
+
+
 class CommandLine:
     """Builds the argparse tree; ``command('train', 'vae', ...)`` adds ``lsp train vae``."""
 
     def __init__(self) -> None:
-        self.parser = argparse.ArgumentParser(
+        self.parser = Parser(
             prog="lsp", description="Latent space priors for a simulated humanoid (Gehring et al., TMLR 2023).",
             formatter_class=HelpFormatter, epilog=_example("lsp demo --data ../shared/data/mocap"))
         self.parser.add_argument("--version", action="version", version=f"lsp {_version()}")
@@ -131,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.cli.common import EXIT_CONFIG, ConfigError
 
     name = " ".join(a for a in (getattr(args, "group", None), getattr(args, "command", None)) if a)
+    from services.cli.flag_checks import check_all
+
     try:
+        check_all(cli, args)                     # every flag before anything starts
         result = args.func(args)
     except ConfigError as exc:
         print(f"lsp {name}: {exc}", file=sys.stderr, flush=True)

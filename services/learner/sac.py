@@ -50,6 +50,9 @@ def sac_config(preset: str, overrides: dict):
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise ValueError(f"unknown SAC config fields {unknown}; known: {sorted(names)}")
+    from lsp_core.config_types import check_field_types
+
+    check_field_types(SACConfig, overrides, "--set ")
     return dataclasses.replace(base, **overrides)
 
 

@@ -58,7 +58,8 @@ def test_up_rejects_a_missing_data_folder_and_a_taken_port(tmp_path):
 
 def test_up_rejects_an_unknown_preset_at_parse_time(tmp_path):
     out = _lsp("up", "--preset", "tinyy", "--run-dir", str(tmp_path / "run"), timeout_s=60)
-    assert out.returncode == 2 and "invalid choice: 'tinyy'" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == EXIT_CONFIG and "invalid choice: 'tinyy'" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1                      # one line, not the usage dump
     assert not (tmp_path / "run").exists()
 
 

@@ -281,6 +281,10 @@ def _learner_setup(args):
     overrides = parse_set_flags(args.set)
     if args.algo == "vmpo":
         check_vmpo_overrides(cfg.preset, overrides)        # unknown keys, bad values
+    elif args.algo == "sac":
+        from services.learner.sac import PLUGIN_KEYS, sac_config
+
+        sac_config(cfg.preset, {k: v for k, v in overrides.items() if k not in PLUGIN_KEYS})   # types and values
     if args.algo == "sac" and not args.obs_spec:
         raise ValueError("--algo sac: give --obs-spec (print it with `lsp highlevel spec --vae-run-dir DIR`)")
     if args.obs_spec:
