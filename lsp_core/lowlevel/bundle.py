@@ -21,12 +21,22 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from lsp_core.runio import atomic_path, file_sha256, learner_checkpoints, read_json, write_json
+from lsp_core.runio import atomic_path, learner_checkpoints, read_json, write_json
 
 MANIFEST = "manifest.json"
 FORMAT = "lsp-bundle-1"
 MODEL_FILES = ("vae.pt", "prior.pt", "config.json")
 MAX_BUNDLE_BYTES = 25 * 1024 * 1024     # the issue's bound for models/ in all
+
+
+def file_sha256(path: str | Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 class BundleError(ValueError):
@@ -49,9 +59,9 @@ POLICY_KEYS = ("algo", "version", "config", "policy_arch", "policy")
 
 def _policy_only(src: Path, dst: Path) -> Path:
     """``src`` (a learner checkpoint) reduced to its policy (``POLICY_KEYS``), written to ``dst`` with its checksum."""
-    from lsp_core.runio import load_torch, save_checked
+    from lsp_core.runio import load_checked, save_checked
 
-    state = load_torch(src)
+    state = load_checked(src)
     if isinstance(state, dict) and set(state) - set(POLICY_KEYS):
         save_checked(dst, {k: state[k] for k in POLICY_KEYS if k in state})
     elif src.resolve() != dst.resolve():

@@ -8,7 +8,7 @@ import pytest
 from lsp_core.lowlevel.bundle import BundleError, check_bundle, resume_into, write_bundle
 import torch
 
-from lsp_core.runio import learner_checkpoint_name, learner_checkpoints, load_torch, save_checked
+from lsp_core.runio import learner_checkpoint_name, learner_checkpoints, load_checked, save_checked
 
 
 def _state(version: int) -> dict:
@@ -39,9 +39,9 @@ def test_bundle_holds_the_baseline_and_the_newest_and_checks_each_file(tmp_path)
     assert f"checkpoints/{learner_checkpoint_name(0)}" in paths and f"checkpoints/{learner_checkpoint_name(12)}" in paths
     assert f"checkpoints/{learner_checkpoint_name(7)}" not in paths               # only the baseline and the newest
     assert manifest["policy_version"] == 12 and manifest["env_steps"] == 123
-    baseline = load_torch(out / "checkpoints" / learner_checkpoint_name(0))
+    baseline = load_checked(out / "checkpoints" / learner_checkpoint_name(0))
     assert set(baseline) == {"algo", "version", "config", "policy_arch", "policy"}      # the policy is all eval reads
-    assert set(load_torch(out / "checkpoints" / learner_checkpoint_name(12))) == set(_state(12))   # newest whole
+    assert set(load_checked(out / "checkpoints" / learner_checkpoint_name(12))) == set(_state(12))   # newest whole
     assert check_bundle(out)["name"] == "b"
     (out / "latents").mkdir()
     (out / "latents" / "02_01.npz").write_bytes(b"x")                              # store-specific: ignored
