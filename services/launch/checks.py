@@ -8,6 +8,7 @@ before a child runs (a bad ``--learner-arg``) makes that child exit with
 """
 from __future__ import annotations
 
+import os
 import re
 import socket
 from pathlib import Path
@@ -40,8 +41,11 @@ def check_endpoint(endpoint: str, must_be_free: bool) -> None:
     if must_be_free and proto == "tcp":
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         with socket.socket(family) as sock:
+            if os.name == "posix":   # as the router's listener binds: TIME-WAIT sockets of a stopped run do not count
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 sock.bind((host, port))
+                sock.listen(1)       # a port someone listens on is refused here even with SO_REUSEADDR
             except OSError as exc:
                 raise ConfigError(f"--listen {endpoint}: cannot listen there ({exc.strerror}); is a router already "
                                   "running? use it with --no-router, or pick another port") from None
