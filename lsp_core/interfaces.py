@@ -26,6 +26,13 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 
+class PriorUnavailable(RuntimeError):
+    """The prior could not answer (service down or timed out); callers fall back to the policy.
+
+    Defined here (no torch) so that :class:`services.bus.prior_client.PriorClient` imports without torch;
+    :mod:`lsp_core.highlevel.integrations` re-exports it."""
+
+
 @dataclass(frozen=True)
 class ObsSpec:
     """Sizes the networks need: policy/value input dims, action dims, reward term names.
@@ -105,7 +112,7 @@ class PriorSource(Protocol):
     any number of times -> [B,horizon,D] float32. ``lengths`` [B] says how many of each row's last latents
     are real (0: only the prior's start token, right after a reset; None: all c); temperature 0 is the
     deterministic mode (Options). A query with a ``seed`` has one answer, in-process and over the bus.
-    May raise :class:`~lsp_core.highlevel.integrations.PriorUnavailable` (callers fall back)."""
+    May raise :class:`PriorUnavailable` (callers fall back)."""
 
     def sample(self, context, horizon: int, temperature: float = 1.0, mixture_temperature: float = 1.0,
                lengths=None, seed: int | None = None): ...

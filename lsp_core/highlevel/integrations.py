@@ -29,9 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-
-class PriorUnavailable(RuntimeError):
-    """The prior could not answer (service down or timed out); callers fall back to the policy."""
+from lsp_core.interfaces import PriorUnavailable  # noqa: F401  (re-exported: where callers have always found it)
 
 
 @dataclass(frozen=True)

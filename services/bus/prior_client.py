@@ -18,8 +18,12 @@ the latents are those :class:`~lsp_core.highlevel.integrations.LocalPrior` gives
 A reply is ``{"schema", "kind": "prior_reply", "ok": true, ...arrays}`` or ``{"ok": false, "field", "error"}``.
 Both are the wire kinds ``prior_query`` / ``prior_reply`` of :mod:`lsp_core.wire`, encoded and validated there
 on both sides. ``PriorClient`` checks each reply (wire bounds, shapes against its query) and raises
-:class:`PriorQueryError` for an error reply or a malformed one and :class:`~lsp_core.highlevel.integrations.PriorUnavailable`
-when no service answers in time, so actors can fall back to their policy.
+:class:`PriorQueryError` for an error reply or a malformed one and :class:`~lsp_core.interfaces.PriorUnavailable`
+(also importable from :mod:`lsp_core.highlevel.integrations`) when no router or service answers in time, naming the
+endpoint and the namespace, so actors can fall back to their policy.
+
+At the client's end this module needs only numpy, msgpack and eclipse-zenoh (it imports :mod:`lsp_core.wire` and
+:mod:`lsp_core.interfaces`, never torch; ``tests/unit/test_prior_client_deps.py`` checks it).
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ import json
 import numpy as np
 
 from lsp_core import wire
-from lsp_core.highlevel.integrations import PriorUnavailable
+from lsp_core.interfaces import PriorUnavailable    # not lsp_core.highlevel: this module imports without torch
 
 def _reply_shapes(query: dict) -> dict[str, tuple]:
     """The arrays (name -> shape) a valid reply to ``query`` (the fields :meth:`PriorClient._ask` sent) holds."""
@@ -65,31 +69,38 @@ class PriorClient:
     """
 
     def __init__(self, connect: str | list[str] = "tcp/127.0.0.1:7447", run: str = "default", timeout_s: float = 5.0,
-                 session=None, open_timeout_s: float = 30.0, seed: int | None = None,
+                 session=None, open_timeout_s: float | None = None, seed: int | None = None,
                  zenoh_config: str | None = None) -> None:
+        """``timeout_s`` bounds each query and, unless ``open_timeout_s`` is given, the wait for a router."""
         import time
 
         import zenoh
 
         self.timeout_s = timeout_s
+        self.run = run
+        self.connect = [connect] if isinstance(connect, str) else list(connect)
+        open_timeout_s = timeout_s if open_timeout_s is None else open_timeout_s
         self._own = session is None
         if session is None:
             zc = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()   # TLS, identity
             zc.insert_json5("mode", json.dumps("client"))
             zc.insert_json5("scouting/multicast/enabled", "false")
-            zc.insert_json5("connect/endpoints", json.dumps([connect] if isinstance(connect, str) else list(connect)))
+            zc.insert_json5("connect/endpoints", json.dumps(self.connect))
             zc.insert_json5("namespace", json.dumps(run))
             deadline = time.monotonic() + open_timeout_s
             while session is None:
                 try:
                     session = zenoh.open(zc)
                 except zenoh.ZError:  # the router may not be up yet
-                    if time.monotonic() > deadline:
-                        raise PriorUnavailable(f"no router at {connect} after {open_timeout_s:g}s (is `lsp up` or "
-                                               "`lsp router` running there? check --connect and --namespace)") from None
-                    time.sleep(0.2)
+                    if time.monotonic() >= deadline:
+                        raise PriorUnavailable(f"no router at {self._where()} after {open_timeout_s:g}s (is `lsp up` "
+                                               "or `lsp router` running there? check --connect)") from None
+                    time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
         self.session = session
         self._seed = None if seed is None else int(seed) % (2**62)   # None: queries unseeded unless a call seeds one
+
+    def _where(self) -> str:
+        return ", ".join(self.connect)
 
     def close(self) -> None:
         if self._own and self.session is not None:
@@ -116,8 +127,10 @@ class PriorClient:
         except PriorQueryError:
             raise
         except Exception as exc:  # a closed or broken session reads as "unavailable"
-            raise PriorUnavailable(f"prior query on {key} failed: {type(exc).__name__}: {exc}") from None
-        raise PriorUnavailable(f"no prior service answered on {key} within {self.timeout_s}s")
+            raise PriorUnavailable(f"prior query on {key} (namespace {self.run!r}, router {self._where()}) failed: "
+                                   f"{type(exc).__name__}: {exc}") from None
+        raise PriorUnavailable(f"no prior service answered on {key} in namespace {self.run!r} at {self._where()} within "
+                               f"{self.timeout_s:g}s (is `lsp serve prior --namespace {self.run}` running there?)")
 
     @staticmethod
     def _parse(data: bytes, query: dict) -> dict:

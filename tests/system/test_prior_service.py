@@ -68,7 +68,7 @@ def service(tiny_models):
     state = {"proc": _spawn(*argv), "argv": argv}
     client = None
     try:
-        client = PriorClient(connect=endpoint, run=name, timeout_s=3.0)
+        client = PriorClient(connect=endpoint, run=name, timeout_s=3.0, open_timeout_s=60.0)   # the router is starting
         _wait_ready(client)
         yield client, state, tiny_models
     finally:

@@ -38,7 +38,7 @@ def test_readme_prior_client_example_runs_against_a_local_service(tiny_models, t
                           ["serve", "prior", "--run-dir", str(run_dir), "--namespace", "readme",
                            "--connect", f"tcp/127.0.0.1:{port}"])]
     try:
-        with PriorClient(connect=f"tcp/127.0.0.1:{port}", run="readme", timeout_s=2.0) as probe:
+        with PriorClient(connect=f"tcp/127.0.0.1:{port}", run="readme", timeout_s=2.0, open_timeout_s=60.0) as probe:
             deadline = time.monotonic() + 120
             while True:
                 try:

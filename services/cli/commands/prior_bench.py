@@ -120,8 +120,8 @@ def _explore_clients(run_dir: Path, clients: int, seconds: float, services: dict
               for key, flags in services.items()]
     sessions: dict[str, list] = {}
     try:
-        sessions = {key: [PriorClient(connect=endpoint, run=names[key], timeout_s=5.0) for _ in range(clients)]
-                    for key in services}
+        sessions = {key: [PriorClient(connect=endpoint, run=names[key], timeout_s=5.0, open_timeout_s=30.0)
+                          for _ in range(clients)] for key in services}   # 30 s: the router above is still starting
         ctx = np.zeros((1, 1, 32), np.float32)
         for group in sessions.values():
             _wait_for_service(group[0], ctx)
