@@ -52,8 +52,10 @@ def cmd_stats(args) -> int:
     if args.json:
         print_json(stats)
     else:
-        print(f"{store.path}: {stats['clips']} clips, {stats['minutes']:.1f} min "
-              f"({stats['train_clips']} train / {stats['valid_clips']} valid), by tag {stats['by_tag']}")
+        non_cmu = sum(c["provenance"] != "cmu" for c in store.clips)
+        print(f"{store.path}: {stats['all_clips']} clips (as imported); default training set {stats['clips']} clips, "
+              f"{stats['minutes']:.1f} min ({stats['train_clips']} train / {stats['valid_clips']} valid), by tag "
+              f"{stats['by_tag']}; left out of it: {non_cmu} non-CMU, {stats['non_default_clips'] - non_cmu} duplicates")
     return 0
 
 
@@ -68,10 +70,11 @@ def cmd_show(args) -> int:
 
 
 def demo_data(args, out_dir: Path) -> dict:
-    """Import the mocap data (once), print its stats, draw one clip."""
+    """Import the mocap data (once, into the store every command finds for the same ``--data``: ``runs/data/<name>``,
+    or the store ``--data`` names), print its stats, draw one clip."""
     from lsp_core.mocap.plots import plot_clip
 
-    store = open_store(getattr(args, "data", None), cache_dir=out_dir / "store")
+    store = open_store(getattr(args, "data", None))
     stats = store.stats()
     clip_id = store.ids(split="train")[0]
     png = plot_clip(store.qpos(clip_id), out_dir / "plots" / f"clip_{clip_id}.png", title=clip_id)
