@@ -76,8 +76,11 @@ def check_latents_meta(meta: dict, store_path: str | Path, vae_run: str | Path |
     where = f"the latents in {latents_dir}" if latents_dir else "the latents"
     encoded_store = meta.get("store")
     if encoded_store and Path(encoded_store).resolve() != Path(store_path).resolve():
+        run = Path(vae_run).resolve() if vae_run is not None else (Path(latents_dir).resolve().parent if latents_dir
+                                                                    else meta.get("vae_run", "VAE_RUN"))
         raise LatentsMismatch(f"{where} were encoded from the clip store {encoded_store}, not {Path(store_path).resolve()}; "
-                              f"run `lsp encode --run-dir RUN --data {store_path}`")
+                              f"run `lsp encode --run-dir {run} --data {Path(store_path).resolve()}` (or pass --data "
+                              f"{encoded_store})")
     if vae_run is not None:
         vae_run = Path(vae_run).resolve()
         encoded_by = meta.get("vae_run")

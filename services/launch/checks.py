@@ -88,7 +88,19 @@ def check_store(args) -> None:
         raise ConfigError(str(exc)) from None
     except Exception as exc:               # a damaged store: name it, do not start five children on it
         raise ConfigError(f"--data: the clip store cannot be opened: {exc}") from None
-    if getattr(args, "latents", "auto") == "yes" and not store.has_latents():
+    vae_run = getattr(args, "vae_run_dir", None)
+    if vae_run and getattr(args, "latents", "auto") != "no":       # the pair is refused here, before any child starts
+        from lsp_core.mocap.store import LatentsMismatch, MissingLatentsError
+
+        pair, view = f"--data {store.path} with --vae-run-dir {Path(vae_run).resolve()}", store.with_latents(vae_run)
+        try:
+            view.latents_meta(vae_run)
+        except (LatentsMismatch, MissingLatentsError) as exc:
+            raise ConfigError(f"{pair}: {exc}") from None
+        if not view.has_latents():
+            raise ConfigError(f"{pair}: some clips of the store have no latents in {view.latents_dir}; run "
+                              f"`lsp encode --run-dir {Path(vae_run).resolve()} --data {store.path}`")
+    elif getattr(args, "latents", "auto") == "yes" and not store.has_latents():
         raise ConfigError(f"--latents yes, but {store.path} holds no latents (write them with `lsp encode`)")
 
 
