@@ -365,11 +365,37 @@ def prepare_warm_start(run_dir: Path, store, task_kwargs: dict, cfg=None, overri
     return stats
 
 
-def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) -> dict:
+LOG_HINTS = ("error", "traceback", "exception", "refused", "warning", "cannot", "failed", "no router", "killed")
+
+
+def log_excerpt(logs_dir: Path, lines_per_log: int = 6) -> str:
+    """The lines of each child's log in ``logs_dir`` that say why a run went wrong: its error, warning and
+    traceback lines (else its last lines), each prefixed with the log's name, so a failure message quotes them."""
+    out = []
+    for path in sorted(Path(logs_dir).glob("*.log")):
+        text = path.read_text(errors="replace").splitlines()
+        hits = [line for line in text if any(h in line.lower() for h in LOG_HINTS)]
+        for line in (hits or text)[-lines_per_log:]:
+            out.append(f"  {path.name}: {line.rstrip()}")
+    return "\n".join(out) if out else f"  (no logs in {logs_dir})"
+
+
+def _check_progress(run_dir: Path, snap: dict, updates: int | None, seconds: float | None, hang_guard: bool) -> None:
+    """With ``hang_guard`` (``seconds`` only guards against a hang, the budget is ``updates``): the run reached its
+    updates, else RuntimeError naming how far it got, the logs and their relevant lines."""
+    done = snap.get("learner_updates") or 0
+    if hang_guard and updates and done < updates:
+        raise RuntimeError(f"the low-level run made {done} of its {updates} learner updates before the {seconds:g} s "
+                           f"hang guard ({snap.get('num_actors_alive', 0)} actors alive); from {run_dir / 'logs'}:\n"
+                           + log_excerpt(run_dir / "logs"))
+
+
+def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200, hang_guard: bool = False) -> dict:
     """``lsp train lowlevel``: router, V-MPO learner and ``--actors`` actor processes through the router for
     ``--updates`` or ``--seconds``; then the untrained (version 0) and final policies on fixed eval seeds.
     ``args.set`` (``--set KEY=VALUE``, checked by the CLI before the store opens) goes to the warm start's networks
-    and, as flags, to the learner."""
+    and, as flags, to the learner. With ``hang_guard`` the budget is ``--updates`` alone and ``--seconds`` only
+    guards against a hang: reaching it first is an error that quotes the children's logs (the demo's use)."""
     from services.bus.session import BusConfig
     from services.launch.supervisor import env_argv
     from services.learner.service import parse_set_flags
@@ -405,7 +431,9 @@ def train_lowlevel(args, store, task_kwargs: dict, evaluate_steps: int = 200) ->
 
     paths = Checkpoints(run_dir / "checkpoints", 1 << 30).paths()
     if not paths:
-        raise RuntimeError(f"the learner wrote no checkpoint under {run_dir / 'checkpoints'}; see {run_dir / 'logs'}")
+        raise RuntimeError(f"the learner wrote no checkpoint under {run_dir / 'checkpoints'} in {wall_s:.0f} s; "
+                           f"from {run_dir / 'logs'}:\n" + log_excerpt(run_dir / "logs"))
+    _check_progress(run_dir, snap, args.updates, seconds, hang_guard)
     final = weights_from_checkpoint(paths[0])
     baseline = weights_from_checkpoint(paths[-1]) if paths[-1].name.endswith("_000000000.pt") else None
     result = {"run_dir": str(run_dir), "preset": args.preset, "actors": args.actors, "envs_per_actor": envs_per_actor,

@@ -356,17 +356,23 @@ def cmd_train_lowlevel(args) -> int:
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1
 
 
+DEMO_LOWLEVEL_UPDATES = 100    # V-MPO updates of the demo's run (about 40 s on 2 quiet cores; --quick: a quarter)
+DEMO_HANG_GUARD_S = 600.0      # wall clock only against a hang: a busy machine is slower, never failed for it
+
+
 def demo_lowlevel(args, out_dir: Path) -> dict:
-    """A short distributed low-level run: router, V-MPO learner and 2 actors as processes."""
+    """A short distributed low-level run: router, V-MPO learner and 2 actors as processes, for a number of
+    learner updates (work, not wall seconds: a busy machine takes longer and still passes)."""
     from services.launch import lowlevel_runs as lowlevel
 
     args.data = getattr(args, "store", None) or getattr(args, "data", None)
     args.task, args.latents = "tracking", "auto"
     args.vae_run_dir = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
-    args.updates, args.seconds, args.run_dir = None, demo_budget(args, 45.0), str(out_dir / "lowlevel")
+    args.updates, args.seconds = demo_budget(args, DEMO_LOWLEVEL_UPDATES), DEMO_HANG_GUARD_S
+    args.run_dir = str(out_dir / "lowlevel")
     start = time.monotonic()
-    result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args), evaluate_steps=60)
+    result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args), evaluate_steps=60, hang_guard=True)
     result["wall_s"] = round(time.monotonic() - start, 1)
     return result
 

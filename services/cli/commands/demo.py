@@ -6,6 +6,9 @@ clip store path) and its output folder, and returns a summary dict.
 """
 from __future__ import annotations
 
+import contextlib
+import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -25,6 +28,51 @@ def register(cli) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
 
 
+PROGRESS_EVERY_S = 10.0   # with output not a terminal, a running stage says how far it got at least this often
+
+
+def _newest_step(out_dir: Path, since: float) -> str:
+    """``, step N (RUN/metrics.jsonl)`` of the metrics file under ``out_dir`` written last since ``since``, else ""."""
+    import json
+
+    files = [f for f in out_dir.rglob("metrics.jsonl") if f.stat().st_mtime >= since]
+    if not files:
+        return ""
+    newest = max(files, key=lambda f: f.stat().st_mtime)
+    with open(newest, "rb") as f:
+        f.seek(max(0, f.seek(0, 2) - 4096))
+        lines = f.read().decode("utf-8", "replace").strip().splitlines()
+    try:
+        row = json.loads(lines[-1])
+    except (IndexError, ValueError):
+        return ""
+    step = row.get("step", row.get("learner/updates"))
+    return "" if step is None else f", step {step:g} ({newest.relative_to(out_dir)})"
+
+
+@contextlib.contextmanager
+def progress_lines(title: str, out_dir: Path, every_s: float = PROGRESS_EVERY_S, enabled: bool | None = None):
+    """While the block runs, print ``.. TITLE: still running, N s[, step S (file)]`` every ``every_s`` seconds
+    (default on when stdout is not a terminal, where no progress bar shows)."""
+    enabled = (not sys.stdout.isatty()) if enabled is None else enabled
+    done = threading.Event()
+    start, wall_start = time.monotonic(), time.time()
+
+    def beat() -> None:
+        while not done.wait(every_s):
+            print(f".. {title}: still running, {time.monotonic() - start:.0f} s{_newest_step(out_dir, wall_start)}",
+                  flush=True)
+    thread = threading.Thread(target=beat, daemon=True, name="demo-progress")
+    if enabled:
+        thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        if enabled:
+            thread.join()
+
+
 def cmd_demo(args) -> int:
     from lsp_core.runio import write_json
 
@@ -40,7 +88,8 @@ def cmd_demo(args) -> int:
         print(f"\n== [{index}/{len(steps)}] {title} ==", flush=True)
         start = time.time()
         try:
-            result = fn(args, out_dir)
+            with progress_lines(title, out_dir):
+                result = fn(args, out_dir)
         except Exception as exc:  # report and stop: later stages build on earlier ones
             traceback.print_exc()
             summary["steps"][title] = {"error": f"{type(exc).__name__}: {exc}"}
