@@ -54,7 +54,7 @@ class HumanoidTaskEnv(gym.Env):
 
     ``reset(seed=s)`` re-seeds (same seed, same episode); ``step`` returns the episode's last
     observation when it ends (call ``reset`` next, as Gymnasium expects). Task config fields go in
-    as keyword arguments, e.g. ``gym.make("lsp/Tracking-v0", store="runs/x/data")``.
+    as keyword arguments, e.g. ``gym.make("lsp/Tracking-v0", store="runs/data/mocap", vae_run="runs/demo/models")``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 33}

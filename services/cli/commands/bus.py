@@ -68,12 +68,12 @@ def register(cli) -> None:
     p.add_argument("--id", default="0", help="router id in alive/router/<id>")
 
     p = cli.top("actor", cmd_actor, help="one actor process: step M envs, publish unrolls on traj/<id>",
-                example="lsp actor --id 0 --namespace run1 --connect tcp/127.0.0.1:7447 --data runs/store")
+                example="lsp actor --id 0 --namespace run1 --connect tcp/127.0.0.1:7447 --data runs/data/mocap")
     _actor_flags(p)
     p.add_argument("--id", type=int, required=True, help="actor id (traj/<id>; seeds derive from it)")
 
     p = cli.top("actors", cmd_actors, help="a local pool of N actor processes (restarted when they die)",
-                example="lsp actors --count 4 --start-id 2 --namespace run1 --data runs/store")
+                example="lsp actors --count 4 --start-id 2 --namespace run1 --data runs/data/mocap")
     _actor_flags(p, pool=True)
     p.add_argument("--count", type=int, required=True, help="number of actor processes")
     p.add_argument("--start-id", type=int, default=0, help="id of the first actor")
@@ -82,13 +82,13 @@ def register(cli) -> None:
     _highlevel_flags(p)
 
     p = cli.top("learner", cmd_learner, help="learner service: V-MPO on unrolls from traj/*, weights on weights/<policy>",
-                example="lsp learner --namespace run1 --run-dir runs/run1 --preset tiny --data runs/store")
+                example="lsp learner --namespace run1 --run-dir runs/run1 --preset tiny --data runs/data/mocap")
     _learner_flags(p)
     add_bus_flags(p)
     _env_flags(p)
 
     p = cli.top("up", cmd_up, help="start router, learner and N actors on this machine; restart what dies",
-                example="lsp up --namespace run1 --actors 2 --envs-per-actor 16 --preset tiny --data runs/store")
+                example="lsp up --namespace run1 --actors 2 --envs-per-actor 16 --preset tiny --data runs/data/mocap")
     _up_flags(p)
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses",
@@ -111,7 +111,7 @@ def register(cli) -> None:
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
     p = cli.command("bench", "pool", cmd_bench_pool, help="env steps/s of an actor pool publishing to a validating learner",
-                    example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/store --json")
+                    example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/data/mocap --json")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--seconds", type=float, default=20.0, help="measuring time")
@@ -122,7 +122,7 @@ def register(cli) -> None:
 
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
                     "evaluates before/after on fixed seeds (App. C.3)",
-                    example="lsp train lowlevel --preset tiny --data runs/store --run-dir runs/lowlevel_tiny")
+                    example="lsp train lowlevel --preset tiny --data runs/data/mocap --run-dir runs/lowlevel_tiny")
     add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget; cpu: warm start, then V-MPO, "
                     "docs/CONTRACTS.md)", STAGE_PRESETS["lowlevel"],
                     "the V-MPO learner")

@@ -8,19 +8,19 @@ from services.cli.common import DATA_ENV, add_data_flag, print_json, resolve_dat
 
 def register(cli) -> None:
     p = cli.command("data", "import", cmd_import, help="import CMU AMC / exp-map / DeepMimic clips into a clip store",
-                    example="lsp data import ~/cmu-mocap --out runs/store")
+                    example="lsp data import ~/cmu-mocap --out runs/data/cmu-mocap")
     p.add_argument("sources", nargs="*", help=f"files or folders (default: ${DATA_ENV})")
     p.add_argument("--out", required=True, help="clip store directory (created or merged into)")
     p.add_argument("--json", action="store_true", help="print a JSON report on the last line")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = cli.command("data", "stats", cmd_stats, help="summarise a clip store (or import raw clips first)",
-                    example="lsp data stats --data runs/store --json")
+                    example="lsp data stats --data runs/data/cmu-mocap --json")
     add_data_flag(p)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
     p = cli.command("data", "show", cmd_show, help="draw a clip: root path from above and stick figures",
-                    example="lsp data show 02_01 --data runs/store --out 02_01.png")
+                    example="lsp data show 02_01 --data runs/data/cmu-mocap --out 02_01.png")
     p.add_argument("clip_id", help="clip id as in the store's index.json, e.g. 02_01")
     add_data_flag(p)
     p.add_argument("--out", required=True, help="PNG file")

@@ -12,7 +12,7 @@ def register(cli) -> None:
     p = cli.command("eval", "lowlevel", cmd_eval_lowlevel,
                     help="zero action, the open-loop reference controller, the untrained and the trained pi_lo on the same "
                          "fixed starts of held-out clips, per tag (walk, run, jump, turn, all); PNG (Sec. 2.3, Sec. 4)",
-                    example="lsp eval lowlevel --run-dir runs/lowlevel_cpu --data runs/store --curve --json")
+                    example="lsp eval lowlevel --run-dir runs/lowlevel_cpu --data runs/data/mocap --curve --json")
     p.add_argument("--run-dir", required=True, metavar="DIR",
                    help="low-level run directory (checkpoints/learner_<version>.pt; version 0 is the untrained policy)")
     add_data_flag(p, help="clip store with latents (default: $LSP_DATA)")

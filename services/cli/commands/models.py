@@ -272,17 +272,17 @@ def _refusing(func):
 
 def register(cli) -> None:
     p = cli.command("train", "vae", _refusing(cmd_train_vae), help="train the convolutional VAE (App. C.1)",
-                    example="lsp train vae --preset tiny --data runs/store --run-dir runs/vae")
+                    example="lsp train vae --preset tiny --data runs/data/mocap --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--out", dest="run_dir", required=True, metavar="DIR", help="the run directory")
     _add_train_flags(p)
     p = cli.top("encode", _refusing(cmd_encode), help="write per-clip VAE latents (mu, std) into <run-dir>/latents",
-                example="lsp encode --run-dir runs/vae --data runs/store")
+                example="lsp encode --run-dir runs/vae --data runs/data/mocap")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="VAE run directory")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p = cli.command("train", "prior", _refusing(cmd_train_prior), help="train the latent space prior (Section 2.2, App. C.2)",
-                    example="lsp train prior --preset tiny --data runs/store --run-dir runs/vae")
+                    example="lsp train prior --preset tiny --data runs/data/mocap --run-dir runs/vae")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
                    help="run directory of the VAE (latents encoded with `lsp encode`); the prior is written there")
@@ -293,13 +293,13 @@ def register(cli) -> None:
     p.add_argument("--name", default=None, help="checkpoint name (default: prior / lstm_prior by --kind)")
     _add_train_flags(p)
     p = cli.command("eval", "vae", _refusing(cmd_eval_vae), help="held-out joint error and root drift; plots",
-                    example="lsp eval vae --run-dir runs/vae --data runs/store --json")
+                    example="lsp eval vae --run-dir runs/vae --data runs/data/mocap --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR", help="the VAE run directory")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p = cli.command("eval", "prior", _refusing(cmd_eval_prior),
                     help="held-out NLL of GMM-8 vs Gaussian vs LSTM; samples; plots",
-                    example="lsp eval prior --run-dir runs/vae --data runs/store --samples 20 --json")
+                    example="lsp eval prior --run-dir runs/vae --data runs/data/mocap --samples 20 --json")
     add_data_flag(p, help="clip store directory (default: $LSP_DATA)")
     p.add_argument("--run-dir", "--run", dest="run_dir", required=True, metavar="DIR",
                    help="the run directory with vae.pt and prior.pt")
