@@ -8,6 +8,7 @@ before a child runs (a bad ``--learner-arg``) makes that child exit with
 """
 from __future__ import annotations
 
+import os
 import re
 import socket
 from pathlib import Path
@@ -40,8 +41,11 @@ def check_endpoint(endpoint: str, must_be_free: bool) -> None:
     if must_be_free and proto == "tcp":
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         with socket.socket(family) as sock:
+            if os.name == "posix":   # as the router's listener binds: TIME-WAIT sockets of a stopped run do not count
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 sock.bind((host, port))
+                sock.listen(1)       # a port someone listens on is refused here even with SO_REUSEADDR
             except OSError as exc:
                 raise ConfigError(f"--listen {endpoint}: cannot listen there ({exc.strerror}); is a router already "
                                   "running? use it with --no-router, or pick another port") from None
@@ -84,7 +88,19 @@ def check_store(args) -> None:
         raise ConfigError(str(exc)) from None
     except Exception as exc:               # a damaged store: name it, do not start five children on it
         raise ConfigError(f"--data: the clip store cannot be opened: {exc}") from None
-    if getattr(args, "latents", "auto") == "yes" and not store.has_latents():
+    vae_run = getattr(args, "vae_run_dir", None)
+    if vae_run and getattr(args, "latents", "auto") != "no":       # the pair is refused here, before any child starts
+        from lsp_core.mocap.store import LatentsMismatch, MissingLatentsError
+
+        pair, view = f"--data {store.path} with --vae-run-dir {Path(vae_run).resolve()}", store.with_latents(vae_run)
+        try:
+            view.latents_meta(vae_run)
+        except (LatentsMismatch, MissingLatentsError) as exc:
+            raise ConfigError(f"{pair}: {exc}") from None
+        if not view.has_latents():
+            raise ConfigError(f"{pair}: some clips of the store have no latents in {view.latents_dir}; run "
+                              f"`lsp encode --run-dir {Path(vae_run).resolve()} --data {store.path}`")
+    elif getattr(args, "latents", "auto") == "yes" and not store.has_latents():
         raise ConfigError(f"--latents yes, but {store.path} holds no latents (write them with `lsp encode`)")
 
 

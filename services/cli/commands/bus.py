@@ -77,12 +77,12 @@ def register(cli) -> None:
     p.add_argument("--id", default="0", help="router id in alive/router/<id>")
 
     p = cli.top("actor", cmd_actor, help="one actor process: step M envs, publish unrolls on traj/<id>",
-                example="lsp actor --id 0 --namespace run1 --connect tcp/127.0.0.1:7447 --data runs/store")
+                example="lsp actor --id 0 --namespace run1 --connect tcp/127.0.0.1:7447 --data runs/data/mocap")
     _actor_flags(p)
     p.add_argument("--id", type=int, required=True, help="actor id (traj/<id>; seeds derive from it)")
 
     p = cli.top("actors", cmd_actors, help="a local pool of N actor processes (restarted when they die)",
-                example="lsp actors --count 4 --start-id 2 --namespace run1 --data runs/store")
+                example="lsp actors --count 4 --start-id 2 --namespace run1 --data runs/data/mocap")
     _actor_flags(p, pool=True)
     p.add_argument("--count", type=int, required=True, help="number of actor processes")
     p.add_argument("--start-id", type=int, default=0, help="id of the first actor")
@@ -91,13 +91,13 @@ def register(cli) -> None:
     _highlevel_flags(p)
 
     p = cli.top("learner", cmd_learner, help="learner service: V-MPO on unrolls from traj/*, weights on weights/<policy>",
-                example="lsp learner --namespace run1 --run-dir runs/run1 --preset tiny --data runs/store")
+                example="lsp learner --namespace run1 --run-dir runs/run1 --preset tiny --data runs/data/mocap")
     _learner_flags(p)
     add_bus_flags(p)
     _env_flags(p)
 
     p = cli.top("up", cmd_up, help="start router, learner and N actors on this machine; restart what dies",
-                example="lsp up --namespace run1 --actors 2 --envs-per-actor 16 --preset tiny --data runs/store")
+                example="lsp up --namespace run1 --actors 2 --envs-per-actor 16 --preset tiny --data runs/data/mocap")
     _up_flags(p)
 
     p = cli.top("status", cmd_status, help="alive services, env steps/s, learner updates/s, version lag, losses",
@@ -132,7 +132,7 @@ def register(cli) -> None:
     _env_flags(p)
 
     p = cli.command("bench", "pool", cmd_bench_pool, help="env steps/s of an actor pool publishing to a validating learner",
-                    example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/store --json")
+                    example="lsp bench pool --actors 2 --envs-per-actor 16 --seconds 20 --data runs/data/mocap --json")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--seconds", type=float, default=20.0, help="measuring time")
@@ -143,7 +143,7 @@ def register(cli) -> None:
 
     p = cli.command("train", "lowlevel", cmd_train_lowlevel, help="V-MPO low-level policy with 2 actors through the router; "
                     "evaluates before/after on fixed seeds (App. C.3)",
-                    example="lsp train lowlevel --preset tiny --data runs/store --run-dir runs/lowlevel_tiny")
+                    example="lsp train lowlevel --preset tiny --data runs/data/mocap --run-dir runs/lowlevel_tiny")
     add_preset_flag(p, "tiny", "V-MPO preset (sizes, envs per actor, time budget; cpu: warm start, then V-MPO, "
                     "docs/CONTRACTS.md)", STAGE_PRESETS["lowlevel"],
                     "the V-MPO learner")
@@ -424,17 +424,23 @@ def cmd_train_lowlevel(args) -> int:
     return 0 if result.get("improved", False) or args.preset != "tiny" else 1
 
 
+DEMO_LOWLEVEL_UPDATES = 100    # V-MPO updates of the demo's run (about 40 s on 2 quiet cores; --quick: a quarter)
+DEMO_HANG_GUARD_S = 600.0      # wall clock only against a hang: a busy machine is slower, never failed for it
+
+
 def demo_lowlevel(args, out_dir: Path) -> dict:
-    """A short distributed low-level run: router, V-MPO learner and 2 actors as processes."""
+    """A short distributed low-level run: router, V-MPO learner and 2 actors as processes, for a number of
+    learner updates (work, not wall seconds: a busy machine takes longer and still passes)."""
     from services.launch import lowlevel_runs as lowlevel
 
     args.data = getattr(args, "store", None) or getattr(args, "data", None)
     args.task, args.latents = "tracking", "auto"
     args.vae_run_dir = getattr(args, "models_run", None)  # the demo's tiny VAE (models step) and its latents, if it ran
     args.preset, args.actors, args.envs_per_actor = "tiny", 2, 4
-    args.updates, args.seconds, args.run_dir = None, demo_budget(args, 45.0), str(out_dir / "lowlevel")
+    args.updates, args.seconds = demo_budget(args, DEMO_LOWLEVEL_UPDATES), DEMO_HANG_GUARD_S
+    args.run_dir = str(out_dir / "lowlevel")
     start = time.monotonic()
-    result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args), evaluate_steps=60)
+    result = lowlevel.train_lowlevel(args, _store_path(args), _task_kwargs(args), evaluate_steps=60, hang_guard=True)
     result["wall_s"] = round(time.monotonic() - start, 1)
     return result
 
