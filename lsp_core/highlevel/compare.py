@@ -6,6 +6,12 @@ their spread, and the mean over every evaluation point (``auc_return``, area und
 beside ``none`` gets its paired difference to ``none`` over seeds with a t- and a bootstrap interval
 (:func:`paired_difference`), and ``_budget`` says what each run spent.
 ``plot_curves`` writes the PNG (one curve per method, shaded +-1 std over seeds).
+
+The primary statistic is ``late_return``: per seed, the mean evaluation return over the evaluation points of the
+curve's second half (samples > half the budget), with its paired differences ``late_vs_<baseline>``; a single
+final evaluation is noisy when every curve sits at the untrained level until late in the run. With ``results_dir``
+each finished (method, seed) curve is stored as ``<results_dir>/runs/<method>/seed_<s>.json`` and reused when the
+comparison runs again, so a study can span several working periods.
 """
 from __future__ import annotations
 
@@ -61,6 +67,13 @@ def paired_difference(returns, baseline, level: float = 0.95, num_resamples: int
     return out
 
 
+def late_return(run: list[dict]) -> float:
+    """Mean evaluation return over the points past half of the run's samples (the last point when there is one)."""
+    half = run[-1]["samples"] / 2
+    late = [p["mean_return"] for p in run if p["samples"] > half] or [run[-1]["mean_return"]]
+    return float(np.mean(late))
+
+
 def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none") -> dict:
     """Per method: final returns per seed, their mean and spread, the mean over the curve (AUC) and the
     samples per run; with ``baseline`` among the methods, every other method also gets ``vs_<baseline>``,
@@ -71,9 +84,11 @@ def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none"
     for method, runs in curves.items():
         finals = [run[-1]["mean_return"] for run in runs]
         auc = [np.mean([p["mean_return"] for p in run]) for run in runs]
+        late = [late_return(run) for run in runs]
         out[method] = {"mean_return": float(np.mean(finals)), "std_return": float(np.std(finals)),
                        "seed_returns": [float(f) for f in finals], "auc_return": float(np.mean(auc)),
-                       "seed_auc": [float(a) for a in auc], "samples": int(runs[0][-1]["samples"])}
+                       "seed_auc": [float(a) for a in auc], "late_return": float(np.mean(late)),
+                       "seed_late": [float(v) for v in late], "samples": int(runs[0][-1]["samples"])}
         if all("train/reward_per_sample" in run[-1] for run in runs):
             out[method]["seed_train_reward"] = [float(run[-1]["train/reward_per_sample"]) for run in runs]
     if baseline in out:
@@ -82,6 +97,7 @@ def summarise(curves: dict[str, list[list[dict]]], baseline: str | None = "none"
             if method != baseline and len(row["seed_returns"]) == len(base["seed_returns"]):
                 row[f"vs_{baseline}"] = paired_difference(row["seed_returns"], base["seed_returns"])
                 row[f"auc_vs_{baseline}"] = paired_difference(row["seed_auc"], base["seed_auc"])
+                row[f"late_vs_{baseline}"] = paired_difference(row["seed_late"], base["seed_late"])
                 if "seed_train_reward" in row and "seed_train_reward" in base:
                     row[f"train_vs_{baseline}"] = paired_difference(row["seed_train_reward"], base["seed_train_reward"])
     return out
@@ -129,18 +145,39 @@ def budget_of(cfg, seeds: list[int]) -> dict:
         "num_envs": cfg.num_envs}
 
 
-def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: dict, log=print) -> tuple[dict, dict]:
+def _stored_run(results_dir: Path | None, method: str, seed: int) -> Path | None:
+    return None if results_dir is None else Path(results_dir) / "runs" / method / f"seed_{seed}.json"
+
+
+def compare(methods: list[str], seeds: list[int], make_cfg, make_task, models: dict, log=print,
+            results_dir: str | Path | None = None) -> tuple[dict, dict]:
     """Train each method on each seed; returns (summary by method plus ``_budget``, raw curves by method).
 
     ``make_task(num_envs, method)`` builds the task a method runs on (``raw`` needs the physics task
     without pi_lo; every other method the same task with it). Seed s of every method sees the same training
     and evaluation task instances, so the summary's differences to ``none`` are paired by seed.
     """
+    import json
+
+    from lsp_core.runio import config_to_dict, read_json, write_json
+
     curves: dict[str, list[list[dict]]] = {}
     for method in methods:
         for seed in seeds:
             cfg = make_cfg(method)
+            stored = _stored_run(results_dir, method, seed)
+            signature = json.loads(json.dumps(config_to_dict(cfg), default=str))    # as it reads back from JSON
+            if stored is not None and stored.exists():
+                saved = read_json(stored)
+                if saved.get("config") == signature:
+                    log(f"compare: {method} seed {seed}: reusing {stored}")
+                    curves.setdefault(method, []).append(saved["curve"])
+                    continue
+                log(f"compare: {stored} was run with another config; running it again")
             trainer = harness.HighLevelTrainer(cfg, lambda n, m=method: make_task(n, m), seed,
                                                prior_sources_for(method, models, seed), log)
-            curves.setdefault(method, []).append(trainer.run())
+            curve = trainer.run()
+            if stored is not None:
+                write_json(stored, {"method": method, "seed": seed, "config": signature, "curve": curve})
+            curves.setdefault(method, []).append(curve)
     return {**summarise(curves), "_budget": budget_of(make_cfg(methods[0]), seeds)}, curves

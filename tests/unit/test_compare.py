@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from lsp_core.highlevel.compare import summarise
+from lsp_core.highlevel.compare import late_return, summarise
 from services import cli
 
 torch.set_num_threads(1)
@@ -19,6 +19,14 @@ def test_summarise_hand_computed():
                     [{"samples": 0, "mean_return": 1.0}, {"samples": 10, "mean_return": 4.0}]]}
     row = summarise(curves)["a"]
     assert row["mean_return"] == 3.0 and row["std_return"] == 1.0 and row["auc_return"] == 1.75 and row["samples"] == 10
+
+
+def test_late_return_is_the_mean_over_the_second_half_of_the_curve():
+    run = [{"samples": s, "mean_return": r} for s, r in ((0, 9.0), (10, 1.0), (20, 2.0), (30, 4.0), (40, 6.0))]
+    assert late_return(run) == 5.0                         # the points past 20 of 40 samples: 4 and 6
+    curves = {"none": [run, [{**p, "mean_return": 0.0} for p in run]], "explore": [run, run]}
+    summary = summarise(curves)
+    assert summary["none"]["seed_late"] == [5.0, 0.0] and summary["explore"]["late_vs_none"]["per_seed"] == [0.0, 5.0]
 
 
 def test_summarise_pairs_each_method_with_none_by_seed():
@@ -71,6 +79,13 @@ def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     saved = json.loads((tmp_path / "curves.json").read_text())
     assert saved["curves"]["explore"][0][-1]["explore/prior_steps"] > 0
     assert len(last["explore"]["train_vs_none"]["per_seed"]) == 1 and last["none"]["seed_train_reward"][0] >= 0
+    stored = json.loads((tmp_path / "runs" / "explore" / "seed_0.json").read_text())
+    assert stored["curve"] == saved["curves"]["explore"][0]
+    # run again: both (method, seed) runs are read back instead of trained, with the same summary
+    assert cli.main(["compare", "--vae-run-dir", str(run), "--task", "gototargets", "--methods", "none,explore",
+                     "--seeds", "1", "--samples", "2100", "--run-dir", str(tmp_path), "--json"]) == 0
+    again = capsys.readouterr().out
+    assert again.count("reusing") == 2 and json.loads(again.strip().splitlines()[-1])["explore"] == last["explore"]
 
 
 def test_compare_refuses_unknown_method_and_missing_prior(tiny_models, tmp_path):

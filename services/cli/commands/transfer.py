@@ -201,8 +201,9 @@ def cmd_compare(args) -> int:
     models = _load(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     make_cfg, make_task = _makers(args, models)
-    summary, curves = compare(methods, list(range(args.seed, args.seed + args.seeds)), make_cfg, make_task, models)
     out = Path(args.run_dir or Path(args.vae_run_dir or args.lowlevel_run_dir) / "compare")
+    summary, curves = compare(methods, list(range(args.seed, args.seed + args.seeds)), make_cfg, make_task, models,
+                              results_dir=out)
     png = plot_curves(curves, out / "plots" / f"compare_{args.task}.png", f"{args.task} ({args.low_level} low level)")
     write_json(out / "curves.json", {"summary": summary, "curves": curves})
     summary_out = {**summary, "_plot": str(png), "_low_level": args.low_level, "_preset": args.preset,
@@ -215,10 +216,12 @@ def cmd_compare(args) -> int:
         row = summary[method]
         seeds = ", ".join(f"{r:.3f}" for r in row["seed_returns"])
         print(f"{method}: mean return {row['mean_return']:.3f} +- {row['std_return']:.3f} over {args.seeds} seeds "
-              f"[{seeds}] (auc {row['auc_return']:.3f})")
+              f"[{seeds}] (auc {row['auc_return']:.3f}, second-half mean {row['late_return']:.3f})")
     for method in methods:
+        if "late_vs_none" in summary[method]:
+            print("second-half mean: " + describe_difference(method, "none", summary[method]["late_vs_none"]))
         if "vs_none" in summary[method]:
-            print(describe_difference(method, "none", summary[method]["vs_none"]))
+            print("final evaluation: " + describe_difference(method, "none", summary[method]["vs_none"]))
         if "train_vs_none" in summary[method]:
             train = describe_difference(method, "none", summary[method]["train_vs_none"], "+.2e")
             print(f"  reward per training sample: {train}")
