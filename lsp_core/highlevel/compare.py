@@ -29,7 +29,7 @@ def prior_sources_for(method: str, models: dict, seed: int):
         need = {"lstm": "an LSTM prior (lstm_prior.pt in --vae-run-dir)",
                 "dataset": "a clip store (--data) for the dataset prior", "prior": "a prior"}[key]
         raise ValueError(f"method {method!r} needs {need}")
-    return integ.LocalPrior(models[key], seed)
+    return integ.LocalPrior(models[key], seed + integ.PRIOR_SEED_OFFSET)  # apart from the trainer's torch stream
 
 
 def paired_difference(returns, baseline, level: float = 0.95, num_resamples: int = 10_000, seed: int = 0) -> dict:

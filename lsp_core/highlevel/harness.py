@@ -177,9 +177,9 @@ class TransferStepper:
     """One step of every env of a transfer task with options, Explore and the latent history (Sec. 3),
     shared by :class:`HighLevelTrainer` and the distributed high-level actor.
 
-    ``step(choose, samples)``: envs whose option ended get a first latent ``choose(obs [m,O]) -> [m,D]``,
-    the option controller executes, Explore may substitute prior latents (eps at ``samples``), the task
-    steps; returns (step-conditioned transitions of the options that ended, reward [n], ended [n]).
+    ``step(choose, samples, warmup)``: envs whose option ended get a first latent ``choose(obs [m,O]) -> [m,D]``,
+    the option controller executes, Explore may substitute prior latents (eps at ``samples``; ``warmup``: the
+    high level acts without a policy yet, App. C.4), the task steps; returns (step-conditioned transitions of the options that ended, reward [n], ended [n]).
     ``history`` (:class:`~lsp_core.highlevel.integrations.LatentHistory`) holds the last ``context`` latents;
     an env that was just reset has none, so its prior queries see the start token only.
     """
@@ -193,14 +193,14 @@ class TransferStepper:
         self.history = integ.LatentHistory(n, context, dim)
         self.obs = task.reset(seeds)
 
-    def step(self, choose, samples: int) -> tuple[list[dict], np.ndarray, np.ndarray]:
+    def step(self, choose, samples: int, warmup: bool = False) -> tuple[list[dict], np.ndarray, np.ndarray]:
         rows = np.flatnonzero(self.ctrl.needs_decision)
         if len(rows):
             self.ctrl.begin(rows, choose(self.obs[rows]), self.history.latents[rows], self.history.lengths[rows])
         decision = self.ctrl.plan[:, 0].copy()
         z, step_index = self.ctrl.next()
         if self.explore is not None:
-            z, _ = self.explore.select(z, self.history.latents, samples, self.history.lengths)
+            z, _ = self.explore.select(z, self.history.latents, samples, self.history.lengths, warmup)
         stored = z if self.k == 1 else decision
         obs2, reward, term, trunc, info = self.task.step(z)
         ended = term | trunc
@@ -236,7 +236,10 @@ class HighLevelTrainer:
         sac_cfg = dataclasses.replace(cfg.sac, option_length=cfg.option_length)
         self.learner = SACLearner(sac_cfg, self.task.obs_dim, dim, seed)
         self.replay = make_replay(cfg, self.task.obs_dim, dim)
-        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, seed) if row.integration == "explore" else None
+        self.explore = None
+        if row.integration == "explore":   # its own stream, as the distributed actor's (not the warm-up latents')
+            self.explore = integ.Explore(integ.explore_variant(cfg.explore, row.explore_variant), prior_source, n, dim,
+                                         seed + integ.EXPLORE_SEED_OFFSET)
         self.regularize = integ.Regularize(cfg.regularize, prior_source) if row.integration == "regularize" else None
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
@@ -254,7 +257,7 @@ class HighLevelTrainer:
         return self.learner.policy.act(torch.as_tensor(obs), False, self.generator).numpy()
 
     def _env_step(self) -> None:
-        rows, reward, _ = self.stepper.step(self._choose, self.samples)
+        rows, reward, _ = self.stepper.step(self._choose, self.samples, self.samples < self.cfg.sac.warmup_samples)
         self.train_reward += float(np.sum(reward))
         if rows:
             self.replay.add(**{k: np.stack([r[k] for r in rows]) for k in rows[0]})

@@ -1,7 +1,8 @@
 """The three ways a latent space prior helps the high-level policy (paper Section 3), plus baselines.
 
 - :class:`Explore` (Sec. 3.1): with probability eps (annealed) an env follows a prior sample for
-  k ~ Poisson(lambda) steps, conditioned on its last c executed latents.
+  k ~ Poisson(lambda) steps, conditioned on its last c executed latents; :func:`released_explore` is the
+  authors' released variant (prior segments through the warm-up and at each episode start, k = Poisson + 1 <= 64).
 - Regularize (Sec. 3.2): the policy loss gains delta * -log pi_hi(z0 | s), z0 ~ prior(. | last c
   latents before s); :class:`Regularize` draws z0 for a replay batch and anneals delta.
 - :class:`OptionController` (Sec. 3.3): the policy picks the first latent, the prior continues it
@@ -24,6 +25,7 @@ checkpoint with its sample count continues them where they were. A *prior source
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,17 +53,49 @@ class LinearSchedule:
         return self.start + (self.end - self.start) * frac
 
 
+EXPLORE_SEED_OFFSET = 1_000_003  # Explore's rng seed = run seed + this: a stream apart from the warm-up latents
+PRIOR_SEED_OFFSET = 2_000_029    # an in-process prior's generator: apart from the policy's action noise
+
+
 @dataclass(frozen=True)
 class ExploreConfig:
-    """z-prior Explore (Sec. 3.1, App. C.4 ablations)."""
+    """z-prior Explore (Sec. 3.1, App. C.4 ablations). The defaults are the paper's text; :func:`released_explore`
+    gives the variant of the authors' released code (docs/CONTRACTS.md "Explore, two readings")."""
 
     eps_start: float = 0.1  # App. ablations: eps 0.1
     eps_anneal_samples: int = 10_000_000  # annealed to 0 over 10M samples
     poisson_lambda: float = 5.0  # k ~ Poisson(lambda = 5)
+    length_offset: int = 0  # segment length k = Poisson(lambda) + offset (released code: + 1, never empty)
+    max_length: int | None = None  # k capped here (released code: 64, the prior's context); None: no cap
+    warmup_prior: bool = False  # released code: during SAC warm-up every idle env follows prior segments
+    segment_at_reset: bool = False  # released code: a prior segment at every episode start while eps anneals
 
     def __post_init__(self) -> None:
         if not 0 <= self.eps_start <= 1 or self.poisson_lambda <= 0:
             raise ValueError(f"ExploreConfig needs 0 <= eps_start <= 1 and poisson_lambda > 0, got {self}")
+        if self.length_offset < 0:
+            raise ValueError(f"ExploreConfig.length_offset must be >= 0, got {self.length_offset}")
+        if self.max_length is not None and self.max_length < 1:
+            raise ValueError(f"ExploreConfig.max_length must be >= 1 or None, got {self.max_length}")
+
+
+RELEASED_MAX_LENGTH = 64  # the released Explore caps segments at the prior's sample length (64 latents)
+EXPLORE_VARIANTS = ("paper", "released")
+
+
+def released_explore(cfg: ExploreConfig) -> ExploreConfig:
+    """Explore as the authors' released code runs it (Sec. 3.1 there): prior segments throughout the SAC warm-up,
+    one forced at every episode start while eps anneals, length Poisson(lambda) + 1 capped at 64; eps, lambda and
+    the annealing stay those of ``cfg``."""
+    return dataclasses.replace(cfg, length_offset=1, max_length=RELEASED_MAX_LENGTH, warmup_prior=True,
+                               segment_at_reset=True)
+
+
+def explore_variant(cfg: ExploreConfig, variant: str) -> ExploreConfig:
+    """``cfg`` as the method table's Explore ``variant`` reads it: "paper" (as given) or "released"."""
+    if variant not in EXPLORE_VARIANTS:
+        raise ValueError(f"Explore variant {variant!r} is not one of {EXPLORE_VARIANTS}")
+    return released_explore(cfg) if variant == "released" else cfg
 
 
 @dataclass(frozen=True)
@@ -164,9 +198,12 @@ class LatentHistory:
 class Explore:
     """Per-env eps-greedy switching between the policy and prior sequences (Sec. 3.1).
 
-    ``select(policy_z [n,D], history [n,c,D], samples, lengths [n] | None) -> (z [n,D], from_prior [n] bool)``:
-    a new prior segment is conditioned on an env's last c latents (its real ones only, ``lengths``);
-    ``reset(rows)`` drops queued prior latents of envs whose episode ended.
+    ``select(policy_z [n,D], history [n,c,D], samples, lengths [n] | None, warmup=False) -> (z [n,D], from_prior [n] bool)``:
+    an idle env starts a prior segment with probability eps(samples), of k = Poisson(lambda) + ``length_offset``
+    latents (at most ``max_length``; k = 0 starts none), conditioned on its last c latents (its real ones only,
+    ``lengths``). ``warmup`` (the high level acts without a policy, App. C.4) makes every idle env start one when
+    ``warmup_prior``; with ``segment_at_reset`` an env starts one at each episode start while eps anneals.
+    ``reset(rows)`` drops queued prior latents of envs whose episode ended (their next step is an episode start).
     """
 
     def __init__(self, cfg: ExploreConfig, prior_source, num_envs: int, latent_dim: int, seed: int = 0) -> None:
@@ -174,17 +211,31 @@ class Explore:
         self.eps = LinearSchedule(cfg.eps_start, 0.0, cfg.eps_anneal_samples)
         self.rng = np.random.default_rng(seed)
         self.queue = [np.zeros((0, latent_dim), np.float32) for _ in range(num_envs)]
+        self.episode_start = np.ones(num_envs, bool)
         self.counts = {"explore/prior_steps": 0, "explore/policy_steps": 0, "explore/segments": 0, "explore/prior_failures": 0}
 
     def reset(self, rows) -> None:
         for i in np.atleast_1d(rows):
             self.queue[int(i)] = self.queue[int(i)][:0]
+            self.episode_start[int(i)] = True
 
-    def _start_sequences(self, history: np.ndarray, samples: int, real) -> None:
+    def _segment_length(self) -> int:
+        k = int(self.rng.poisson(self.cfg.poisson_lambda)) + self.cfg.length_offset
+        return k if self.cfg.max_length is None else min(k, self.cfg.max_length)
+
+    def _starts(self, samples: int, warmup: bool) -> list[int]:
+        """Idle envs that start a segment now: all during warm-up (``warmup_prior``), those at an episode start
+        (``segment_at_reset``, while eps anneals), else each with probability eps (one draw per remaining idle env)."""
         idle = [i for i in range(self.n) if len(self.queue[i]) == 0]
+        if warmup and self.cfg.warmup_prior:
+            return idle
+        forced = self.cfg.segment_at_reset and samples < self.cfg.eps_anneal_samples
         eps = self.eps(samples)
-        starts = [i for i in idle if self.rng.random() < eps]
-        lengths = {i: int(self.rng.poisson(self.cfg.poisson_lambda)) for i in starts}
+        return [i for i in idle if (forced and self.episode_start[i]) or self.rng.random() < eps]
+
+    def _start_sequences(self, history: np.ndarray, samples: int, real, warmup: bool) -> None:
+        starts = self._starts(samples, warmup)
+        lengths = {i: self._segment_length() for i in starts}
         starts = [i for i in starts if lengths[i] > 0]
         if not starts:
             return
@@ -199,8 +250,10 @@ class Explore:
             self.queue[i] = np.asarray(seqs[row, :lengths[i]], np.float32)
         self.counts["explore/segments"] += len(starts)
 
-    def select(self, policy_z: np.ndarray, history: np.ndarray, samples: int, lengths=None) -> tuple[np.ndarray, np.ndarray]:
-        self._start_sequences(history, samples, lengths)
+    def select(self, policy_z: np.ndarray, history: np.ndarray, samples: int, lengths=None,
+               warmup: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        self._start_sequences(history, samples, lengths, warmup)
+        self.episode_start[:] = False
         z = np.array(policy_z, np.float32, copy=True)
         from_prior = np.zeros(self.n, bool)
         for i in range(self.n):

@@ -14,7 +14,10 @@ method is built from, so no caller keeps its own list:
   action repeat x2);
 - ``distributed``: whether ``lsp up --algo sac`` runs it (the prior-kind ablations and raw-action SAC are
   in-process only);
-- ``raw_actions``: SAC on the 56 actuator commands without pi_lo (physics tasks only).
+- ``raw_actions``: SAC on the 56 actuator commands without pi_lo (physics tasks only);
+- ``explore_variant``: how Explore reads Sec. 3.1 (:func:`~lsp_core.highlevel.integrations.explore_variant`):
+  ``paper``, the paper's text (the default), or ``released``, the authors' released code (prior segments
+  through the warm-up and at every episode start, length Poisson(lambda) + 1 capped at 64).
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ class Method:
     option_length: int = 1
     distributed: bool = True
     raw_actions: bool = False
+    explore_variant: str = "paper"
     help: str = ""
 
     @property
@@ -48,6 +52,8 @@ class Method:
 _ROWS = (
     Method("none", "none", help="plain SAC in the latent space"),
     Method("explore", "explore", actor_prior=True, prior_kind="prior", help="Sec. 3.1: follow prior samples"),
+    Method("explore-released", "explore", actor_prior=True, prior_kind="prior", explore_variant="released",
+           help="Sec. 3.1 as the released code: prior segments in warm-up and at each episode start, Pois+1 <= 64"),
     Method("regularize", "regularize", learner_prior=True, prior_kind="prior",
            help="Sec. 3.2: delta * -log pi(z0|s), z0 from the prior"),
     Method("options", "options", actor_prior=True, prior_kind="prior", option_length=2,

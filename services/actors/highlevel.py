@@ -14,7 +14,8 @@ queries see the start token only.
 Methods (``--method``; the in-process twin is :mod:`lsp_core.highlevel.harness`):
 
 - ``none``: plain SAC; ``explore`` (Sec. 3.1): :class:`~lsp_core.highlevel.integrations.Explore` with the
-  prior service as its source; eps is annealed over the *global* sample count, the learner's count
+  prior service as its source (``explore-released``: the released code's variant, whose warm-up is while the actor
+  holds version 0); eps is annealed over the *global* sample count, the learner's count
   broadcast in the weights (``schedule["samples"]``) plus this actor's steps since those weights.
 - ``options`` (Sec. 3.3) / ``repeat`` (action-repeat baseline): an
   :class:`~lsp_core.highlevel.integrations.OptionController` of length k (the learner's
@@ -156,8 +157,9 @@ class HighLevelStepper:
         self.cfg, self.task, self.k, self.gamma, self.context = cfg, task, option_length, gamma, prior_context
         self.continuation = RepeatOnFailure(prior_source) if row.continuation == "prior" else None
         opts = integ.OptionsConfig(option_length, row.continuation)
-        explore_seed = cfg.seed + 1_000_003                         # a stream apart from the warm-up latents
-        self.explore = integ.Explore(cfg.explore, prior_source, n, dim, explore_seed) if row.integration == "explore" else None
+        explore_seed = cfg.seed + integ.EXPLORE_SEED_OFFSET          # a stream apart from the warm-up latents
+        explore_cfg = integ.explore_variant(cfg.explore, row.explore_variant)
+        self.explore = integ.Explore(explore_cfg, prior_source, n, dim, explore_seed) if row.integration == "explore" else None
         self.stepper = TransferStepper(task, integ.OptionController(opts, n, dim, self.continuation), self.explore,
                                        prior_context, gamma, [cfg.seed * 100_003 + i for i in range(n)])
         self.episodes = EpisodeStats(n)
@@ -172,7 +174,7 @@ class HighLevelStepper:
                 return self.rng.uniform(-1.0, 1.0, (len(obs), self.task.latent_dim)).astype(np.float32)
             return policy.act(torch.as_tensor(obs), deterministic=False, generator=gen).numpy()
 
-        rows, reward, ended = self.stepper.step(choose, samples)
+        rows, reward, ended = self.stepper.step(choose, samples, warmup=policy is None)
         self.episodes.step(reward, ended)
         return rows
 
