@@ -7,7 +7,11 @@ reward -distance, success within ``reach_m`` ends the episode). The character is
 :class:`~lsp_core.highlevel.kinematic_lowlevel.KinematicLowLevel`, so a step costs one batched VAE decode.
 
 High-level observation per env: task observation, the character's heading-frame velocity (2) and the
-last latent (D), as one float32 vector. ``reset(seeds)`` starts every env from its own seed (the
+decoder's latent window (W x D, oldest first; W = ``KinematicLowLevel.window``, 9 for the App. C.1 decoder),
+as one float32 vector of ``obs_dim`` = task + 2 + W D values. The window is the character's state: the
+decoder reads all W latents, so the motion the next latent produces depends on every one of them, and a
+policy or critic that saw only the newest could not tell two states apart that move differently (docs/envs.md,
+"Transfer tasks on the kinematic stand-in"). ``reset(seeds)`` starts every env from its own seed (the
 evaluation protocol's fixed per-instance seeds); episodes that end restart from the env's generator.
 """
 from __future__ import annotations
@@ -36,7 +40,7 @@ class KinematicTask(abc.ABC):
     def __init__(self, low: KinematicLowLevel, cfg: task_config.TaskConfig) -> None:
         self.low, self.cfg, self.n = low, cfg, low.n
         self.latent_dim = low.latent_dim
-        self.obs_dim = self.task_obs_dim + 2 + self.latent_dim
+        self.obs_dim = self.task_obs_dim + 2 + low.window * self.latent_dim
         self.steps = np.zeros(self.n, int)
         self.rngs = [np.random.default_rng(i) for i in range(self.n)]
         self.goals = np.zeros((self.n, 2, 2))
@@ -78,8 +82,9 @@ class KinematicTask(abc.ABC):
         return self.low.yaw
 
     def observe(self) -> np.ndarray:
-        last = self.low.history[:, -1].numpy()
-        return np.concatenate([self._task_obs(), self.low.velocity, last], axis=1).astype(np.float32)
+        """[n, obs_dim]: task observation, heading-frame velocity, the decoder's window [W, D] flattened."""
+        window = self.low.history.reshape(self.n, -1).numpy()
+        return np.concatenate([self._task_obs(), self.low.velocity, window], axis=1).astype(np.float32)
 
     def step(self, z: np.ndarray):
         """-> (obs [n,O] after auto-reset, reward [n], terminated [n], truncated [n], info {key: [n]}).

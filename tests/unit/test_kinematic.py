@@ -130,3 +130,26 @@ def test_kinematic_gototargets_reward_and_heading_frame_observation(tiny_models)
     _, reward, term, trunc, info = task.step(np.zeros((2, 32), np.float32))
     assert reward[1] == 1.0 and reward[0] == 0.0 and np.allclose(task.goals[1, 0], old_next)
     assert not term.any() and not trunc.any()
+
+
+def test_kinematic_observation_holds_the_decoders_window(tiny_models):
+    """The observation ends with the W latents the decoder reads (docs/envs.md): two characters with the same newest
+    latent but different older ones move differently under the same next latent, and their observations differ."""
+    _, vae, _ = tiny_models
+    task = make_kinematic_task("gototargets", vae, 2)
+    w, d = task.low.window, task.latent_dim
+    assert task.obs_dim == 4 + 2 + w * d
+    obs = task.reset([0, 0])                       # same seed: same goals, same rest window
+    assert obs.shape == (2, task.obs_dim) and np.array_equal(obs[0], obs[1])
+    rng = np.random.default_rng(0)
+    older = torch.as_tensor(rng.uniform(-0.9, 0.9, size=(w - 1, d)), dtype=torch.float32)
+    task.low.history[0, :-1] = older               # env 0: another past, env 1 keeps the rest latents
+    obs = task.observe()
+    assert np.allclose(obs[:, 6:].reshape(2, w, d), task.low.history.numpy())
+    assert not np.allclose(obs[0], obs[1])         # the last latent alone would not tell them apart
+    task.low.history[0, :-1] = task.low.history[1, :-1]
+    task.low.history[0, 0] = older[0]              # only the oldest latent of the window differs
+    assert not np.allclose(task.observe()[0], task.observe()[1])
+    task.low.history[0, :-1] = older
+    task.step(np.repeat(rng.uniform(-0.9, 0.9, size=(1, d)).astype(np.float32), 2, axis=0))
+    assert not np.allclose(task.low.velocity[0], task.low.velocity[1])   # the older latents drive the motion

@@ -110,6 +110,10 @@ def evaluate_run(run_dir, settings: dict, episodes: int = 20, every: int = 1) ->
     rows = []
     for i, path in enumerate(paths):
         policy, version, samples, k = policy_from_checkpoint(load_torch(path))
+        if policy.obs_dim != task.obs_dim:   # e.g. trained before the observation held the decoder's window
+            raise SystemExit(f"lsp eval highlevel: {path.name} has a policy for {policy.obs_dim}-d observations, "
+                             f"the {settings['task']} task on this VAE gives {task.obs_dim} (docs/envs.md, "
+                             "kinematic stand-in observation); retrain it")
         cfg = _eval_config(settings, episodes, k)
         latents = [] if scorer is not None and i in (0, len(paths) - 1) else None
         row = {"version": version, "samples": samples, "checkpoint": path.name,
