@@ -124,3 +124,20 @@ def test_trainer_runs_released_explore_with_prior_warmup(tiny_models):
         counts[method] = dict(trainer.explore.counts)
     assert counts["explore-released"]["explore/prior_steps"] == 200 and counts["explore-released"]["explore/policy_steps"] == 0
     assert counts["explore"]["explore/prior_steps"] < 100
+
+
+def test_actor_runs_released_explore_with_prior_warmup_while_it_holds_no_policy(tiny_models):
+    """On the bus the warm-up is while the actor holds version 0 (policy None): every step follows the prior; the
+    paper's variant acts with uniform latents there except at eps ~ 0.1."""
+    from services.actors.highlevel import HighLevelActorConfig, HighLevelStepper
+
+    _, vae, prior = tiny_models
+    counts = {}
+    for method in ("explore-released", "explore"):
+        actor = HighLevelStepper(HighLevelActorConfig(seed=1, method=method), _make_task(vae)(2), integ.LocalPrior(prior),
+                                 option_length=1, gamma=0.99)
+        for step in range(60):
+            actor.step(None, torch.Generator().manual_seed(0), samples=2 * step)
+        counts[method] = actor.counts(120)
+    assert counts["explore-released"]["explore/prior_steps"] == 120 and counts["explore-released"]["explore/policy_steps"] == 0
+    assert counts["explore"]["explore/prior_steps"] < 80

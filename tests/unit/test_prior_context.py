@@ -133,7 +133,7 @@ def test_method_table_is_what_every_path_reads():
 
     assert harness.METHODS == tuple(METHODS) and actor.METHODS == DISTRIBUTED_METHODS == launch.DISTRIBUTED_METHODS
     assert launch.NO_PRIOR_METHODS == NO_PRIOR_METHODS == ("none", "repeat", "raw")
-    assert set(DISTRIBUTED_METHODS) == {"none", "explore", "regularize", "options", "repeat"}
+    assert set(DISTRIBUTED_METHODS) == {"none", "explore", "explore-released", "regularize", "options", "repeat"}
     opt, rep, reg = method("options"), method("repeat"), method("regularize")
     assert (opt.option_length, rep.continuation, reg.learner_prior, reg.actor_prior) == (2, "repeat", True, False)
     with pytest.raises(ValueError, match="unknown distributed high-level method 'raw'"):
