@@ -179,7 +179,8 @@ class TransferStepper:
 
     ``step(choose, samples, warmup)``: envs whose option ended get a first latent ``choose(obs [m,O]) -> [m,D]``,
     the option controller executes, Explore may substitute prior latents (eps at ``samples``; ``warmup``: the
-    high level acts without a policy yet, App. C.4), the task steps; returns (step-conditioned transitions of the options that ended, reward [n], ended [n]).
+    high level acts without a policy yet, App. C.4), the task steps; returns (step-conditioned transitions of
+    the options that ended, reward [n], ended [n]).
     ``history`` (:class:`~lsp_core.highlevel.integrations.LatentHistory`) holds the last ``context`` latents;
     an env that was just reset has none, so its prior queries see the start token only.
     """

@@ -35,7 +35,8 @@ def test_released_variant_is_a_method_row_beside_the_paper_default():
     assert methods.method("explore").explore_variant == "paper"
     assert "explore-released" in methods.DISTRIBUTED_METHODS and "explore-released" in harness.METHODS
     released = integ.released_explore(integ.ExploreConfig())
-    assert (released.length_offset, released.max_length, released.warmup_prior, released.segment_at_reset) == (1, 64, True, True)
+    assert (released.length_offset, released.max_length) == (1, 64)
+    assert released.warmup_prior and released.segment_at_reset
     assert (released.eps_start, released.eps_anneal_samples, released.poisson_lambda) == (0.1, 10_000_000, 5.0)
     paper = integ.ExploreConfig()
     assert (paper.length_offset, paper.max_length, paper.warmup_prior, paper.segment_at_reset) == (0, None, False, False)
