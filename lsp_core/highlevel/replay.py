@@ -4,8 +4,9 @@ Fields are declared once with their per-item shape; ``add(**batch)`` appends [B,
 ``sample(batch_size, rng)`` draws uniformly with replacement and returns float32 torch tensors.
 ``state_dict()`` / ``load_state_dict()`` save and restore the filled part, the cursor and the count of
 items ever added (the sample count that annealing schedules and warm-up read), as torch tensors so a
-checkpoint loads with ``torch.load(weights_only=True)``. At the paper's 5M capacity a full replay of
-a ~40-float observation is about 5M x (2 x 40 + 32 + 4) x 4 B ~ 2.3 GB, so services make it optional.
+checkpoint loads with ``torch.load(weights_only=True)``. At the paper's 5M capacity a full replay of the
+kinematic stand-in's 294-float GoToTargets observation (task, velocity, the decoder's 9 x 32 latent window;
+docs/envs.md) is about 5M x (2 x 294 + 32 + 4) x 4 B ~ 12.5 GB, so services make saving it optional.
 """
 from __future__ import annotations
 

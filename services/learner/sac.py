@@ -20,8 +20,8 @@ the prior service), delta annealed over the sample count; ``none`` / ``explore``
 contents, so a restarted learner continues warm-up and its schedules (and, through the weights'
 ``schedule`` field, the actors' eps) where they were. ``schedule()`` is what actors follow: the sample
 count, gamma, option length k, the prior context c (one value for both sides, Sec. 3) and the sample budget.
-A full paper replay (5M transitions of a
-~40-float task observation: about 5M x 116 x 4 B = 2.3 GB, twice that while saving) is why
+A full paper replay (5M transitions of the
+294-float kinematic GoToTargets observation: about 5M x 624 x 4 B = 12.5 GB, twice that while saving) is why
 ``checkpoint_replay`` defaults to on for the tiny preset only.
 """
 from __future__ import annotations
@@ -58,7 +58,7 @@ class SACPluginConfig:
     """The learner side of the prior integrations (Section 3) and what its checkpoints hold."""
 
     method: str = "none"
-    checkpoint_replay: bool | None = None    # None: on for the tiny preset, off for paper (2.3 GB replay)
+    checkpoint_replay: bool | None = None    # None: on for the tiny preset, off for paper (12.5 GB replay)
     prior_checkpoint: str | None = None      # regularize: a run dir with prior.pt (local prior) ...
     prior: PriorSourceConfig = field(default_factory=PriorSourceConfig)   # ... else the prior service
     regularize: integ.RegularizeConfig = field(default_factory=integ.RegularizeConfig)
