@@ -14,6 +14,11 @@ checked rule by rule:
 
 The noise each sample draws is replayed from the learner's generator (the target's z' first, then the policy
 loss's z). A last, learning test bootstraps through the target critics: reward only after a non-terminal step.
+Checked by breaking 23 variants of these rules one at a time on a scratch copy of lsp_core/highlevel/sac.py (the
+target from the online critics, max of the twins, the entropy sign or term, the done mask, z' from pi(.|s), the
+per-row discount, alpha, tau <-> 1 - tau, no or hard target updates, the temperature's sign, target entropy or
+log, the policy loss's max, entropy sign, target critics or s', either optimiser ascending, shuffled actions,
+one critic regressed): each made at least one test here fail; 10 of them passed the tests of test_sac.py.
 """
 from __future__ import annotations
 
