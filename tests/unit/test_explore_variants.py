@@ -142,3 +142,14 @@ def test_actor_runs_released_explore_with_prior_warmup_while_it_holds_no_policy(
         counts[method] = actor.counts(120)
     assert counts["explore-released"]["explore/prior_steps"] == 120 and counts["explore-released"]["explore/policy_steps"] == 0
     assert counts["explore"]["explore/prior_steps"] < 80
+
+
+def test_compare_prior_stream_is_apart_from_the_policys_noise():
+    """`lsp compare` / `lsp train highlevel` seed the in-process prior apart from the trainer's torch generator
+    (both were ``seed``: the prior's draws and the policy's action noise were one stream)."""
+    from lsp_core.highlevel.compare import prior_sources_for
+
+    source = prior_sources_for("explore-released", {"prior": _prior().prior}, seed=3)
+    trainer_noise = torch.Generator().manual_seed(3)              # HighLevelTrainer.generator of seed 3
+    assert source.generator.initial_seed() == 3 + integ.PRIOR_SEED_OFFSET
+    assert not torch.equal(torch.randn(8, generator=source.generator), torch.randn(8, generator=trainer_noise))
