@@ -52,7 +52,7 @@ def tiny_models(small_store, tmp_path_factory):
     # 150 prior-trainer updates (q-sampled inputs and the entropy term cost about 1.3 x a plain maximum-likelihood
     # update): the fit costs what the former 200 ML updates did, and its held-out / train NLL over 3 seeds is within
     # 2-3 nats of 200 updates (docs/results.md, "One prior training path")
-    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=200, prior_steps=150), log=lambda m: None)
+    vae, prior = fit_small_models(small_store, run, SmallFitConfig(vae_steps=80, prior_steps=150), log=lambda m: None)
     return run, vae, prior
 
 

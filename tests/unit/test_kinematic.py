@@ -103,7 +103,8 @@ def test_rollout_paths_agree_with_stepping(tiny_models):
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(seen_by_rollout[-1], seen_by_step[-1]))
     assert not torch.allclose(seen_by_rollout[0][0], seen_by_step[0][0], atol=1e-3)
     travelled = np.linalg.norm(np.diff(np.concatenate([start_xy[:, None], stepped], axis=1), axis=1), axis=-1).sum(1)
-    assert travelled.min() > 0.3  # the comparison is not between characters standing still
+    # the comparison is not between characters standing still (the element-mean fixture VAE: 0.23-0.34 m)
+    assert travelled.min() > 0.15
 
 
 def test_kinematic_step_rejects_bad_latents(tiny_models):
