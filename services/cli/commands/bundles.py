@@ -23,15 +23,19 @@ def register(cli) -> None:
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
     p = cli.command("models", "pack", cmd_pack,
-                    help="write a bundle: the VAE and prior of --model-run, pi_lo of --lowlevel-run, and a manifest",
-                    example="lsp models pack --out models/lowlevel_cpu --model-run runs/tiny --lowlevel-run runs/cpu_lh "
-                            "--info runs/cpu_lh/bundle_info.json")
+                    help="write a bundle: the VAE and prior of --model-run-dir, pi_lo of --lowlevel-run-dir, a manifest",
+                    example="lsp models pack --out models/lowlevel_cpu --model-run-dir runs/tiny "
+                            "--lowlevel-run-dir runs/cpu_lh --info runs/cpu_lh/bundle_info.json")
     p.add_argument("--out", required=True, metavar="DIR", help="bundle folder (replaced file by file)")
-    p.add_argument("--model-run", required=True, metavar="DIR", help="run with vae.pt, prior.pt, config.json")
-    p.add_argument("--prior-run", default=None, metavar="DIR", help="run with prior.pt (default: --model-run)")
-    p.add_argument("--lowlevel-run", required=True, metavar="DIR", help="low-level run (checkpoints/learner_*.pt)")
+    p.add_argument("--model-run-dir", "--model-run", dest="model_run_dir", required=True, metavar="DIR",
+                   help="run with vae.pt, prior.pt, config.json")
+    p.add_argument("--prior-run-dir", "--prior-run", dest="prior_run_dir", default=None, metavar="DIR",
+                   help="run with prior.pt (default: --model-run-dir)")
+    p.add_argument("--lowlevel-run-dir", "--lowlevel-run", dest="lowlevel_run_dir", required=True, metavar="DIR",
+                   help="low-level run (checkpoints/learner_*.pt)")
     p.add_argument("--info", default=None, metavar="JSON",
-                   help="a JSON object merged into the manifest: commands, env steps, wall time, host load, figures")
+                   help="a JSON object merged into the manifest: commands, env steps, wall time, host load, figures "
+                        "(default: none; the commit and the load average are always added)")
     p.add_argument("--json", action="store_true", help="one JSON line instead of indented JSON")
 
 
@@ -56,7 +60,7 @@ def cmd_pack(args) -> int:
     info.setdefault("commit", git_commit(Path(__file__).resolve().parents[3]))
     info.setdefault("load_avg_1min_at_pack", os.getloadavg()[0])
     try:
-        manifest = write_bundle(args.out, args.model_run, args.lowlevel_run, info, prior_run=args.prior_run)
+        manifest = write_bundle(args.out, args.model_run_dir, args.lowlevel_run_dir, info, prior_run=args.prior_run_dir)
     except (BundleError, FileNotFoundError) as exc:
         raise ConfigError(str(exc)) from None
     print_json(manifest) if args.json else print(json.dumps(manifest, indent=2))

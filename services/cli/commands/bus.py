@@ -122,7 +122,7 @@ def register(cli) -> None:
     p = cli.command("bench", "loop", cmd_bench_loop,
                     help="env steps/s the V-MPO learner consumes while training, against raw MuJoCo on the same cores "
                          "measured in the same run (their ratio)",
-                    example="lsp bench loop --preset cpu --seconds 60 --data runs/store --vae-run-dir runs/tiny --json")
+                    example="lsp bench loop --preset cpu --seconds 60 --data runs/data/mocap --vae-run-dir runs/tiny --json")
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--envs-per-actor", type=int, default=16, help="envs stepped in lockstep per actor")
     p.add_argument("--seconds", type=float, default=60.0, help="measuring time once the loop flows")
