@@ -47,7 +47,7 @@ class TrackingConfig(TaskConfig):
     # long-horizon references (lsp_core.lowlevel.continuations; a deviation from App. C.3): a continuations.npz whose
     # entries extend their clips; "" = none. Past a clip's own end an episode ends on a fall, not the 0.3 error cut
     continuations: str = ""
-    fall_root_height_m: float = 0.5  # a fall: the walker's root (pelvis) below this height (it stands at ~0.9 m)
+    fall_root_height_m: float = 0.5  # a fall: the root (pelvis) below this; in the CMU clips it is 0.95-1.44 m (1st-99th pct)
     continuation_share: float = 0.5  # with continuations: the share of episodes that start on a continued clip
 
     name = "tracking"
