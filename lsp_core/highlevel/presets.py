@@ -32,12 +32,14 @@ def sac_preset(name: str) -> SACConfig:
 
 def transfer_values(name: str, total_samples: int | None = None) -> dict:
     """``HighLevelConfig`` field values of preset ``name`` (paper: none, the defaults are the paper's);
-    tiny scales evaluation and annealing to ``total_samples`` (default 30k)."""
+    tiny scales evaluation and annealing to ``total_samples`` (default 30k): Explore's eps anneals over the first
+    half of the budget (the paper: 10M of 20M+ samples, Sec. 3.1, App. C.4), Regularize's delta over all of it, and
+    every evaluation plays 50 fixed instances (App. C.4's protocol)."""
     check_preset(name, SAC_PRESETS, "high-level SAC")
     if name == "paper":
         return {} if total_samples is None else {"total_samples": total_samples}
     total = TINY_TOTAL_SAMPLES if total_samples is None else total_samples
-    return dict(total_samples=total, eval_every=max(1, total // 6), eval_episodes=20, num_envs=10, sac=sac_preset(name),
-                explore=integ.ExploreConfig(eps_anneal_samples=total),
+    return dict(total_samples=total, eval_every=max(1, total // 6), eval_episodes=50, num_envs=10, sac=sac_preset(name),
+                explore=integ.ExploreConfig(eps_anneal_samples=max(1, total // 2)),
                 regularize=integ.RegularizeConfig(delta_anneal_samples=total),
                 task_overrides={"area_m": 4.0, "max_steps": 300, "radius_m": 2.0})

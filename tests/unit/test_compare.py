@@ -67,7 +67,7 @@ def test_paired_difference_hand_computed():
 def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     run = tiny_models[0]
     code = cli.main(["compare", "--vae-run-dir", str(run), "--task", "gototargets", "--methods", "none,explore",
-                     "--seeds", "1", "--samples", "2100", "--run-dir", str(tmp_path), "--json"])
+                     "--seeds", "1", "--samples", "2100", "--eval-episodes", "5", "--run-dir", str(tmp_path), "--json"])
     assert code == 0
     printed = capsys.readouterr().out
     last = json.loads(printed.strip().splitlines()[-1])
@@ -83,7 +83,7 @@ def test_compare_command_short_run(tiny_models, tmp_path, capsys):
     assert stored["curve"] == saved["curves"]["explore"][0]
     # run again: both (method, seed) runs are read back instead of trained, with the same summary
     assert cli.main(["compare", "--vae-run-dir", str(run), "--task", "gototargets", "--methods", "none,explore",
-                     "--seeds", "1", "--samples", "2100", "--run-dir", str(tmp_path), "--json"]) == 0
+                     "--seeds", "1", "--samples", "2100", "--eval-episodes", "5", "--run-dir", str(tmp_path), "--json"]) == 0
     again = capsys.readouterr().out
     assert again.count("reusing") == 2 and json.loads(again.strip().splitlines()[-1])["explore"] == last["explore"]
 
