@@ -1,4 +1,4 @@
-"""The few contracts the processes meet (DESIGN.md; STYLE.md habit 4), as ``typing.Protocol``s.
+"""The few contracts the processes meet (docs/DESIGN.md), as ``typing.Protocol``s.
 
 Learning code (``lsp_core``) is written against these; ``services/`` supplies the bus-backed
 implementations, tests and the in-process paths the in-memory ones. Each contract states its call
@@ -98,7 +98,7 @@ class Feeder(Protocol):
 
 @runtime_checkable
 class LearnerAlgorithm(Protocol):
-    """A learning algorithm with no bus, files or printing (STYLE.md habit 7).
+    """A learning algorithm with no bus, files or printing.
 
     Call sequence: optionally ``load_state_dict(state)`` (resume); then repeatedly ``step(batch) ->
     metrics`` (a flat dict of floats with namespaced keys; ``version`` grows by one per step) and

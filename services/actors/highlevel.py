@@ -267,7 +267,7 @@ def run_highlevel_actor(cfg: HighLevelActorConfig, task, weights, sink, stop: th
 
 def serve(cfg: HighLevelActorConfig, bus_cfg, vae_run: str, policy_name: str = "highlevel", task_overrides=None,
           prior_cfg=None) -> int:
-    """``lsp highlevel actor`` (STYLE.md shape C): join the bus, load the frozen VAE, act until stopped.
+    """``lsp highlevel actor``: join the bus, load the frozen VAE, act until stopped.
 
     ``prior_cfg`` (:class:`~services.prior.sources.PriorSourceConfig`; None or no endpoints): query the
     prior service through this actor's own bus session (same router, same run)."""

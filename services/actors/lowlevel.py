@@ -161,7 +161,7 @@ def weights_validator(envs, policy_keys: tuple[str, ...] = POLICY_KEYS) -> Calla
 
 
 def serve(cfg: ActorConfig, bus_cfg, env_factory: Callable[[], object], policy_name: str = "lowlevel") -> int:
-    """``lsp actor`` (STYLE.md shape C): join the bus, fetch the learner's weights, unroll until stopped."""
+    """``lsp actor``: join the bus, fetch the learner's weights, unroll until stopped."""
     from services.bus.session import Bus, StopOnSignal, ZenohTrajectorySink, ZenohWeightsSource
 
     with StopOnSignal() as stop, Bus(bus_cfg, "actor", str(cfg.actor_id), stop) as bus:

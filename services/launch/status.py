@@ -1,5 +1,5 @@
 """What a run is doing, read off the bus: ``lsp status`` (one-shot, ``--json`` or ``--watch``) and the
-launcher's periodic line (DESIGN.md "Launcher"; STYLE.md habit 10, show the system's health).
+launcher's periodic line (docs/DESIGN.md "Launcher": the system shows its own health).
 
 :class:`StatusMonitor` reads ``alive/**`` liveliness and ``metrics/**`` on the bus into a :class:`StatusBook`,
 which aggregates per-actor and total env steps/s, learner updates/s, version lag, losses, the mean return of

@@ -352,7 +352,7 @@ class _Rates:
 
 
 def serve(cfg: LearnerConfig, bus_cfg, spec: ObsSpec, run_dir: Path, overrides: dict | None = None, ident: str = "0") -> int:
-    """Service main (STYLE.md shape C): resume, publish weights, then drain/train/publish/checkpoint until stopped."""
+    """Service main: resume, publish weights, then drain/train/publish/checkpoint until stopped."""
     from lsp_core.runio import MetricsWriter, run_identity, write_json
     from services.bus.session import Bus, StopOnSignal, TrajectoryInbox, WeightsServer
 

@@ -1,4 +1,4 @@
-"""The linter is part of the suite (STYLE.md habit 14: ruff, line 127, mccabe <= 15)."""
+"""The linter is part of the suite (ruff, line 127, mccabe <= 15; pyproject.toml)."""
 import shutil
 import subprocess
 import sys
