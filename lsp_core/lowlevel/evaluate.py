@@ -252,7 +252,8 @@ def checkpoint_curve(run_dir: str | Path, store: str | Path, cfg: EvalConfig, en
 def plot_curves(report: dict, curve: list[dict], metrics_path: Path, out_png: Path, tag: str = "walk",
                 label: str = "host not stated") -> Path:
     """PNG: held-out mean steps and reward per step of each checkpoint against training minutes (``curve``),
-    the actors' own episode lengths (``metrics.jsonl``), and the zero-action / reference-controller levels."""
+    the actors' own episode lengths (``metrics.jsonl``), and the levels of the newest pi_lo (drawn with or without a
+    curve) and of the zero-action / reference controllers."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -266,9 +267,12 @@ def plot_curves(report: dict, curve: list[dict], metrics_path: Path, out_png: Pa
         rows = [r for r in curve if tag in r]
         if rows:
             ax.plot([r["minutes"] for r in rows], [r[tag][key] for r in rows], "o-", label=f"pi_lo, held-out {tag}")
-        for name, style in (("reference_controller", "--"), ("zero_action", ":")):
+        for name, style, color in (("policy", "-", "tab:blue"), ("reference_controller", "--", "gray"),
+                                   ("zero_action", ":", "gray")):
             if name in report and tag in report[name]:
-                ax.axhline(report[name][tag][key], ls=style, color="gray", label=name.replace("_", " "))
+                version = report.get("eval", {}).get("policy_version")
+                text = f"pi_lo v{version} (newest)" if name == "policy" else name.replace("_", " ")
+                ax.axhline(report[name][tag][key], ls=style, color=color, label=text)
         if key == "mean_steps" and tag in report.get("reference_controller", {}):
             ax.axhline(report["reference_controller"][tag]["ceiling_steps"], ls="-.", color="k", lw=0.8,
                        label="clip-length ceiling")

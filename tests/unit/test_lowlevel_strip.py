@@ -63,3 +63,14 @@ def test_watch_plays_the_same_episode_as_the_evaluation_and_renders_it(small_sto
     assert 2 <= len(out["frames"]) <= 1 + out["steps"] // 10          # the first frame, then every 10th step
     gif = save_frames(out["frames"], tmp_path / "pi_lo.gif")
     assert gif.stat().st_size > 1000 and np.std(out["frames"][0]) > 5
+
+
+def test_eval_png_draws_the_policy_level_without_a_curve(tmp_path):
+    """`lsp eval lowlevel` without --curve: the PNG still shows pi_lo's own figure beside the baselines."""
+    row = {"walk": {"mean_steps": 30.0, "reward_per_step": 0.4, "ceiling_steps": 60.0}}
+    base = {"reference_controller": row, "zero_action": {"walk": {"mean_steps": 10.0, "reward_per_step": 0.2}}}
+    with_policy = {**base, "policy": {"walk": {"mean_steps": 45.0, "reward_per_step": 0.6}}, "eval": {"policy_version": 7}}
+    a = evaluate.plot_curves(base, [], tmp_path / "none.jsonl", tmp_path / "a.png")
+    b = evaluate.plot_curves(with_policy, [], tmp_path / "none.jsonl", tmp_path / "b.png")
+    ia, ib = matplotlib.image.imread(a), matplotlib.image.imread(b)
+    assert ia.shape == ib.shape and np.abs(ia - ib).sum() > 100      # the pi_lo line (and its legend entry) is drawn
