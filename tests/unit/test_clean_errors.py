@@ -141,3 +141,18 @@ def test_train_lowlevel_names_a_bad_set_override_before_starting_anything(tmp_pa
     assert rc == EXIT_CONFIG
     assert named in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "run").exists()
+
+
+def test_long_horizon_training_is_refused_in_one_line_before_anything_starts(capsys, tmp_path):
+    """`lsp train lowlevel --long-horizon` needs a VAE (which decodes the continuations) and a prior (which samples
+    them); without either it stops with one line naming the missing piece, before a process starts."""
+    store = _store(tmp_path / "store")
+    assert main(["train", "lowlevel", "--preset", "tiny", "--data", str(store), "--long-horizon",
+                 "--run-dir", str(tmp_path / "low")]) == 78
+    assert "--long-horizon needs --vae-run-dir" in _one_line(capsys.readouterr().err)
+    vae_run = tmp_path / "vae"
+    vae_run.mkdir()
+    assert main(["train", "lowlevel", "--preset", "tiny", "--data", str(store), "--long-horizon", "--vae-run-dir",
+                 str(vae_run), "--run-dir", str(tmp_path / "low")]) == 78
+    assert f"no prior.pt in {vae_run}" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "low").exists()
