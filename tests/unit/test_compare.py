@@ -152,7 +152,7 @@ def test_trainer_resumed_mid_run_keeps_replay_and_annealing(tiny_models, tmp_pat
         assert second.train_reward == first.train_reward
         assert np.array_equal(second.replay.data["obs"][:len(first.replay)], first.replay.data["obs"][:len(first.replay)])
         if method == "explore":
-            assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 800 / 3000))
+            assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 800 / 1500))   # over half the budget
             assert second.explore.counts == first.explore.counts and second.explore.counts["explore/segments"] > 0
         else:
             assert second.regularize.delta(second.samples) == pytest.approx(0.01 * (1 - 800 / 3000))
