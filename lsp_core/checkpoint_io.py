@@ -62,7 +62,8 @@ def _feed(digest, obj: Any) -> None:
         for value in obj:
             _feed(digest, value)
     elif isinstance(obj, torch.Tensor):
-        flat = obj.detach().to("cpu").contiguous().reshape(-1)
+        # a fresh dense copy: contiguous() keeps stride 0 on expanded size-1 dims, which a byte view refuses
+        flat = obj.detach().to("cpu").reshape(-1).clone(memory_format=torch.contiguous_format)
         digest.update(f"T{flat.dtype}{tuple(obj.shape)}".encode())
         digest.update(flat.view(torch.uint8).numpy())
     elif isinstance(obj, np.ndarray):

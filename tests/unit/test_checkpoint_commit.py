@@ -161,3 +161,16 @@ def test_run_identity_on_a_full_disk_still_gives_this_process_an_identity(tmp_pa
     assert len(ident) == 32 and not (tmp_path / "learner_id").exists() and not list(tmp_path.glob(".*.tmp"))
     assert run_identity(tmp_path) != ident == ident                # written once space is back (a new one)
     assert run_identity(tmp_path) == (tmp_path / "learner_id").read_text().strip()
+
+
+def test_digest_covers_an_expanded_tensor(tmp_path):
+    """A tensor whose size-1 dims have stride 0 (an expand) is hashed by its values, like its dense copy."""
+    import torch
+
+    from lsp_core.checkpoint_io import load_checked, save_checked
+
+    expanded = torch.tensor(3.0).expand(1, 1)
+    save_checked(tmp_path / "a.pt", {"x": expanded})
+    save_checked(tmp_path / "b.pt", {"x": expanded.clone()})
+    assert state_digest({"x": expanded}) == state_digest({"x": expanded.clone()})
+    assert float(load_checked(tmp_path / "a.pt")["x"]) == 3.0

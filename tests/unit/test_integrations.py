@@ -103,5 +103,5 @@ def test_trainer_restored_from_checkpoint_continues_its_schedules(tiny_models):
     assert second.explore.eps(second.samples) == pytest.approx(0.1)
     second.load_state_dict(state)
     assert second.samples == first.samples == 600 and second.learner.version == first.learner.version > 0
-    assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 600 / 4000))
+    assert second.explore.eps(second.samples) == pytest.approx(0.1 * (1 - 600 / 2000))   # over half the budget
     assert second.curve == first.curve
