@@ -26,11 +26,13 @@ ZERO_MEANS = {           # dest -> what 0 means (checked by the CLI fuzz test: a
     "accept_pending": "Zenoh's default", "actors": "no actors (the learner alone)",
     "max_batches": "no limit", "eps_start": "greedy from the start", "samples": "none",
     "reenact_context": "no context latents", "max_sessions": "Zenoh's default",
+    "samplers": "no sampler processes: the model runs in the prior service's own process",
 }
 # dest -> (low, high, low inclusive?): the ranges that differ from DEFAULT_RULE
 RULES: dict[str, tuple[float, float, bool]] = {
     **{name: (0, MAX_INT, True) for name in ZERO_MEANS},
     **{name: (1, MAX_PROCESSES, True) for name in ("workers", "clients", "threads")},
+    "samplers": (0, MAX_PROCESSES, True),
     "actors": (0, MAX_PROCESSES, True), "max_queued": (1, 1 << 20, True),
     "envs": (1, 1 << 16, True), "envs_per_actor": (1, 1 << 16, True),
     **{name: (0, MAX_SECONDS, False) for name in ("deadline_s", "metrics_every_s", "checkpoint_every_s",

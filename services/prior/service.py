@@ -297,38 +297,59 @@ class PriorService:
             del items  # a zenoh query is finalised when its last reference goes
 
     def _serve(self, items: list) -> None:
-        good, errors, expired = [], 0, 0
-        for arrived, key, query, _ in items:
-            try:
-                if time.monotonic() - arrived > self.limits.deadline_s:
-                    raise DeadlineExceeded("waited past the deadline before a worker was free")
-                payload = query.payload
-                decoded = wire.decode(b"" if payload is None else payload.to_bytes(), expect="prior_query",
-                                      limits=self.engine.limits)
-                if (key == "prior/score") != (decoded["op"] == "score"):
-                    raise wire.WireError("op", f"op {decoded['op']!r} is not served on {key}")
-                good.append((arrived, key, query, decoded))
-            except wire.WireError as exc:
-                errors += 1
-                self._reply(query, key, reply_bytes(False, field=exc.field, error=exc.reason))
-            except DeadlineExceeded as exc:
-                expired += 1
-                self._reply(query, key, reply_bytes(False, field="deadline", error=str(exc)))
-        deadlines = [arrived + self.limits.deadline_s for arrived, *_ in good]
-        results = self.engine.answer_batch([d for *_, d in good], deadlines) if good else []
+        payloads = [(key, b"" if query.payload is None else query.payload.to_bytes(), arrived)
+                    for arrived, key, query, *_ in items]
+        self._finish(items, serve_payloads(self.engine, payloads, self.limits.deadline_s))
+
+    def _finish(self, items: list, outcomes: list) -> None:
+        """Reply to each of ``items`` with its ``(outcome, reply bytes)`` (:func:`serve_payloads`) and count them."""
         now, latency = time.monotonic(), 0.0
-        for (arrived, key, query, _), result in zip(good, results):
-            if isinstance(result, Exception):
-                expired += isinstance(result, DeadlineExceeded)
-                errors += not isinstance(result, DeadlineExceeded)
-                if not isinstance(result, DeadlineExceeded):
-                    log.warning("prior query failed: %s: %s", type(result).__name__, result)
-                self._reply(query, key, reply_bytes(False, field=_error_field(result),
-                                                    error=f"{type(result).__name__}: {result}"))
-            else:
+        counted = {"ok": 0, "error": 0, "deadline": 0}
+        for (arrived, key, query, *_), (outcome, data) in zip(items, outcomes):
+            counted[outcome] += 1
+            if outcome == "ok":
                 latency += 1000 * (now - arrived)
-                self._reply(query, key, reply_bytes(True, **result))
-        self._count(queries=len(items), errors=errors, deadline=expired, batches=1, latency_ms_sum=latency)
+            self._reply(query, key, data)
+        self._count(queries=len(items), errors=counted["error"], deadline=counted["deadline"], batches=1,
+                    latency_ms_sum=latency)
+
+
+def serve_payloads(engine: PriorEngine, items: list, deadline_s: float) -> list[tuple[str, bytes]]:
+    """Answer ``(key, payload bytes, arrival time)`` items with ``engine``: one ``(outcome, reply bytes)`` each,
+    outcome ``ok``, ``error`` (the wire field named) or ``deadline``; one batch, never raises for a query.
+
+    The in-process service (:class:`PriorService`) and each sampler process of the pool
+    (:mod:`services.prior.pool`) call this: decoding with the work caps of ``engine.limits``, the op-vs-key check,
+    the deadline and the reply encoding are the same in both (arrival times are ``time.monotonic``, one clock
+    for all processes of a host)."""
+    out: list = [None] * len(items)
+    good = []
+    for i, (key, payload, arrived) in enumerate(items):
+        try:
+            if time.monotonic() - arrived > deadline_s:
+                raise DeadlineExceeded("waited past the deadline before a worker was free")
+            decoded = wire.decode(payload, expect="prior_query", limits=engine.limits)
+            if (key == "prior/score") != (decoded["op"] == "score"):
+                raise wire.WireError("op", f"op {decoded['op']!r} is not served on {key}")
+            good.append((i, arrived, decoded))
+        except wire.WireError as exc:
+            out[i] = ("error", reply_bytes(False, field=exc.field, error=exc.reason))
+        except DeadlineExceeded as exc:
+            out[i] = ("deadline", reply_bytes(False, field="deadline", error=str(exc)))
+    results = engine.answer_batch([d for *_, d in good], [a + deadline_s for _, a, _ in good]) if good else []
+    for (i, _, _), result in zip(good, results):
+        if not isinstance(result, Exception):
+            try:
+                out[i] = ("ok", reply_bytes(True, **result))
+                continue
+            except Exception as exc:  # noqa: BLE001 -- an answer the wire refuses is that query's error reply
+                result = exc
+        late = isinstance(result, DeadlineExceeded)
+        if not late:
+            log.warning("prior query failed: %s: %s", type(result).__name__, result)
+        out[i] = ("deadline" if late else "error",
+                  reply_bytes(False, field=_error_field(result), error=f"{type(result).__name__}: {result}"))
+    return out
 
 
 def return_large_buffers_to_the_os(threshold: int = 1 << 20) -> bool:
@@ -346,31 +367,51 @@ def return_large_buffers_to_the_os(threshold: int = 1 << 20) -> bool:
 
 
 def main(args) -> int:
-    """Run the service until SIGINT/SIGTERM (``lsp serve prior``)."""
-    from lsp_core.highlevel.pretrained import load_models
-    from lsp_core.models.prior_sampler import configure_prior
+    """Run the service until SIGINT/SIGTERM (``lsp serve prior``): ``--samplers N`` sampler processes behind the
+    queryables (:mod:`services.prior.pool`), or with ``--samplers 0`` the model in this process (worker threads)."""
     from services.bus.session import Bus, StopOnSignal, bus_config_from_args
+    from services.prior.pool import PriorPool, SamplerSpec, default_samplers
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s prior %(levelname)s %(message)s")
     return_large_buffers_to_the_os()
     torch.set_num_threads(max(1, args.threads))
-    vae, prior = load_models(args.run_dir, args.prior_name)
-    configure_prior(prior, args.precision, args.compile, args.device, args.sampler)  # --precision ... --sampler
     limits = ServiceLimits(max_queued=args.max_queued, deadline_s=args.deadline_s)
-    service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers, limits=limits,
-                           concurrent_inference=args.concurrent_inference)
-    with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
-        service.attach(bus.declare, bus.session)
-        print(f"prior service ready: namespace {args.namespace!r}, run dir {args.run_dir}, {args.workers} workers", flush=True)
-        last = time.monotonic()
-        while not stop.wait(0.5):
-            if time.monotonic() - last >= args.metrics_every_s:
-                last = time.monotonic()
-                with service.count_lock:
-                    counts = dict(service.counts)
-                bus.publish_metrics(counts)
-                log.info("queries %d errors %d busy %d deadline %d batches %d", counts["prior/queries"],
-                         counts["prior/errors"], counts["prior/busy"], counts["prior/deadline"], counts["prior/batches"])
+    samplers = default_samplers() if getattr(args, "samplers", None) is None else args.samplers
+    if samplers > 0:
+        spec = SamplerSpec(run_dir=str(args.run_dir), prior_name=args.prior_name, precision=args.precision,
+                           compile=args.compile, device=args.device, sampler=args.sampler, threads=args.threads,
+                           seed=args.seed)
+        service = PriorPool(spec, samplers, limits=limits)
+        try:
+            service.start()
+        except RuntimeError as exc:
+            from services.cli.common import ConfigError
+
+            raise ConfigError(f"--run-dir {args.run_dir}: {exc}") from None
+        shape = f"{samplers} sampler processes (pids {', '.join(str(p) for p in service.pids())})"
+    else:
+        from lsp_core.highlevel.pretrained import load_models
+        from lsp_core.models.prior_sampler import configure_prior
+
+        vae, prior = load_models(args.run_dir, args.prior_name)
+        configure_prior(prior, args.precision, args.compile, args.device, args.sampler)  # --precision ... --sampler
+        service = PriorService(PriorEngine(vae, prior, args.seed, limits.chunk_work), workers=args.workers,
+                               limits=limits, concurrent_inference=args.concurrent_inference)
+        shape = f"{args.workers} workers in this process"
+    try:
+        with StopOnSignal() as stop, Bus(bus_config_from_args(args), "prior", "0", stop) as bus:
+            service.attach(bus.declare, bus.session)
+            print(f"prior service ready: namespace {args.namespace!r}, run dir {args.run_dir}, {shape}", flush=True)
+            last = time.monotonic()
+            while not stop.wait(0.5):
+                if time.monotonic() - last >= args.metrics_every_s:
+                    last = time.monotonic()
+                    with service.count_lock:
+                        counts = dict(service.counts)
+                    bus.publish_metrics(counts)
+                    log.info("queries %d errors %d busy %d deadline %d batches %d", counts["prior/queries"],
+                             counts["prior/errors"], counts["prior/busy"], counts["prior/deadline"],
+                             counts["prior/batches"])
+    finally:
         service.close()
     return 0
-

@@ -60,11 +60,15 @@ def register(cli) -> None:
     p.add_argument("--run-dir", "--checkpoint", dest="run_dir", required=True, metavar="DIR",
                    help="run directory with vae.pt and prior.pt")
     p.add_argument("--prior-name", default="prior", help="prior checkpoint name in the run directory (prior, lstm_prior)")
-    p.add_argument("--workers", type=int, default=2, help="worker threads draining the query channel (default 2)")
+    p.add_argument("--samplers", type=int, default=None,
+                   help="sampler processes behind the one queryable (docs/DESIGN.md \"Prior service\"); 0: the model "
+                        "runs in the queryable's own process on --workers threads (default: the usable cores)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="with --samplers 0: worker threads draining the query channel (default 2)")
     p.add_argument("--concurrent-inference", action="store_true",
-                   help="let workers run the model at the same time (default off: one at a time, so queries that "
-                        "arrive meanwhile form its next batch)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process")
+                   help="with --samplers 0: let workers run the model at the same time (default off: one at a time, "
+                        "so queries that arrive meanwhile form its next batch)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process (each sampler's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the service's sampling")
     p.add_argument("--metrics-every-s", type=float, default=5.0, help="period of metrics/prior/<id>")
     p.add_argument("--max-queued", type=int, default=256,
