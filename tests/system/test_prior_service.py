@@ -219,7 +219,11 @@ def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
 
     client, state, _ = service
     proc = psutil.Process(state["proc"].pid)
-    rss = [proc.memory_info().rss]
+
+    def resident() -> int:             # the queryable process and its sampler processes (--samplers, the pool)
+        return sum(p.memory_info().rss for p in [proc, *proc.children()])
+
+    rss = [resident()]
     big = wire.encode("prior_query", op="explore", context=np.zeros((4096, 14, 32), np.float32), n=1, horizon=1)
     assert len(big) > 7 << 20                          # 40 of them: 290 MB offered at once
     for _ in range(2):
@@ -230,7 +234,7 @@ def test_a_flood_gets_busy_replies_and_memory_stays_flat(service):
         answered = [r for r in replies if r["ok"]]
         assert len(replies) == 40 and len(busy) >= 20 and answered and len(busy) + len(late) + len(answered) == 40
         assert time.monotonic() - start < 50           # every query has its reply, none waits for the client timeout
-        rss.append(proc.memory_info().rss)
+        rss.append(resident())
     growth = np.diff(rss) / 2**20
     assert growth[0] < 400 and growth[1] < 100, f"the service grew {growth} MB over two floods"
     assert client.explore(np.zeros((1, 1, 32), np.float32), 1, 2).shape == (1, 1, 2, 32)
