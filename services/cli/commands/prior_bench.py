@@ -331,9 +331,9 @@ def cmd_bench_prior(args) -> int:
     fast = args.sampler == "fast" or sampler != SamplerConfig()
     with tempfile.TemporaryDirectory() as tmp:
         run_dir, vae, prior = _bench_models(args, Path(tmp))
-        rates = matmul_rates()
+        rates = None if args.skip_plan else matmul_rates()      # the plan figures' yardstick (minutes when loaded)
         result = {"device": "cpu", "torch_threads": torch.get_num_threads(), "matmul": rates,
-                  "matmul_gflop_per_s": rates["fp32_gflop_per_s"],
+                  "matmul_gflop_per_s": rates and rates["fp32_gflop_per_s"],
                   "sampler": {"precision": args.precision, "compile": args.compile}, "sampler_path": args.sampler,
                   "plan": None, "explore": None,
                   "models": "run " + str(args.run_dir) if args.run_dir else "paper-sized, untrained"}
