@@ -37,7 +37,8 @@ Kinds:
   others 1e9), ``policy_version`` a count. A receiver takes role and id from the key (``metrics/<role>/<id>``) and
   refuses a message whose body names another.
 - ``prior_query``: one query to the prior service, ``op`` plus the op's fields (:data:`PRIOR_OPS`), optional
-  ``seed``. ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), optional ``context_len`` [B] in [0, c],
+  ``seed`` and ``timeout_s`` (how long the client waits: the service drops the query, uncomputed, past it).
+  ``explore`` / ``plan``: ``context`` [B,c,D] (c may be 0), optional ``context_len`` [B] in [0, c],
   ``n``, ``horizon``, ``temperature``, ``mixture_temperature``; ``option``: ``first`` [B,D], ``k``; ``score``:
   ``z`` [B,T,D]. Latents lie in [-1, 1] (tanh-squashed). :class:`QueryLimits` bounds every size and the work
   of one query (see its docstring).
@@ -308,7 +309,7 @@ def _encode_prior(kind: str, fields: dict) -> None:
         op = fields.get("op")
         if op not in PRIOR_OPS:
             raise WireError("op", f"unknown op {op!r}; expected one of {sorted(PRIOR_OPS)}")
-        allowed = {**PRIOR_OPS[op], "op": True, "seed": False}
+        allowed = {**PRIOR_OPS[op], "op": True, "seed": False, "timeout_s": False}
     else:
         ok = fields.get("ok")
         allowed = ({"ok": True, **{k: False for k in PRIOR_REPLY_ARRAYS}} if ok is True
@@ -480,15 +481,55 @@ def _work_cap(name: str, work: int, limits: QueryLimits, what: str) -> None:
         raise WireError(name, f"{what} = {work} latents exceeds the per-query work cap of {limits.max_work}")
 
 
+MAX_QUERY_TIMEOUT_S = 1e6
+
+
+def query_timeout(msg: dict) -> float | None:
+    """A query's optional ``timeout_s``: how long its client waits for the answer (past it nobody reads one)."""
+    if "timeout_s" not in msg:
+        return None
+    value = msg["timeout_s"]
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or \
+            not 0 < value <= MAX_QUERY_TIMEOUT_S:
+        raise WireError("timeout_s", f"expected a finite number in (0, {MAX_QUERY_TIMEOUT_S:g}], got {value!r}")
+    return float(value)
+
+
+def peek_prior_query(data: bytes) -> tuple[int, float | None]:
+    """(work, timeout_s) of an encoded ``prior_query`` without building its arrays (the prior service's scheduling:
+    work in latents as :class:`QueryLimits` counts it, from the declared shapes); (0, None) for anything that does
+    not look like a query (its full :func:`decode` refuses it later, naming the field)."""
+    try:
+        msg = msgpack.unpackb(data, raw=False, max_array_len=64, max_map_len=64)
+
+        def shape(name):
+            dims = msg[name]["shape"]
+            return [min(int(d), 1 << 40) for d in dims]
+
+        op = msg["op"]
+        if op == "score":
+            b, t, _ = shape("z")
+            work = b * t
+        elif op == "option":
+            work = shape("first")[0] * min(int(msg["k"]), 1 << 40)
+        else:
+            b, c, _ = shape("context")
+            work = b * min(int(msg["n"]), 1 << 40) * (c + min(int(msg["horizon"]), 1 << 40))
+        return max(0, work), query_timeout(msg)
+    except Exception:  # noqa: BLE001 -- not a query: the decoder names what is wrong
+        return 0, None
+
+
 def _decode_prior_query(msg: dict, limits: QueryLimits) -> dict:
     """{op, seed, ...typed fields} of a ``prior_query``; every size and the work (QueryLimits) bounded."""
     op = msg.get("op")
     if op not in PRIOR_OPS:
         raise WireError("op", f"unknown op {op!r}; expected explore, option, plan or score")
-    unexpected = sorted(set(msg) - {"schema", "kind", "op", "seed"} - set(PRIOR_OPS[op]))
+    unexpected = sorted(set(msg) - {"schema", "kind", "op", "seed", "timeout_s"} - set(PRIOR_OPS[op]))
     if unexpected:
         raise WireError(unexpected[0], f"not a field of op {op!r}")
-    out = {"kind": "prior_query", "op": op, "seed": _bounded_int(msg, "seed", 0, 2**62) if "seed" in msg else None}
+    out = {"kind": "prior_query", "op": op, "seed": _bounded_int(msg, "seed", 0, 2**62) if "seed" in msg else None,
+           "timeout_s": query_timeout(msg)}
     if op == "score":
         out["z"] = _latents(msg, "z", _LATENT3, limits)
         _work_cap("z", out["z"].shape[0] * out["z"].shape[1], limits, "B x T")

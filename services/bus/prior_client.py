@@ -117,6 +117,7 @@ class PriorClient:
         if self._seed is not None and "seed" not in fields:     # a seeded client: seed, seed + 1, ... per query
             self._seed = (self._seed + 1) % (2**62)
             fields["seed"] = int(self._seed)
+        fields.setdefault("timeout_s", min(float(self.timeout_s), wire.MAX_QUERY_TIMEOUT_S))  # past it: not computed
         payload = wire.encode("prior_query", **fields)
         try:
             replies = self.session.get(key, payload=payload, timeout=self.timeout_s)

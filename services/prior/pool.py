@@ -18,6 +18,7 @@ error reply (field ``sampler`` or ``deadline``). No admitted query goes without 
 """
 from __future__ import annotations
 
+import collections
 import logging
 import multiprocessing
 import os
@@ -26,6 +27,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from lsp_core import wire
 from services.prior.service import PriorService, ServiceLimits, reply_bytes
 
 log = logging.getLogger("lsp.prior.pool")
@@ -177,6 +179,48 @@ class _Sampler:
             self.proc = self.conn = None
 
 
+class _Lanes:
+    """The pool's channel: light queries first, and at most ``heavy_slots`` heavy ones being answered at once
+    (so with N >= 2 samplers one is always free for light queries while heavy ones run)."""
+
+    def __init__(self, heavy_slots: int) -> None:
+        self.cond = threading.Condition()
+        self.light: collections.deque = collections.deque()
+        self.heavy: collections.deque = collections.deque()
+        self.heavy_slots, self.heavy_running = heavy_slots, 0
+
+    def put(self, item: tuple, front: bool = False) -> None:
+        with self.cond:
+            lane = self.heavy if item[7] else self.light
+            lane.appendleft(item) if front else lane.append(item)
+            self.cond.notify_all()
+
+    def take(self, most: int, timeout_s: float) -> tuple[list, bool]:
+        """(up to ``most`` light queries, False), else (one heavy query, True) while a heavy slot is free, else
+        ([], False) after ``timeout_s``. A heavy take holds its slot until :meth:`heavy_done`."""
+        end = time.monotonic() + timeout_s
+        with self.cond:
+            while True:
+                if self.light:
+                    return [self.light.popleft() for _ in range(min(most, len(self.light)))], False
+                if self.heavy and self.heavy_running < self.heavy_slots:
+                    self.heavy_running += 1
+                    return [self.heavy.popleft()], True
+                left = end - time.monotonic()
+                if left <= 0:
+                    return [], False
+                self.cond.wait(left)
+
+    def heavy_done(self) -> None:
+        with self.cond:
+            self.heavy_running -= 1
+            self.cond.notify_all()
+
+    def waiting(self) -> int:
+        with self.cond:
+            return len(self.light) + len(self.heavy)
+
+
 class PriorPool(PriorService):
     """:class:`PriorService`'s queue and admission, with N sampler processes instead of in-process workers.
 
@@ -184,7 +228,7 @@ class PriorPool(PriorService):
     ``RuntimeError`` naming it), then ``attach(declare, session)`` declares the queryables as before."""
 
     COUNTS = PriorService.COUNTS + ("prior/sampler_restarts", "prior/sampler_retried", "prior/sampler_refused",
-                                    "prior/samplers_alive")
+                                    "prior/samplers_alive", "prior/dropped_expired", "prior/heavy")
 
     def __init__(self, spec: SamplerSpec, samplers: int, max_batch_queries: int = 64,
                  limits: ServiceLimits | None = None, start_timeout_s: float = 180.0, hang_grace_s: float = 60.0,
@@ -196,6 +240,7 @@ class PriorPool(PriorService):
         super().__init__(None, workers=0, max_batch_queries=max_batch_queries, limits=limits)
         self.spec, self.hang_grace_s, self.restart_backoff_s = spec, hang_grace_s, restart_backoff_s
         self.samplers = [_Sampler(spec, i, start_timeout_s) for i in range(samplers)]
+        self.lanes = _Lanes(heavy_slots=max(1, samplers - 1))
         self.threads = [threading.Thread(target=self._feed, args=(s,), name=f"prior-feeder-{s.index}", daemon=True)
                         for s in self.samplers]
 
@@ -242,55 +287,76 @@ class PriorPool(PriorService):
                 self.stop.wait(wait)
                 wait = min(30.0, 2 * wait)
 
+    def _admit(self, item: tuple) -> None:
+        """Onto a lane: ``(arrival, key, query, size, tries, payload bytes, answer-by time, heavy?)``; the work and
+        the client's ``timeout_s`` are read from the payload's header (:func:`lsp_core.wire.peek_prior_query`)."""
+        arrived, key, query, size = item
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        work, timeout_s = wire.peek_prior_query(payload)
+        until = arrived + min(self.limits.deadline_s, timeout_s or self.limits.deadline_s)
+        self.lanes.put((arrived, key, query, size, 0, payload, until, work > self.limits.heavy_work))
+
+    def _expire(self, items: list, why: str) -> list:
+        """Reply ``deadline`` to the items past their answer-by time (not computed); -> the others."""
+        now = time.monotonic()
+        late = [item for item in items if now > item[6]]
+        if not late:
+            return items
+        for arrived, key, query, *_ in late:
+            self._reply(query, key, reply_bytes(False, field="deadline", error=why))
+        self._release(late)
+        self._count(queries=len(late), deadline=len(late), dropped_expired=len(late))
+        return [item for item in items if now <= item[6]]
+
     def _lost(self, items: list) -> None:
-        """The queries a dead sampler held: each back on the channel once, else an error reply (never dropped).
+        """The queries a dead sampler held: each back on a lane once, else an error reply (never dropped).
         A query put back keeps its place in the queue budget until it is answered."""
-        now, answered, refused, late = time.monotonic(), [], 0, 0
+        items = self._expire(items, "its sampler died and the deadline passed before another could answer")
+        refused = [item for item in items if item[4]]
+        for arrived, key, query, *_ in refused:
+            self._reply(query, key, reply_bytes(False, field="sampler", error="the sampler answering this query "
+                                                "died, twice (a query that kills samplers is not tried again)"))
         for item in items:
-            arrived, key, query, size, *tries = item
-            if now - arrived > self.limits.deadline_s:
-                late += 1
-                self._reply(query, key, reply_bytes(False, field="deadline", error="its sampler died and the deadline "
-                                                    "passed before another could answer"))
-            elif tries:
-                refused += 1
-                self._reply(query, key, reply_bytes(False, field="sampler", error="the sampler answering this query "
-                                                    "died, twice (a query that kills samplers is not tried again)"))
-            else:
-                self.channel.put((arrived, key, query, size, 1))
-                continue
-            answered.append(item)
-        self._release(answered)
-        self._count(queries=len(answered), errors=refused, deadline=late, sampler_retried=len(items) - len(answered),
-                    sampler_refused=refused)
+            if not item[4]:
+                self.lanes.put((*item[:4], 1, *item[5:]), front=True)
+        self._release(refused)
+        self._count(queries=len(refused), errors=len(refused), sampler_retried=len(items) - len(refused),
+                    sampler_refused=len(refused))
 
     def _feed(self, sampler: _Sampler) -> None:
         while not self.stop.is_set():
             if not sampler.alive():
                 self._restart(sampler)
                 continue
-            items = self._drain()
-            if not items:
-                continue
-            items = self._take_waiting(items)
+            items, heavy = self.lanes.take(self.max_batch, 0.2)
             try:
-                batch = [(key, b"" if query.payload is None else query.payload.to_bytes(), arrived)
-                         for arrived, key, query, *_ in items]
-                give_up_at = max(arrived for arrived, *_ in items) + self.limits.deadline_s + self.hang_grace_s
-                outcomes = sampler.ask(batch, give_up_at, self.stop)
-            except SamplerLost as exc:
-                if not self.stop.is_set():
-                    log.warning("%s with %d queries in hand", exc, len(items))
-                sampler.kill()
-                self._count(samplers_alive=-1)
-                self._lost(items)
-                continue
-            except Exception:  # noqa: BLE001 -- a feeder never dies: its queries get error replies
-                log.exception("prior feeder: failure outside any query")
-                self._count(worker_errors=1)
-                outcomes = [("error", reply_bytes(False, field="service", error="internal error"))] * len(items)
-            try:
-                self._finish(items, outcomes)
+                self._count(heavy=int(heavy))
+                items = self._expire(items, "its client stopped waiting (timeout_s) or the deadline passed before a "
+                                            "sampler was free: not computed")
+                if items:
+                    self._ship(sampler, items)
             finally:
-                self._release(items)
-            del items
+                if heavy:
+                    self.lanes.heavy_done()
+            del items  # a zenoh query is finalised when its last reference goes
+
+    def _ship(self, sampler: _Sampler, items: list) -> None:
+        """``items`` answered by ``sampler``, or, when it dies with them, handed to :meth:`_lost`."""
+        try:
+            batch = [(key, payload, arrived) for arrived, key, _, _, _, payload, _, _ in items]
+            outcomes = sampler.ask(batch, max(item[6] for item in items) + self.hang_grace_s, self.stop)
+        except SamplerLost as exc:
+            if not self.stop.is_set():
+                log.warning("%s with %d queries in hand", exc, len(items))
+            sampler.kill()
+            self._count(samplers_alive=-1)
+            self._lost(items)
+            return
+        except Exception:  # noqa: BLE001 -- a feeder never dies: its queries get error replies
+            log.exception("prior feeder: failure outside any query")
+            self._count(worker_errors=1)
+            outcomes = [("error", reply_bytes(False, field="service", error="internal error"))] * len(items)
+        try:
+            self._finish(items, outcomes)
+        finally:
+            self._release(items)

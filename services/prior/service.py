@@ -55,11 +55,13 @@ class ServiceLimits:
     max_queued_bytes: int = 64 << 20   # their payload bytes; beyond: "busy" (memory stays flat under a flood)
     deadline_s: float = 10.0           # from arrival; past it a query gets a "deadline" reply instead of its answer
     chunk_work: int = 1 << 14          # latents per inference chunk; the deadline is checked between chunks
+    heavy_work: int = 1 << 14          # latents; a larger query is heavy: the pool keeps a sampler free of them
 
     def __post_init__(self) -> None:
-        if self.max_queued < 1 or self.max_queued_bytes < 1 or self.deadline_s <= 0 or self.chunk_work < 1:
-            raise ValueError(f"ServiceLimits needs max_queued, max_queued_bytes, chunk_work >= 1 and deadline_s > 0, "
-                             f"got {self}")
+        if self.max_queued < 1 or self.max_queued_bytes < 1 or self.deadline_s <= 0 or self.chunk_work < 1 or \
+                self.heavy_work < 1:
+            raise ValueError(f"ServiceLimits needs max_queued, max_queued_bytes, chunk_work, heavy_work >= 1 and "
+                             f"deadline_s > 0, got {self}")
 
 
 class PriorEngine:
@@ -168,8 +170,8 @@ class PriorEngine:
                 alone = ("seed", i) if q.get("seed") is not None else ()
                 groups[(q["context"].shape[1], q["horizon"], q["temperature"], q["mixture_temperature"], *alone)].append(i)
         for idx in (part for group in groups.values() for part in self._split(queries, group)):
-            try:
-                answers = self.explore_group([queries[i] for i in idx], min(deadlines[i] for i in idx))
+            try:  # the group's latest deadline: no query's short timeout fails the others
+                answers = self.explore_group([queries[i] for i in idx], max(deadlines[i] for i in idx))
             except Exception as exc:  # noqa: BLE001 -- the group's queries get this as their error reply
                 answers = [exc.with_traceback(None)] * len(idx)    # no frames kept: zenoh queries finalise at once
             for i, r in zip(idx, answers):
@@ -256,7 +258,11 @@ class PriorService:
             self._reply(query, key, reply_bytes(False, field="busy", error=f"the prior service is busy ({waiting} "
                                                 "queries waiting); retry later"))
             return
-        self.channel.put((time.monotonic(), key, query, size))
+        self._admit((time.monotonic(), key, query, size))
+
+    def _admit(self, item: tuple) -> None:
+        """An admitted ``(arrival, key, query, size)`` onto the channel the workers drain."""
+        self.channel.put(item)
 
     def _drain(self) -> list:
         try:
@@ -331,12 +337,14 @@ def serve_payloads(engine: PriorEngine, items: list, deadline_s: float) -> list[
             decoded = wire.decode(payload, expect="prior_query", limits=engine.limits)
             if (key == "prior/score") != (decoded["op"] == "score"):
                 raise wire.WireError("op", f"op {decoded['op']!r} is not served on {key}")
-            good.append((i, arrived, decoded))
+            if decoded.get("timeout_s") is not None and time.monotonic() - arrived > decoded["timeout_s"]:
+                raise DeadlineExceeded("its client stopped waiting (timeout_s) before a worker was free: not computed")
+            good.append((i, arrived + min(deadline_s, decoded.get("timeout_s") or deadline_s), decoded))
         except wire.WireError as exc:
             out[i] = ("error", reply_bytes(False, field=exc.field, error=exc.reason))
         except DeadlineExceeded as exc:
             out[i] = ("deadline", reply_bytes(False, field="deadline", error=str(exc)))
-    results = engine.answer_batch([d for *_, d in good], [a + deadline_s for _, a, _ in good]) if good else []
+    results = engine.answer_batch([d for *_, d in good], [until for _, until, _ in good]) if good else []
     for (i, _, _), result in zip(good, results):
         if not isinstance(result, Exception):
             try:

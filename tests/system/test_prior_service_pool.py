@@ -176,7 +176,7 @@ def test_a_query_whose_sampler_dies_twice_is_refused_and_the_pool_serves_on(smal
         pool.enqueue("prior/sample", _Query(heavy, replies))
         for restarts in (0, 1):
             _wait(lambda: pool.counts["prior/sampler_restarts"] == restarts and pool.samplers[0].alive()
-                  and pool.channel.qsize() == 0)
+                  and pool.lanes.waiting() == 0)
             time.sleep(0.3)                        # it is in the sampler's hands
             os.kill(pool.samplers[0].pid, signal.SIGKILL)
         _wait(lambda: replies)
@@ -191,3 +191,94 @@ def test_a_query_whose_sampler_dies_twice_is_refused_and_the_pool_serves_on(smal
     finally:
         pool.close()
     assert pool.counts["prior/sampler_restarts"] == 2 and pool.counts["prior/queries"] == 2
+
+
+# --- fairness (issue 26 item 4): a light query is not held up by heavy ones; what nobody waits for is not computed
+
+def _light(timeout_s: float | None = None) -> bytes:
+    extra = {} if timeout_s is None else {"timeout_s": timeout_s}
+    return wire.encode("prior_query", op="explore", context=np.zeros((1, 1, 32), np.float32), n=1, horizon=4,
+                       temperature=1.0, mixture_temperature=1.0, **extra)
+
+
+_HEAVY = wire.encode("prior_query", op="plan", context=np.zeros((1, 1, 32), np.float32), n=4096, horizon=12,
+                     temperature=1.0, mixture_temperature=1.0)        # 53k latents and the VAE rollout: seconds
+
+
+def _ask(pool, payload: bytes, timeout_s: float = 120.0) -> tuple[dict, float]:
+    replies: list = []
+    start = time.monotonic()
+    pool.enqueue("prior/sample", _Query(payload, replies))
+    _wait(lambda: replies, timeout_s)
+    return replies[0], time.monotonic() - start
+
+
+def test_peek_reads_the_work_and_the_timeout_without_decoding():
+    z = np.zeros((3, 5, 32), np.float32)
+    assert wire.peek_prior_query(wire.encode("prior_query", op="score", z=z)) == (15, None)
+    assert wire.peek_prior_query(wire.encode("prior_query", op="option", first=z[:, 0], k=7, timeout_s=2.0)) == (21, 2.0)
+    assert wire.peek_prior_query(_HEAVY) == (4096 * 13, None)
+    assert wire.peek_prior_query(b"\xc1garbage") == (0, None)
+    with pytest.raises(wire.WireError, match="timeout_s"):
+        wire.decode(_light(timeout_s=float("nan")), expect="prior_query")
+
+
+def test_a_light_query_is_answered_within_twice_its_solo_latency_while_heavy_ones_run(small_run):
+    pool = PriorPool(SamplerSpec(run_dir=str(small_run)), samplers=2, limits=ServiceLimits(deadline_s=120.0))
+    pool.start()
+    for t in pool.threads:
+        t.start()
+    stop, heavy_done = threading.Event(), []
+    try:
+        for _ in range(10):                                   # warm-up of both samplers
+            _ask(pool, _light())
+        solo = [_ask(pool, _light())[1] for _ in range(20)]
+
+        def heavy_client():
+            while not stop.is_set():
+                reply, seconds = _ask(pool, _HEAVY)
+                assert reply["ok"], reply
+                heavy_done.append(seconds)
+
+        clients = [threading.Thread(target=heavy_client) for _ in range(3)]
+        for t in clients:
+            t.start()
+        _wait(lambda: pool.counts["prior/heavy"] >= 1, 30)
+        time.sleep(0.5)                                       # a heavy query is in a sampler's hands
+        loaded = []
+        for _ in range(20):
+            reply, seconds = _ask(pool, _light())
+            assert reply["ok"] and reply["latents"].shape == (1, 1, 4, 32)
+            loaded.append(seconds)
+        heavy_running = pool.lanes.heavy_running
+        stop.set()
+        for t in clients:
+            t.join(120)
+    finally:
+        stop.set()
+        pool.close()
+    solo_p50, loaded_p50 = float(np.median(solo)), float(np.median(loaded))
+    print(f"light query p50: solo {1000 * solo_p50:.1f} ms, under 3 heavy clients {1000 * loaded_p50:.1f} ms; heavy "
+          f"queries {len(heavy_done)}, median {np.median(heavy_done) if heavy_done else float('nan'):.2f} s")
+    assert heavy_running == 1 and heavy_done and min(heavy_done) > 5 * loaded_p50   # they ran, and they are heavy
+    assert loaded_p50 <= 2 * solo_p50, (solo_p50, loaded_p50)
+
+
+def test_a_query_its_client_stopped_waiting_for_is_dropped_not_computed(small_run):
+    pool = PriorPool(SamplerSpec(run_dir=str(small_run)), samplers=1, limits=ServiceLimits(deadline_s=120.0))
+    pool.start()                                              # one sampler: no sampler kept free of heavy queries
+    for t in pool.threads:
+        t.start()
+    replies: list = []
+    try:
+        pool.enqueue("prior/sample", _Query(_HEAVY, replies))
+        _wait(lambda: pool.counts["prior/heavy"] == 1)
+        pool.enqueue("prior/sample", _Query(_light(timeout_s=0.2), replies))   # waits behind it, past its timeout
+        pool.enqueue("prior/sample", _Query(_light(), replies))                # no timeout: answered
+        _wait(lambda: len(replies) == 3)
+    finally:
+        pool.close()
+    late = [r for r in replies if not r["ok"]]
+    assert len(late) == 1 and late[0]["field"] == "deadline" and "not computed" in late[0]["error"], replies
+    assert pool.counts["prior/dropped_expired"] == 1 and pool.counts["prior/queries"] == 3
+    assert pool.counts["prior/batches"] == 2          # the heavy query and the light one that was waited for
