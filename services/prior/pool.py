@@ -122,7 +122,8 @@ class _Sampler:
                 raise SamplerLost(f"sampler {self.index} not ready within {self.start_timeout_s:g}s")
             kind, detail = mine.recv()
         except (EOFError, OSError):
-            kind, detail = "failed", f"exited with code {proc.exitcode if proc.join(1) is None else proc.exitcode}"
+            proc.join(5)
+            kind, detail = "failed", f"exited with code {proc.exitcode}"
         except SamplerLost:
             proc.kill()
             proc.join()
@@ -269,9 +270,18 @@ class PriorPool(PriorService):
         return [s.pid for s in self.samplers]
 
     def close(self) -> None:
+        """Stop the feeders and samplers; what still waits (or was in a sampler's hands) gets a ``stopping`` reply."""
         super().close()
         for s in self.samplers:
             s.stop()
+        left = []
+        for lane in (self.lanes.light, self.lanes.heavy):
+            while lane:
+                left.append(lane.popleft())
+        for _, key, query, *_ in left:
+            self._reply(query, key, reply_bytes(False, field="stopping", error="the prior service is stopping"))
+        self._release(left)
+        self._count(queries=len(left), errors=len(left))
 
     def _restart(self, sampler: _Sampler) -> None:
         """Start ``sampler`` again, backing off (doubling to 30 s) while it fails; returns when it runs or on stop."""
@@ -326,6 +336,11 @@ class PriorPool(PriorService):
     def _feed(self, sampler: _Sampler) -> None:
         while not self.stop.is_set():
             if not sampler.alive():
+                if sampler.proc is not None:                 # it died while idle
+                    log.warning("sampler %d (pid %d) died while idle (exit code %s)", sampler.index, sampler.pid,
+                                sampler.proc.exitcode)
+                    sampler.kill()
+                    self._count(samplers_alive=-1)
                 self._restart(sampler)
                 continue
             items, heavy = self.lanes.take(self.max_batch, 0.2)

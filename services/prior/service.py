@@ -2,7 +2,8 @@
 
 By default (``--samplers N``, N the usable cores) the model runs in N sampler processes behind the queryables
 (:mod:`services.prior.pool`: this module's admission and reply code, :func:`serve_payloads` in each sampler);
-``--samplers 0`` runs it in this process, as follows. Queryables ``prior/sample`` (explore / option / plan) and ``prior/score`` put each query on a bounded
+``--samplers 0`` runs it in this process, as follows. Queryables ``prior/sample`` (explore / option / plan) and
+``prior/score`` put each query on a bounded
 channel; ``workers`` threads drain it, and one worker at a time runs the model (``model_lock``; off with
 ``--concurrent-inference``): the queries that arrive while it does are taken, with the one the next worker
 already holds, as the next batch. On a loaded or small host this gives larger batches and no two threads
@@ -422,6 +423,7 @@ def main(args) -> int:
                     log.info("queries %d errors %d busy %d deadline %d batches %d", counts["prior/queries"],
                              counts["prior/errors"], counts["prior/busy"], counts["prior/deadline"],
                              counts["prior/batches"])
+            service.close()                  # while the session is open: the last queries still get their replies
     finally:
         service.close()
     return 0

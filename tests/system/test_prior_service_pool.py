@@ -136,6 +136,8 @@ def test_a_sampler_killed_under_load_loses_no_query(small_run, tmp_path):
         _stop(router)
     text = log_path.read_text()
     counts = {o: outcomes.count(o) for o in set(outcomes)}
+    restarts = [line for line in text.splitlines() if "restarted (pid" in line or "queries in hand" in line]
+    print(f"outcomes {counts}; " + "; ".join(line.split(" WARNING ")[-1] for line in restarts))
     assert counts.get("lost", 0) == 0 and counts.get("zenoh-error", 0) == 0, counts
     assert set(counts) <= {"answered", "refused:sampler", "refused:deadline"}, counts
     assert counts["answered"] > 20, counts
