@@ -284,3 +284,29 @@ def test_a_query_its_client_stopped_waiting_for_is_dropped_not_computed(small_ru
     assert len(late) == 1 and late[0]["field"] == "deadline" and "not computed" in late[0]["error"], replies
     assert pool.counts["prior/dropped_expired"] == 1 and pool.counts["prior/queries"] == 3
     assert pool.counts["prior/batches"] == 2          # the heavy query and the light one that was waited for
+
+
+def test_bench_reports_rates_latencies_cpu_per_process_and_the_model_time(small_run, capsys):
+    """`lsp bench prior --json` (item 3): per client count queries/s, p50, p99 and CPU ms per query of every
+    process, for the pool and the single-process baseline in the same run, and the model's own time."""
+    import json
+
+    from services.cli import main
+
+    assert main(["bench", "prior", "--run-dir", str(small_run), "--skip-plan", "--seconds", "0.5", "--repeats", "1",
+                 "--clients", "1", "3", "--samplers", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    pool, base = result["explore"], result["explore_baseline"]
+    assert pool["flags"][-2:] == ["--samplers", "1"] and base["flags"][-2:] == ["--samplers", "0"]
+    for figures, processes in ((pool, {"router", "queryable", "sampler_0", "clients"}),
+                               (base, {"router", "queryable", "clients"})):
+        assert set(figures["by_clients"]) == {"1", "3"}
+        for phase in figures["by_clients"].values():
+            assert phase["queries_per_s"] > 0 and 0 < phase["p50_ms"] <= phase["p99_ms"]
+            cpu = phase["cpu_ms_per_query"]
+            assert set(cpu) == processes | {"total"} and cpu["queryable"] > 0
+            assert abs(cpu["total"] - sum(v for k, v in cpu.items() if k != "total")) < 1e-9
+        assert figures["model"]["p50_ms"] > 0
+        assert figures["solo_over_model"] == pytest.approx(figures["solo"]["p50_ms"] / figures["model"]["p50_ms"])
+    assert pool["by_clients"]["3"]["cpu_ms_per_query"]["sampler_0"] > 0                # the model ran in the sampler
+    assert set(result["explore_speedup"]) >= {"queries_per_s_1_clients", "queries_per_s_3_clients", "p99_3_clients"}
