@@ -27,6 +27,7 @@ MANIFEST = "manifest.json"
 FORMAT = "lsp-bundle-1"
 MODEL_FILES = ("vae.pt", "prior.pt", "config.json")
 MAX_BUNDLE_BYTES = 25 * 1024 * 1024     # the issue's bound for models/ in all
+MAX_METRIC_ROWS = 2000                  # metrics.jsonl is thinned to about this many rows (evenly, the last kept)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -69,6 +70,16 @@ def _policy_only(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _thinned_metrics(src: Path, dst: Path, max_rows: int = MAX_METRIC_ROWS) -> Path:
+    """Every k-th line of ``src`` (and its last) so that at most about ``max_rows`` remain, written to ``dst``."""
+    lines = [line for line in src.read_text().splitlines() if line.strip()]
+    step = max(1, -(-len(lines) // max_rows))
+    kept = lines[::step] + ([lines[-1]] if lines and (len(lines) - 1) % step else [])
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text("".join(line + "\n" for line in kept))
+    return dst
+
+
 def git_commit(repo: Path | None = None) -> str | None:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
@@ -100,10 +111,11 @@ def write_bundle(out_dir: str | Path, model_run: str | Path, lowlevel_run: str |
     for f in _checkpoint_files(ckpt_dir, newest):
         wanted[f"checkpoints/{f.name}"] = f
     baseline = [p for v, p in found if v == 0 and p != newest]
-    for extra in ("metrics.jsonl", "eval_lowlevel.json", "warmstart.json", "plots/eval_lowlevel.png",
-                  "plots/lowlevel_learning_curve.png"):
+    for extra in ("eval_lowlevel.json", "warmstart.json", "plots/eval_lowlevel.png", "plots/lowlevel_learning_curve.png"):
         if (lowlevel_run / extra).exists():
             wanted[extra] = lowlevel_run / extra
+    if (lowlevel_run / "metrics.jsonl").exists():      # the whole history's curve, thinned so bundles stay small
+        wanted["metrics.jsonl"] = _thinned_metrics(lowlevel_run / "metrics.jsonl", out_dir / ".metrics.thinned")
     if baseline:          # version 0, the untrained baseline of `lsp eval lowlevel`: its policy is all that is read
         stripped = _policy_only(baseline[0], out_dir / "checkpoints" / baseline[0].name)
         for f in _checkpoint_files(stripped.parent, stripped):
@@ -114,6 +126,7 @@ def write_bundle(out_dir: str | Path, model_run: str | Path, lowlevel_run: str |
     for rel, src in wanted.items():
         if src.resolve() != (out_dir / rel).resolve():
             _copy(src, out_dir / rel)
+    (out_dir / ".metrics.thinned").unlink(missing_ok=True)
     for old in [p for p in out_dir.rglob("*") if p.is_file() and p.name != MANIFEST and not _ignored(out_dir, p)]:
         if old.relative_to(out_dir).as_posix() not in wanted:
             old.unlink()

@@ -72,3 +72,16 @@ def test_resume_seeds_a_new_run_and_a_rewrite_drops_old_versions(tmp_path):
     assert manifest["policy_version"] == 20
     assert not (out / "checkpoints" / learner_checkpoint_name(12)).exists()       # one version per bundle
     check_bundle(out)
+
+
+def test_metrics_are_thinned_evenly_keeping_the_last_row(tmp_path):
+    model, low = _runs(tmp_path)
+    rows = [f'{{"learner/updates": {i}}}' for i in range(4001)]
+    (low / "metrics.jsonl").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "models" / "b"
+    write_bundle(out, model, low, {})
+    kept = (out / "metrics.jsonl").read_text().splitlines()
+    assert kept[0] == rows[0] and kept[-1] == rows[-1] and len(kept) <= 2001      # every 3rd of 4001, and the last
+    assert kept[1] == rows[3]
+    assert not (out / ".metrics.thinned").exists()
+    check_bundle(out)
