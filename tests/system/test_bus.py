@@ -158,7 +158,7 @@ def test_bus_open_waits_for_the_router_then_gives_up_clearly():
 def test_bus_config_rejects_bad_values():
     with pytest.raises(ValueError, match="mode"):
         BusConfig(mode="mesh")
-    with pytest.raises(ValueError, match="run"):
+    with pytest.raises(ValueError, match="namespace .a/b. must be a plain name"):
         BusConfig(run="a/b")
 
 
