@@ -33,11 +33,8 @@ MAX_METRIC_ROWS = 2000                  # metrics.jsonl is thinned to about this
 def file_sha256(path: str | Path) -> str:
     import hashlib
 
-    digest = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 class BundleError(ValueError):

@@ -25,6 +25,7 @@ from lsp_core import wire
 from services.bus.prior_client import PriorClient
 from services.prior.pool import PriorPool, SamplerSpec
 from services.prior.service import ServiceLimits
+from tests.system.proc_helpers import stop_group
 
 torch.set_num_threads(1)
 
@@ -63,15 +64,6 @@ def _spawn(log, *argv) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "services.cli", *argv], env=env, stdout=log, stderr=log,
                             start_new_session=True)
 
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def test_a_sampler_killed_under_load_loses_no_query(small_run, tmp_path):
@@ -132,8 +124,8 @@ def test_a_sampler_killed_under_load_loses_no_query(small_run, tmp_path):
     finally:
         for c in clients:
             c.close()
-        _stop(service)
-        _stop(router)
+        stop_group(service, 20.0)
+        stop_group(router, 20.0)
     text = log_path.read_text()
     counts = {o: outcomes.count(o) for o in set(outcomes)}
     restarts = [line for line in text.splitlines() if "restarted (pid" in line or "queries in hand" in line]
