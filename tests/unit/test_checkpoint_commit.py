@@ -69,7 +69,7 @@ def _saver(directory, seed):
     while True:
         for again in (False, True):
             version += 0 if again else 1
-            ckpts.save({"version": version, "w": torch.from_numpy(rng.standard_normal(1 << 18, dtype=np.float32))},
+            ckpts.save({"version": version, "w": torch.from_numpy(rng.standard_normal(1 << 20, dtype=np.float32))},
                        version)
 
 
@@ -92,7 +92,7 @@ def test_fifty_kills_during_saves_flag_no_sound_checkpoint_and_leave_no_temp_fil
         found = ckpts.load_latest()
         assert not ckpts.moved_aside, f"kill {kill}: a sound checkpoint was flagged corrupt: {ckpts.moved_aside}"
         assert found is None or found[0]["version"] == int(found[1].stem.split("_")[1])
-    assert kills_mid_write >= 10                                     # most kills did land inside a write
+    assert kills_mid_write >= 10, kills_mid_write                    # most kills did land inside a write
 
 
 @contextlib.contextmanager

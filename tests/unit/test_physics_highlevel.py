@@ -120,8 +120,15 @@ def test_compare_physics_none_and_raw_end_to_end(lowlevel_run, tmp_path, capsys)
     # the last curve point is the final policy even when the budget is not a multiple of eval_every (358)
     assert last["none"]["samples"] == last["raw"]["samples"] == 2150
     assert (tmp_path / "plots" / "compare_gototargets.png").stat().st_size > 1000
-    with pytest.raises(SystemExit, match="--lowlevel-run-dir"):
-        cli.main(["compare", "--low-level", "physics", "--methods", "none", "--seeds", "1", "--run-dir", str(tmp_path)])
+    # without --lowlevel-run-dir the physics low level is the shipped bundle's pi_lo
+    import argparse
+
+    from services.cli.commands.bundles import DEFAULT_BUNDLE
+    from services.cli.commands.transfer import _load_lowlevel
+
+    args = argparse.Namespace(low_level="physics", lowlevel_run_dir=None)
+    policy, latent_dim = _load_lowlevel(args)
+    assert args.lowlevel_run_dir == str(DEFAULT_BUNDLE) and latent_dim == 32
 
 
 def test_physics_planning_starts_paths_at_the_character(tiny_models, lowlevel_run, pi_lo, tmp_path, capsys):
