@@ -75,8 +75,11 @@ def _saver(directory, seed):
 
 def test_fifty_kills_during_saves_flag_no_sound_checkpoint_and_leave_no_temp_file(tmp_path):
     rnd = random.Random(0)
-    kills_mid_write = 0
-    for kill in range(50):
+    kills_mid_write = kill = 0
+    # at least 50 kills, and on until 10 of them have landed inside a write (how many do depends on the host's speed:
+    # 9-21 of 50 measured); at most 200
+    while kill < 200 and (kill < 50 or kills_mid_write < 10):
+        kill += 1
         pid = os.fork()
         if pid == 0:                                                 # the child writes until it is killed
             with contextlib.suppress(BaseException):
@@ -92,7 +95,7 @@ def test_fifty_kills_during_saves_flag_no_sound_checkpoint_and_leave_no_temp_fil
         found = ckpts.load_latest()
         assert not ckpts.moved_aside, f"kill {kill}: a sound checkpoint was flagged corrupt: {ckpts.moved_aside}"
         assert found is None or found[0]["version"] == int(found[1].stem.split("_")[1])
-    assert kills_mid_write >= 10, kills_mid_write                    # most kills did land inside a write
+    assert kills_mid_write >= 10, kills_mid_write                    # the kills did land inside writes
 
 
 @contextlib.contextmanager
