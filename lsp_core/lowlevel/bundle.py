@@ -139,7 +139,7 @@ def write_bundle(out_dir: str | Path, model_run: str | Path, lowlevel_run: str |
 def _ignored(root: Path, path: Path) -> bool:
     """Files a bundle never lists: the store-specific latents and evaluation by-products."""
     rel = path.relative_to(root).parts
-    return rel[0] in ("latents", "eval_horizon") or path.name in ("eval_continuations.npz", "continuations.npz")
+    return rel[0] == "latents" or path.name in ("eval_continuations.npz", "continuations.npz")
 
 
 def check_bundle(bundle_dir: str | Path) -> dict:

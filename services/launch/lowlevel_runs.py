@@ -172,16 +172,17 @@ def tracking_argv(task: str, store, task_kwargs: dict) -> list[str]:
 CONTINUATIONS_NAME = "continuations.npz"
 
 
-def ensure_continuations(run_dir: Path, store, vae_run, prior_run, horizon_steps: int | None = None) -> Path:
-    """``run_dir/continuations.npz``: the long-horizon references of ``lsp train lowlevel --long-horizon``, sampled
-    once (every clip of the store, train and held-out) and kept, so a resumed run trains on the same ones."""
+def ensure_continuations(run_dir: Path, store, vae_run, prior_run, horizon_steps: int | None = None,
+                         name: str = CONTINUATIONS_NAME) -> Path:
+    """``run_dir/<name>``: the long-horizon references of ``lsp train lowlevel --long-horizon`` (continuations.npz),
+    sampled once (every clip of the store, train and held-out) and kept, so a resumed run trains on the same ones."""
     import dataclasses
 
     from lsp_core.highlevel.pretrained import load_frozen
     from lsp_core.lowlevel.continuations import ContinuationConfig, generate_continuations, save_continuations
     from lsp_core.mocap import ClipStore
 
-    path = Path(run_dir) / CONTINUATIONS_NAME
+    path = Path(run_dir) / name
     if path.exists():
         log.info("long horizon: reusing %s", path)
         return path
@@ -196,6 +197,20 @@ def ensure_continuations(run_dir: Path, store, vae_run, prior_run, horizon_steps
     print(f"long horizon: {len(cont)} continuations of {cfg.horizon_steps} frames in {time.monotonic() - start:.1f} s "
           f"-> {path}", flush=True)
     return path
+
+EVAL_CONTINUATIONS_NAME = "eval_continuations.npz"
+
+
+def evaluation_continuations(run_dir: Path, store, vae_run, prior_run, horizon_steps: int | None = None) -> Path | None:
+    """The continuations that ``lsp eval lowlevel`` and ``lsp render --source prior`` drive pi_lo with: the run's own
+    (trained ``--long-horizon``), else ones sampled once into ``run_dir/eval_continuations.npz``; None without a
+    prior to sample from."""
+    own = Path(run_dir) / CONTINUATIONS_NAME
+    if own.exists():
+        return own
+    if not (Path(run_dir) / EVAL_CONTINUATIONS_NAME).exists() and not (Path(prior_run) / "prior.pt").exists():
+        return None
+    return ensure_continuations(run_dir, store, vae_run, prior_run, horizon_steps, name=EVAL_CONTINUATIONS_NAME)
 
 
 def measure_env_and_actor(store, task_kwargs: dict, task: str, envs_per_actor: int, preset: str, seconds: float) -> dict:

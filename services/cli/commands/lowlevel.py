@@ -122,23 +122,20 @@ def _horizon(args, store_path, env_kwargs: dict) -> dict:
     contexts until a fall (lsp_core.lowlevel.horizon)."""
     from lsp_core.lowlevel import evaluate
     from lsp_core.lowlevel.horizon import HorizonConfig, PriorLatentHorizon
-    from services.launch.lowlevel_runs import CONTINUATIONS_NAME, ensure_continuations
+    from services.launch.lowlevel_runs import evaluation_continuations
 
     run_dir = Path(args.run_dir)
-    path = Path(args.continuations) if args.continuations else run_dir / CONTINUATIONS_NAME
     try:
-        if not path.exists():
-            if args.continuations:
+        if args.continuations:
+            path = Path(args.continuations)
+            if not path.exists():
                 raise FileNotFoundError(f"--continuations {path}: no such file")
+        else:
             vae_run = Path(args.vae_run_dir)
             prior_run = Path(args.prior_run_dir) if args.prior_run_dir not in (None, "none") else vae_run
-            if not (prior_run / "prior.pt").exists():
+            path = evaluation_continuations(run_dir, store_path, vae_run, prior_run, args.horizon_steps)
+            if path is None:
                 return {"skipped": f"no prior.pt in {prior_run} to sample continuations from"}
-            eval_path = run_dir / "eval_continuations.npz"
-            if not eval_path.exists():
-                ensure_continuations(run_dir / "eval_horizon", store_path, vae_run, prior_run, args.horizon_steps)
-                (run_dir / "eval_horizon" / CONTINUATIONS_NAME).replace(eval_path)
-            path = eval_path
         cfg = HorizonConfig(episodes=args.horizon_episodes, horizon_steps=args.horizon_steps, seed=args.seed)
         horizon = PriorLatentHorizon(cfg, str(store_path), str(path), **env_kwargs)
     except (ValueError, FileNotFoundError) as exc:

@@ -118,14 +118,11 @@ def _render_lowlevel(args) -> int:
         raise ConfigError(f"--lowlevel-run-dir {run}: {exc}") from None
     kwargs = {"store": store, "split": "valid", "use_latents": True, "vae_run": str(vae_run.resolve())}
     if args.source == "prior":
-        from services.launch.lowlevel_runs import CONTINUATIONS_NAME, ensure_continuations
+        from services.launch.lowlevel_runs import evaluation_continuations
 
-        cont = run / CONTINUATIONS_NAME if (run / CONTINUATIONS_NAME).exists() else run / "eval_continuations.npz"
-        if not cont.exists():
-            if not (vae_run / "prior.pt").exists():
-                raise ConfigError(f"--source prior: no prior.pt in {vae_run} to sample continuations from")
-            ensure_continuations(run / "eval_horizon", store, vae_run, vae_run)
-            (run / "eval_horizon" / CONTINUATIONS_NAME).replace(cont)
+        cont = evaluation_continuations(run, store, vae_run, vae_run)
+        if cont is None:
+            raise ConfigError(f"--source prior: no prior.pt in {vae_run} to sample continuations from")
         kwargs.update(continuations=str(cont.resolve()), continuation_share=1.0)
     try:
         env = BatchEnv(make_config("tracking", **kwargs), 1, seed=args.seed)
